@@ -1,0 +1,1 @@
+"""The ``dpsr`` command line: argument parsing, logging, progress and exit codes. No algorithms here."""

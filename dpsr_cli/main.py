@@ -1,0 +1,204 @@
+"""``dpsr``: one small function per subcommand, each calling ``stages.<stage>.run``.
+
+Exit codes: 0 success; 2 bad input (a ``DpsrInputError`` from a stage, or a usage error), one red line
+on stderr; 1 anything else (a bug), one line, with the traceback only under ``--verbose``.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import sys
+import traceback
+from pathlib import Path
+from typing import Any, Callable, Optional, TypeVar
+
+import typer
+from rich.console import Console
+
+from stages import __version__
+from stages.common import progress
+from stages.common.errors import DpsrInputError
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+app = typer.Typer(
+    name="dpsr",
+    help="Monocular video of a large scene -> camera poses, depth and a renderable radiance-field scene.",
+    no_args_is_help=True,
+    rich_markup_mode="rich",
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+log = logging.getLogger("dpsr")
+_state = {"verbose": False}
+
+
+def _stderr() -> Console:
+    return Console(stderr=True, highlight=False, soft_wrap=True)
+
+
+def _setup_logging(verbose: bool, quiet: bool) -> None:
+    level = logging.DEBUG if verbose else logging.WARNING if quiet else logging.INFO
+    log.handlers.clear()
+    if sys.stderr.isatty():
+        from rich.logging import RichHandler
+
+        handler: logging.Handler = RichHandler(console=_stderr(), show_path=False, show_time=False)
+    else:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(levelname)s %(message)s"))
+    log.addHandler(handler)
+    log.setLevel(level)
+    log.propagate = False
+    progress.set_enabled(not quiet)
+
+
+def handle_errors(func: F) -> F:
+    """Map a stage's exceptions to exit codes and one-line messages."""
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return func(*args, **kwargs)
+        except (typer.Exit, typer.Abort):
+            raise
+        except DpsrInputError as exc:
+            _stderr().print(f"[red]error:[/red] {exc}", markup=True)
+            raise typer.Exit(2) from None
+        except KeyboardInterrupt:
+            _stderr().print("[red]interrupted[/red]")
+            raise typer.Exit(130) from None
+        except Exception as exc:
+            if _state["verbose"]:
+                traceback.print_exc()
+            _stderr().print(f"[red]internal error:[/red] {type(exc).__name__}: {exc} (rerun with -v for the traceback)")
+            raise typer.Exit(1) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"dpsr {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="Debug logging, and tracebacks on internal errors."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Only warnings and errors; no progress."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+) -> None:
+    """dpsr: depth, FBA tracking and incremental local radiance fields for long monocular videos."""
+    _state["verbose"] = verbose
+    _setup_logging(verbose, quiet)
+
+
+@app.command()
+@handle_errors
+def synth(
+    out: Path = typer.Argument(..., help="Folder to write the scene into."),
+    scene: str = typer.Option("corridor", help="corridor | rooms | outdoor."),
+    frames: int = typer.Option(200, help="Number of frames."),
+    size: str = typer.Option("320x240", help="Image size WxH in pixels."),
+    seed: int = typer.Option(0, help="Seed of layout, textures and walk."),
+    length: Optional[float] = typer.Option(None, help="Metres of path to lay out [default: 120 indoors, 150 outdoors]."),
+    distance: Optional[float] = typer.Option(None, help="Metres the camera walks [default: the whole path]."),
+    fov: float = typer.Option(70.0, help="Horizontal field of view, degrees."),
+    exposure_drift: float = typer.Option(0.05, help="Amplitude of slow exposure drift (0 = off)."),
+    supersample: int = typer.Option(2, help="Colour rays per pixel side."),
+    workers: int = typer.Option(0, help="Rendering processes (0 = one per core)."),
+    overwrite: bool = typer.Option(False, help="Replace OUT if it exists."),
+) -> None:
+    """Render a synthetic large-scale scene with exact poses, depth and intrinsics."""
+    from stages.common.frames import parse_size
+    from stages.synth.run import SynthConfig, run
+
+    width, height = parse_size(size)  # type: ignore[misc]
+    config = SynthConfig(scene, frames, width, height, seed, length, distance, fov, supersample, exposure_drift, workers)
+    path = run(config, out, overwrite=overwrite)
+    typer.echo(str(path))
+
+
+@app.command()
+@handle_errors
+def info(
+    path: Path = typer.Argument(..., help="A dpsr HDF5 artifact, or a folder of frames / a video."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a summary."),
+    size: Optional[str] = typer.Option(None, help="Frames: working size WxH."),
+    max_side: Optional[int] = typer.Option(None, help="Frames: shrink so the longer side is at most this."),
+    intrinsics: Optional[str] = typer.Option(None, help="Frames: fx,fy,cx,cy in pixels of the originals."),
+    fov: Optional[float] = typer.Option(None, help="Frames: horizontal field of view guess, degrees."),
+    gt: Optional[Path] = typer.Option(None, help="Frames: ground truth to match against the frames."),
+) -> None:
+    """Describe an artifact (stage, schema, config, inputs, datasets) or a frame set (what a stage would see)."""
+    if path.suffix == ".h5":
+        from stages.common.artifacts import describe
+
+        _print_artifact(describe(path), as_json)
+    else:
+        _print_frames(path, as_json, size, max_side, intrinsics, fov, gt)
+
+
+def _print_artifact(meta: dict, as_json: bool) -> None:
+    if as_json:
+        typer.echo(json.dumps(meta, indent=1))
+        return
+    out = Console(highlight=False, soft_wrap=True)
+    out.print(f"[bold]{meta['path']}[/bold]: stage [cyan]{meta['stage']}[/cyan], schema {meta['schema_version']}, "
+              f"dpsr {meta['dpsr_version']}, created {meta['created_utc']}")
+    out.print(f"frames: {meta['n_frames']} from {meta['frames_source'] or '-'} (fingerprint {meta['frames_fingerprint'][:12] or '-'})")
+    out.print("inputs:" + ("" if meta["inputs"] else " none"))
+    for item in meta["inputs"]:
+        out.print(f"  {item['stage']:<8} {item['path']}  sha256 {item['sha256'][:12]}")
+    out.print(f"config: {json.dumps(meta['config'], sort_keys=True)}")
+    out.print("datasets:")
+    for d in meta["datasets"]:
+        attrs = ", ".join(f"{k}={v}" for k, v in d["attrs"].items())
+        out.print(f"  /{d['name']:<28} {str(tuple(d['shape'])):<18} {d['dtype']:<8} {attrs}")
+
+
+def _print_frames(path: Path, as_json: bool, size, max_side, intrinsics, fov, gt) -> None:
+    from stages.common.datasets import load_ground_truth
+    from stages.common.frames import load_frames, parse_intrinsics, parse_size
+
+    frames = load_frames(path, size=parse_size(size), max_side=max_side, intrinsics=parse_intrinsics(intrinsics), fov=fov)
+    K = frames.intrinsics
+    meta = {
+        "source": str(frames.source),
+        "n_frames": len(frames),
+        "first": frames.names[0],
+        "last": frames.names[-1],
+        "original_size": [frames.calibration.width, frames.calibration.height],
+        "working_size": [frames.width, frames.height],
+        "intrinsics": {"fx": K.fx, "fy": K.fy, "cx": K.cx, "cy": K.cy},
+        "intrinsics_source": frames.intrinsics_source,
+        "distortion": frames.calibration.distortion,
+        "fingerprint": frames.fingerprint,
+    }
+    if gt is not None:
+        truth = load_ground_truth(gt)
+        matched = int((truth.match(frames.names) >= 0).sum())
+        meta["ground_truth"] = {"source": str(gt), "matched": matched, "missing": len(frames) - matched}
+    if as_json:
+        typer.echo(json.dumps(meta, indent=1))
+        return
+    typer.echo(f"{meta['source']}: {len(frames)} frames ({meta['first']} .. {meta['last']}), "
+               f"{frames.calibration.width}x{frames.calibration.height} -> {frames.width}x{frames.height}")
+    typer.echo(f"intrinsics fx={K.fx:.2f} fy={K.fy:.2f} cx={K.cx:.2f} cy={K.cy:.2f} px from {frames.intrinsics_source}"
+               + (f", undistorting {frames.calibration.distortion}" if frames.calibration.distortion else ""))
+    typer.echo(f"fingerprint {frames.fingerprint}")
+    if gt is not None:
+        g = meta["ground_truth"]
+        typer.echo(f"ground truth {g['source']}: {g['matched']} frames matched, {g['missing']} without a pose")
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Pieces that every stage may import: artifacts, geometry, frames, datasets, errors, progress, devices."""

@@ -1,0 +1,284 @@
+"""HDF5 stage artifacts: self-describing, fingerprinted, written atomically.
+
+Every artifact carries these root attributes (layout in docs/artifacts.md):
+
+``dpsr_stage``, ``schema_version``, ``dpsr_version``, ``created_utc``, ``config`` (JSON of the stage's
+full options), ``inputs`` (JSON list of ``{path, sha256, stage}``), ``frames_fingerprint`` and
+``frames_source``; and, when the stage worked on frames, a ``/frames`` group with their names, content
+hashes and intrinsics.
+
+Writes go to ``<name>.tmp`` beside the output and are renamed into place only once complete, so an
+interrupted run never leaves a file at the output path. Readers refuse, with one line naming the file,
+anything that is not an artifact, of another stage, of a newer schema, or computed from other frames.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import hashlib
+import json
+import os
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from .. import __version__
+from .errors import ArtifactError, DpsrInputError
+from .frames import FrameSet
+
+DEFAULT_SCHEMA_VERSION = 1
+_STR = h5py.string_dtype()
+
+
+@dataclass(frozen=True)
+class InputRef:
+    """One input an artifact was computed from."""
+
+    path: str
+    sha256: str
+    stage: str
+
+    @classmethod
+    def of(cls, path: Path, stage: str | None = None) -> "InputRef":
+        """Fingerprint ``path``; ``stage`` defaults to the artifact's own ``dpsr_stage`` attr if it has one."""
+        path = Path(path)
+        if stage is None:
+            stage = read_header(path).stage if path.suffix == ".h5" else "file"
+        return cls(str(path), file_sha256(path), stage)
+
+
+@dataclass(frozen=True)
+class ArtifactHeader:
+    """The provenance part of an artifact, as read back."""
+
+    path: Path
+    stage: str
+    schema_version: int
+    dpsr_version: str
+    created_utc: str
+    config: dict[str, Any]
+    inputs: list[dict[str, str]]
+    frames_fingerprint: str
+    frames_source: str
+    frame_names: list[str]
+
+
+def file_sha256(path: Path, chunk: int = 1 << 20) -> str:
+    """sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def config_to_json(config: Any) -> str:
+    """JSON of a dataclass config (paths, tuples and enums made plain)."""
+
+    def plain(value: Any) -> Any:
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, dict):
+            return {str(k): plain(v) for k, v in value.items()}
+        if isinstance(value, (list, tuple)):
+            return [plain(v) for v in value]
+        if isinstance(value, Path):
+            return str(value)
+        if isinstance(value, enum.Enum):
+            return value.value
+        if isinstance(value, np.generic):
+            return value.item()
+        return value
+
+    return json.dumps(plain(config), sort_keys=True)
+
+
+@contextmanager
+def create_artifact(
+    path: Path,
+    stage: str,
+    config: Any,
+    *,
+    frames: FrameSet | None = None,
+    inputs: Sequence[InputRef] = (),
+    schema_version: int = DEFAULT_SCHEMA_VERSION,
+) -> Iterator[h5py.File]:
+    """Open ``path + '.tmp'`` for writing with the provenance attrs set; rename it to ``path`` on success.
+
+    On any exception the temporary file is removed and ``path`` is left as it was.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["dpsr_stage"] = stage
+            f.attrs["schema_version"] = schema_version
+            f.attrs["dpsr_version"] = __version__
+            f.attrs["created_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+            f.attrs["config"] = config_to_json(config)
+            f.attrs["inputs"] = json.dumps([dataclasses.asdict(i) for i in inputs])
+            f.attrs["frames_fingerprint"] = frames.fingerprint if frames is not None else ""
+            f.attrs["frames_source"] = str(frames.source) if frames is not None else ""
+            if frames is not None:
+                write_frames_group(f, frames)
+            yield f
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_frames_group(f: h5py.File, frames: FrameSet) -> None:
+    """``/frames``: names, sha1 content hashes and intrinsics at the working resolution."""
+    g = f.create_group("frames")
+    g.create_dataset("names", data=np.array(frames.names, dtype=object), dtype=_STR)
+    g.create_dataset("sha1", data=np.array(frames.hashes, dtype=object), dtype=_STR)
+    k = g.create_dataset("intrinsics", data=frames.intrinsics.as_array())
+    k.attrs["order"] = "fx fy cx cy"
+    k.attrs["units"] = "pixels; pixel centres at +0.5"
+    k.attrs["width"] = frames.width
+    k.attrs["height"] = frames.height
+    k.attrs["source"] = frames.intrinsics_source
+
+
+def _open(path: Path) -> h5py.File:
+    path = Path(path)
+    if not path.is_file():
+        raise ArtifactError(f"artifact {path} does not exist")
+    try:
+        return h5py.File(path, "r")
+    except OSError:
+        raise ArtifactError(f"{path} is not a readable HDF5 file (truncated or corrupt)") from None
+
+
+def _header_from(f: h5py.File, path: Path) -> ArtifactHeader:
+    attrs = f.attrs
+    if "dpsr_stage" not in attrs:
+        raise ArtifactError(f"{path} is not a dpsr artifact (no dpsr_stage attribute)")
+    try:
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in f["frames/names"][()]] if "frames" in f else []
+        return ArtifactHeader(
+            path=path,
+            stage=str(attrs["dpsr_stage"]),
+            schema_version=int(attrs["schema_version"]),
+            dpsr_version=str(attrs["dpsr_version"]),
+            created_utc=str(attrs["created_utc"]),
+            config=json.loads(attrs["config"]),
+            inputs=json.loads(attrs["inputs"]),
+            frames_fingerprint=str(attrs["frames_fingerprint"]),
+            frames_source=str(attrs.get("frames_source", "")),
+            frame_names=names,
+        )
+    except (KeyError, ValueError, TypeError, OSError) as exc:
+        raise ArtifactError(f"{path} is a damaged dpsr artifact ({exc})") from None
+
+
+def read_header(path: Path) -> ArtifactHeader:
+    """Read and check the provenance attrs of any dpsr artifact."""
+    with _open(path) as f:
+        return _header_from(f, Path(path))
+
+
+def check_header(
+    header: ArtifactHeader,
+    stage: str | Sequence[str] | None,
+    schema_version: int,
+    frames: FrameSet | None,
+) -> None:
+    """Refuse an artifact of another stage, of a newer schema, or computed from other frames."""
+    name = header.path.name
+    stages = (stage,) if isinstance(stage, str) else tuple(stage or ())
+    if stages and header.stage not in stages:
+        raise ArtifactError(f"{name} is a '{header.stage}' artifact; expected {' or '.join(repr(s) for s in stages)}")
+    if header.schema_version > schema_version:
+        raise ArtifactError(
+            f"{name}: schema {header.schema_version} is newer than this dpsr ({schema_version}); upgrade dpsr"
+        )
+    if frames is not None and header.frames_fingerprint != frames.fingerprint:
+        raise ArtifactError(_frames_mismatch(header, frames))
+
+
+def _frames_mismatch(header: ArtifactHeader, frames: FrameSet) -> str:
+    name, theirs = header.path.name, header.frame_names
+    there = header.frames_source or "other frames"
+    if len(theirs) != len(frames):
+        return f"{name} was computed from {len(theirs)} frames of {there}; {frames.source} has {len(frames)}"
+    for k, (a, b) in enumerate(zip(theirs, frames.names)):
+        if a != b:
+            return f"{name} was computed from other frames: frame {k} is {a} there, {b} in {frames.source}"
+    return f"{name} was computed from frames of {there} whose contents differ from those in {frames.source}"
+
+
+@contextmanager
+def open_artifact(
+    path: Path,
+    stage: str | Sequence[str] | None = None,
+    *,
+    frames: FrameSet | None = None,
+    schema_version: int = DEFAULT_SCHEMA_VERSION,
+) -> Iterator[tuple[h5py.File, ArtifactHeader]]:
+    """Open an artifact for reading after checking its stage, schema and frame fingerprint.
+
+    Yields:
+        ``(file, header)``; the file closes when the block ends.
+    """
+    path = Path(path)
+    f = _open(path)
+    try:
+        header = _header_from(f, path)
+        check_header(header, stage, schema_version, frames)
+        yield f, header
+    finally:
+        f.close()
+
+
+def read_array(f: h5py.File, key: str, *, finite: bool = True) -> np.ndarray:
+    """Read dataset ``key``, refusing a missing one and (by default) one holding NaN or inf."""
+    name = Path(f.filename).name
+    if key not in f:
+        raise ArtifactError(f"{name} has no dataset {key!r}")
+    try:
+        data = f[key][()]
+    except OSError:
+        raise ArtifactError(f"{name}: dataset {key!r} cannot be read (truncated or corrupt)") from None
+    if finite and np.issubdtype(np.asarray(data).dtype, np.floating) and not np.isfinite(data).all():
+        raise DpsrInputError(f"{name}: dataset {key!r} holds NaN or inf values")
+    return data
+
+
+def describe(path: Path) -> dict[str, Any]:
+    """Everything ``dpsr info`` prints: the header plus every dataset's shape, dtype and attrs."""
+    path = Path(path)
+    with _open(path) as f:
+        header = _header_from(f, path)
+        datasets: list[dict[str, Any]] = []
+
+        def visit(name: str, obj: Any) -> None:
+            if isinstance(obj, h5py.Dataset):
+                attrs = {k: _attr_plain(v) for k, v in obj.attrs.items()}
+                datasets.append({"name": name, "shape": list(obj.shape), "dtype": str(obj.dtype), "attrs": attrs})
+
+        f.visititems(visit)
+    info = dataclasses.asdict(header)
+    info["path"] = str(path)
+    info["n_frames"] = len(info.pop("frame_names"))
+    info["datasets"] = datasets
+    return info
+
+
+def _attr_plain(value: Any) -> Any:
+    if isinstance(value, bytes):
+        return value.decode()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value

@@ -1,0 +1,283 @@
+"""Frame sets: a folder of images or a video, at a working resolution, with intrinsics and fingerprints.
+
+Intrinsics are taken from the first of these that exists:
+
+1. ``--intrinsics fx,fy,cx,cy`` (pixels of the original images);
+2. ``intrinsics.json`` in the frames folder or beside it;
+3. a COLMAP ``cameras.txt``/``.bin`` (in the folder, beside it, or in ``sparse/0`` beside it);
+4. a ``transforms.json`` in the folder or beside it;
+5. a guess from ``--fov`` (horizontal, degrees; 60 when not given, with a warning).
+
+Known OpenCV distortion is removed once, on load, at the original resolution; the undistorted images
+keep the same pinhole intrinsics.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from . import progress
+from .datasets import is_colmap_model, read_colmap_model, read_intrinsics_json, read_transforms_json
+from .errors import DpsrInputError
+from .geometry import Calibration, Intrinsics
+
+log = logging.getLogger("dpsr")
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
+DEFAULT_FOV_DEG = 60.0
+_IMAGE_SUBFOLDERS = ("images", "rgb")
+
+
+def natural_key(name: str) -> list:
+    """Sort key that orders ``frame2.png`` before ``frame10.png``."""
+    return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", name)]
+
+
+def frames_fingerprint(names: list[str], hashes: list[str]) -> str:
+    """sha256 over the ordered frame names and their content hashes."""
+    h = hashlib.sha256()
+    for name, digest in zip(names, hashes):
+        h.update(name.encode())
+        h.update(b"\0")
+        h.update(digest.encode())
+        h.update(b"\n")
+    return h.hexdigest()
+
+
+@dataclass
+class FrameSet:
+    """An ordered set of frames at one working resolution.
+
+    Images are decoded on demand by :meth:`read`, so a long sequence never sits in memory whole
+    (video frames are the exception: a video cannot be seeked cheaply, so they are kept decoded).
+
+    Attributes:
+        source: the folder or video the frames came from.
+        names: frame file names (or ``<video stem>_NNNNNN`` for video), in order.
+        hashes: sha1 of each frame's file bytes (of the decoded pixels for video).
+        width, height: working resolution in pixels.
+        intrinsics: pinhole intrinsics at the working resolution.
+        calibration: the camera at the original resolution, distortion included.
+        intrinsics_source: where the intrinsics came from, for the log and the artifacts.
+    """
+
+    source: Path
+    names: list[str]
+    hashes: list[str]
+    width: int
+    height: int
+    intrinsics: Intrinsics
+    calibration: Calibration
+    intrinsics_source: str
+    paths: list[Path] = field(default_factory=list)
+    _video: list[np.ndarray] = field(default_factory=list, repr=False)
+    _maps: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    @property
+    def fingerprint(self) -> str:
+        """See :func:`frames_fingerprint`."""
+        return frames_fingerprint(self.names, self.hashes)
+
+    def read(self, index: int) -> np.ndarray:
+        """Frame ``index`` as ``uint8 [H, W, 3]`` RGB at the working resolution, undistorted."""
+        if self._video:
+            return self._video[index]
+        bgr = cv2.imread(str(self.paths[index]), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise DpsrInputError(f"cannot read image {self.paths[index]} (corrupt or not an image)")
+        return self._prepare(bgr)
+
+    def read_float(self, index: int) -> np.ndarray:
+        """Frame ``index`` as ``float32 [H, W, 3]`` RGB in [0, 1]."""
+        return self.read(index).astype(np.float32) / 255.0
+
+    def _prepare(self, bgr: np.ndarray) -> np.ndarray:
+        if self._maps is not None:
+            bgr = cv2.remap(bgr, self._maps[0], self._maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        if (bgr.shape[1], bgr.shape[0]) != (self.width, self.height):
+            bgr = cv2.resize(bgr, (self.width, self.height), interpolation=cv2.INTER_AREA)
+        return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def working_size(width: int, height: int, size: tuple[int, int] | None, max_side: int | None) -> tuple[int, int]:
+    """The working resolution: ``size`` exactly, else shrunk so the longer side is at most ``max_side``."""
+    if size is not None:
+        w, h = size
+        if w < 8 or h < 8:
+            raise DpsrInputError(f"--size must be at least 8x8, got {w}x{h}")
+        return int(w), int(h)
+    if max_side is not None and max(width, height) > max_side:
+        s = max_side / max(width, height)
+        return max(8, round(width * s)), max(8, round(height * s))
+    return width, height
+
+
+def parse_size(text: str | None) -> tuple[int, int] | None:
+    """Parse ``WxH`` (``320x240``) or return ``None``."""
+    if text is None:
+        return None
+    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    if not m:
+        raise DpsrInputError(f"size must look like 320x240, got {text!r}")
+    return int(m.group(1)), int(m.group(2))
+
+
+def parse_intrinsics(text: str | None) -> Intrinsics | None:
+    """Parse ``fx,fy,cx,cy`` or return ``None``."""
+    if text is None:
+        return None
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 4 or values[0] <= 0 or values[1] <= 0:
+        raise DpsrInputError(f"--intrinsics must be fx,fy,cx,cy in pixels with positive focal lengths, got {text!r}")
+    return Intrinsics(*values)
+
+
+def load_frames(
+    path: Path,
+    *,
+    size: tuple[int, int] | None = None,
+    max_side: int | None = None,
+    intrinsics: Intrinsics | None = None,
+    fov: float | None = None,
+) -> FrameSet:
+    """Load and validate a folder of frames (natural sort) or a video.
+
+    A folder without images but with an ``images/`` or ``rgb/`` subfolder (a dpsr synthetic scene, a TUM
+    RGB-D folder) is read through that subfolder. Every image is decoded once here, to refuse corrupt
+    files and mixed resolutions before any stage starts work.
+
+    Raises:
+        DpsrInputError: missing path, no images, fewer than 2 frames, an unreadable image, mixed resolutions.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise DpsrInputError(f"frames folder {path} does not exist")
+    if path.is_file():
+        if path.suffix.lower() not in VIDEO_SUFFIXES:
+            raise DpsrInputError(f"{path} is neither a folder of frames nor a video ({', '.join(VIDEO_SUFFIXES)})")
+        return _load_video(path, size, max_side, intrinsics, fov)
+    files = _image_files(path)
+    if not files:
+        for sub in _IMAGE_SUBFOLDERS:
+            if (path / sub).is_dir() and _image_files(path / sub):
+                return load_frames(path / sub, size=size, max_side=max_side, intrinsics=intrinsics, fov=fov)
+        raise DpsrInputError(f"no images ({', '.join(IMAGE_SUFFIXES)}) in {path}")
+    if len(files) < 2:
+        raise DpsrInputError(f"need at least 2 frames, {path} has {len(files)}")
+    hashes, first_shape = [], None
+    for file in progress.track(files, f"checking {len(files)} frames"):
+        data = file.read_bytes()
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
+        if img is None:
+            raise DpsrInputError(f"cannot read image {file} (corrupt or not an image)")
+        if first_shape is None:
+            first_shape = img.shape[:2]
+        elif img.shape[:2] != first_shape:
+            raise DpsrInputError(
+                f"mixed resolutions in {path}: {file.name} is {img.shape[1]}x{img.shape[0]}, "
+                f"{files[0].name} is {first_shape[1]}x{first_shape[0]}"
+            )
+        hashes.append(hashlib.sha1(data).hexdigest())
+    height, width = first_shape
+    calib, source = _find_calibration(path, width, height, intrinsics, fov)
+    w, h = working_size(width, height, size, max_side)
+    return FrameSet(
+        source=path,
+        names=[f.name for f in files],
+        hashes=hashes,
+        width=w,
+        height=h,
+        intrinsics=calib.intrinsics.scaled(w / width, h / height),
+        calibration=calib,
+        intrinsics_source=source,
+        paths=files,
+        _maps=_undistort_maps(calib),
+    )
+
+
+def _image_files(folder: Path) -> list[Path]:
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def _load_video(path, size, max_side, intrinsics, fov) -> FrameSet:
+    cap = cv2.VideoCapture(str(path))
+    raw: list[np.ndarray] = []
+    while cap.isOpened():
+        ok, bgr = cap.read()
+        if not ok:
+            break
+        raw.append(bgr)
+    cap.release()
+    if len(raw) < 2:
+        raise DpsrInputError(f"need at least 2 frames, could decode {len(raw)} from video {path}")
+    height, width = raw[0].shape[:2]
+    calib, source = _find_calibration(path.parent, width, height, intrinsics, fov)
+    w, h = working_size(width, height, size, max_side)
+    frames = FrameSet(
+        source=path,
+        names=[f"{path.stem}_{i:06d}" for i in range(len(raw))],
+        hashes=[hashlib.sha1(f.tobytes()).hexdigest() for f in raw],
+        width=w,
+        height=h,
+        intrinsics=calib.intrinsics.scaled(w / width, h / height),
+        calibration=calib,
+        intrinsics_source=source,
+        _maps=_undistort_maps(calib),
+    )
+    frames._video = [frames._prepare(f) for f in raw]
+    return frames
+
+
+def _find_calibration(
+    folder: Path, width: int, height: int, intrinsics: Intrinsics | None, fov: float | None
+) -> tuple[Calibration, str]:
+    """The camera at the original image size, and a note of where it came from."""
+    if intrinsics is not None:
+        return Calibration(width, height, intrinsics), "--intrinsics"
+    places = (folder, folder.parent)
+    for place in places:
+        if (place / "intrinsics.json").is_file():
+            return read_intrinsics_json(place / "intrinsics.json").resized(width, height), str(place / "intrinsics.json")
+    for place in (folder, folder.parent, folder.parent / "sparse" / "0"):
+        if is_colmap_model(place):
+            calib = read_colmap_model(place).calibration
+            return calib.resized(width, height), f"COLMAP model {place}"  # type: ignore[union-attr]
+    for place in places:
+        tf = place / "transforms.json"
+        if tf.is_file():
+            calib = read_transforms_json(tf).calibration
+            if calib is not None:
+                return calib.resized(width, height), str(tf)
+    if fov is None:
+        log.warning("no intrinsics found for %s; guessing a %.0f degree horizontal field of view", folder, DEFAULT_FOV_DEG)
+        fov = DEFAULT_FOV_DEG
+    try:
+        return Calibration(width, height, Intrinsics.from_fov(width, height, fov)), f"--fov {fov:g}"
+    except ValueError as exc:
+        raise DpsrInputError(str(exc)) from None
+
+
+def _undistort_maps(calib: Calibration) -> tuple[np.ndarray, np.ndarray] | None:
+    if calib.distortion is None:
+        return None
+    # OpenCV puts pixel centres at integer coordinates; ours sit at +0.5.
+    K = calib.intrinsics.matrix()
+    K[0, 2] -= 0.5
+    K[1, 2] -= 0.5
+    dist = np.asarray(calib.distortion, dtype=np.float64)
+    return cv2.initUndistortRectifyMap(K, dist, None, K, (calib.width, calib.height), cv2.CV_32FC1)

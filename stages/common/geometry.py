@@ -1,0 +1,272 @@
+"""Cameras, SE(3)/SO(3) and pose-format conversions, in numpy float64.
+
+Conventions (also in docs/conventions.md):
+
+* A pose is a camera-to-world 4x4 matrix ``c2w`` in OpenCV camera axes: x right, y down, z forward.
+* Intrinsics are ``fx, fy, cx, cy`` in pixels, with continuous pixel coordinates in which the centre of
+  the top-left pixel is (0.5, 0.5), as in COLMAP. Resizing an image by ``s`` therefore scales all four
+  numbers by ``s`` exactly.
+* Depth is z-depth (distance along the optical axis), not distance along the ray.
+* Twists are ``xi = (rho, omega)``: translation part first, rotation part second.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_SMALL_ANGLE = 1e-8
+# OpenCV (x right, y down, z forward) <-> OpenGL/nerfstudio (x right, y up, z backward): flip y and z.
+_CV_GL_FLIP = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels (continuous coordinates, pixel centres at +0.5)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, fov_x_deg: float) -> "Intrinsics":
+        """Square pixels and a centred principal point from a horizontal field of view."""
+        if not 1.0 < fov_x_deg < 179.0:
+            raise ValueError(f"horizontal field of view must be in (1, 179) degrees, got {fov_x_deg}")
+        f = float(0.5 * width / np.tan(np.deg2rad(fov_x_deg) / 2))
+        return cls(f, f, width / 2, height / 2)
+
+    def scaled(self, sx: float, sy: float | None = None) -> "Intrinsics":
+        """Intrinsics of the image resized by ``sx`` horizontally and ``sy`` (default ``sx``) vertically."""
+        sy = sx if sy is None else sy
+        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy)
+
+    def matrix(self) -> np.ndarray:
+        """The 3x3 calibration matrix K."""
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
+
+    def as_array(self) -> np.ndarray:
+        """``[fx, fy, cx, cy]`` as float64."""
+        return np.array([self.fx, self.fy, self.cx, self.cy], dtype=np.float64)
+
+
+def hat(w: np.ndarray) -> np.ndarray:
+    """Skew-symmetric matrices of 3-vectors, ``[..., 3] -> [..., 3, 3]``."""
+    w = np.asarray(w, dtype=np.float64)
+    zero = np.zeros(w.shape[:-1])
+    return np.stack(
+        [
+            np.stack([zero, -w[..., 2], w[..., 1]], -1),
+            np.stack([w[..., 2], zero, -w[..., 0]], -1),
+            np.stack([-w[..., 1], w[..., 0], zero], -1),
+        ],
+        -2,
+    )
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula, ``[..., 3] -> [..., 3, 3]``, with a Taylor expansion near zero."""
+    w = np.asarray(w, dtype=np.float64)
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    W = hat(w)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    a = np.where(small, 1 - theta**2 / 6, np.sin(safe) / safe)
+    b = np.where(small, 0.5 - theta**2 / 24, (1 - np.cos(safe)) / safe**2)
+    return np.eye(3) + a * W + b * (W @ W)
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`so3_exp`, ``[..., 3, 3] -> [..., 3]``, stable near 0 and near pi."""
+    R = np.asarray(R, dtype=np.float64)
+    batch = R.shape[:-2]
+    R = R.reshape(-1, 3, 3)
+    out = np.empty((R.shape[0], 3))
+    for i, Ri in enumerate(R):
+        cos = np.clip((np.trace(Ri) - 1) / 2, -1.0, 1.0)
+        theta = np.arccos(cos)
+        vee = np.array([Ri[2, 1] - Ri[1, 2], Ri[0, 2] - Ri[2, 0], Ri[1, 0] - Ri[0, 1]])
+        if theta < 1e-4:
+            out[i] = 0.5 * (1 + theta**2 / 6) * vee
+        elif np.pi - theta < 1e-3:
+            # Near pi the antisymmetric part vanishes; read the axis off the symmetric part instead.
+            # Symmetric part: cos(theta) I + (1 - cos(theta)) a a^T.
+            B = ((Ri + Ri.T) / 2 - cos * np.eye(3)) / (1 - cos)
+            k = int(np.argmax(np.diag(B)))
+            axis = B[:, k] / np.sqrt(max(B[k, k], _SMALL_ANGLE))
+            if axis @ vee < 0:
+                axis = -axis
+            out[i] = theta * axis / np.linalg.norm(axis)
+        else:
+            out[i] = theta / (2 * np.sin(theta)) * vee
+    return out.reshape(*batch, 3)
+
+
+def _so3_left_jacobian(w: np.ndarray) -> np.ndarray:
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    W = hat(w)
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    b = np.where(small, 0.5 - theta**2 / 24, (1 - np.cos(safe)) / safe**2)
+    c = np.where(small, 1 / 6 - theta**2 / 120, (safe - np.sin(safe)) / safe**3)
+    return np.eye(3) + b * W + c * (W @ W)
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    """Exponential map of twists ``(rho, omega)``, ``[..., 6] -> [..., 4, 4]``."""
+    xi = np.asarray(xi, dtype=np.float64)
+    rho, w = xi[..., :3], xi[..., 3:]
+    T = np.zeros(xi.shape[:-1] + (4, 4))
+    T[..., :3, :3] = so3_exp(w)
+    T[..., :3, 3] = (_so3_left_jacobian(w) @ rho[..., None])[..., 0]
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`se3_exp`, ``[..., 4, 4] -> [..., 6]``."""
+    T = np.asarray(T, dtype=np.float64)
+    w = so3_log(T[..., :3, :3])
+    rho = np.linalg.solve(_so3_left_jacobian(w), T[..., :3, 3:4])[..., 0]
+    return np.concatenate([rho, w], -1)
+
+
+def invert_pose(T: np.ndarray) -> np.ndarray:
+    """Inverse of rigid transforms ``[..., 4, 4]`` without a general matrix inverse."""
+    T = np.asarray(T, dtype=np.float64)
+    R = T[..., :3, :3]
+    out = np.zeros_like(T)
+    out[..., :3, :3] = np.swapaxes(R, -1, -2)
+    out[..., :3, 3] = -(np.swapaxes(R, -1, -2) @ T[..., :3, 3:4])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply a 4x4 transform to points ``[..., 3]``."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def quat_to_rotmat(q_xyzw: np.ndarray) -> np.ndarray:
+    """Unit quaternions ``(qx, qy, qz, qw)`` (normalised here) to rotation matrices."""
+    q = np.asarray(q_xyzw, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices to unit quaternions ``(qx, qy, qz, qw)`` with ``qw >= 0``."""
+    R = np.asarray(R, dtype=np.float64)
+    batch = R.shape[:-2]
+    R = R.reshape(-1, 3, 3)
+    q = np.empty((R.shape[0], 4))
+    for i, m in enumerate(R):
+        tr = np.trace(m)
+        # Branch on the largest diagonal term so that the square root never sees a tiny number.
+        if tr > 0:
+            s = 2 * np.sqrt(tr + 1)
+            q[i] = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
+        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+            s = 2 * np.sqrt(1 + m[0, 0] - m[1, 1] - m[2, 2])
+            q[i] = [s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
+        elif m[1, 1] > m[2, 2]:
+            s = 2 * np.sqrt(1 + m[1, 1] - m[0, 0] - m[2, 2])
+            q[i] = [(m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
+        else:
+            s = 2 * np.sqrt(1 + m[2, 2] - m[0, 0] - m[1, 1])
+            q[i] = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s]
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    q[q[:, 3] < 0] *= -1
+    return q.reshape(*batch, 4)
+
+
+def pose_from_tum(t: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
+    """TUM ``tx ty tz qx qy qz qw`` (camera-to-world) to c2w 4x4."""
+    t = np.asarray(t, dtype=np.float64)
+    T = np.zeros(t.shape[:-1] + (4, 4))
+    T[..., :3, :3] = quat_to_rotmat(q_xyzw)
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def pose_to_tum(c2w: np.ndarray) -> np.ndarray:
+    """c2w 4x4 to TUM ``[..., 7]`` rows ``tx ty tz qx qy qz qw``."""
+    c2w = np.asarray(c2w, dtype=np.float64)
+    return np.concatenate([c2w[..., :3, 3], rotmat_to_quat(c2w[..., :3, :3])], -1)
+
+
+def opencv_to_opengl(c2w: np.ndarray) -> np.ndarray:
+    """c2w in OpenCV camera axes to OpenGL/nerfstudio axes (y up, z backward). Its own inverse."""
+    return np.asarray(c2w, dtype=np.float64) @ _CV_GL_FLIP
+
+
+opengl_to_opencv = opencv_to_opengl
+
+
+def c2w_to_cam_from_world(c2w: np.ndarray) -> np.ndarray:
+    """c2w to COLMAP's ``cam_from_world`` as a 3x4 ``[R | t]`` (world point -> camera point)."""
+    return invert_pose(c2w)[..., :3, :]
+
+
+def cam_from_world_to_c2w(cam_from_world: np.ndarray) -> np.ndarray:
+    """COLMAP's ``cam_from_world`` 3x4 (or 4x4) to c2w 4x4. COLMAP uses OpenCV axes too."""
+    m = np.asarray(cam_from_world, dtype=np.float64)
+    T = np.zeros(m.shape[:-2] + (4, 4))
+    T[..., :3, :] = m[..., :3, :]
+    T[..., 3, 3] = 1.0
+    return invert_pose(T)
+
+
+def pixel_centres(width: int, height: int) -> np.ndarray:
+    """Continuous coordinates of every pixel centre, ``[H, W, 2]`` as (u, v)."""
+    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
+    return np.stack([u, v], -1)
+
+
+def backproject(uv: np.ndarray, depth: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """Pixels ``[..., 2]`` with z-depth ``[...]`` to camera-frame points ``[..., 3]``."""
+    x = (uv[..., 0] - K.cx) / K.fx * depth
+    y = (uv[..., 1] - K.cy) / K.fy * depth
+    return np.stack([x, y, depth], -1)
+
+
+def project(points_cam: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points ``[..., 3]`` to pixels ``[..., 2]`` and their z-depth ``[...]``.
+
+    Points at or behind the camera get ``nan`` pixel coordinates.
+    """
+    z = points_cam[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        safe = np.where(z > _SMALL_ANGLE, z, np.nan)
+        u = K.fx * points_cam[..., 0] / safe + K.cx
+        v = K.fy * points_cam[..., 1] / safe + K.cy
+    return np.stack([u, v], -1), z
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A camera as a calibration file describes it: image size, pinhole intrinsics and OpenCV distortion.
+
+    ``distortion`` is ``(k1, k2, p1, p2, k3)`` of OpenCV's model, or ``None`` for an ideal pinhole.
+    """
+
+    width: int
+    height: int
+    intrinsics: Intrinsics
+    distortion: tuple[float, float, float, float, float] | None = None
+
+    def resized(self, width: int, height: int) -> "Calibration":
+        """The same camera at another image size (distortion coefficients are resolution-free)."""
+        K = self.intrinsics.scaled(width / self.width, height / self.height)
+        return Calibration(width, height, K, self.distortion)

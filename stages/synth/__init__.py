@@ -1,0 +1,1 @@
+"""Procedural large-scale scenes with exact ground truth (``dpsr synth``)."""

@@ -1,0 +1,126 @@
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from stages.common.datasets import read_tum_trajectory, rigid3d_to_c2w, write_tum_trajectory
+from stages.common.geometry import (
+    Intrinsics,
+    backproject,
+    c2w_to_cam_from_world,
+    cam_from_world_to_c2w,
+    invert_pose,
+    opencv_to_opengl,
+    opengl_to_opencv,
+    pose_from_tum,
+    pose_to_tum,
+    project,
+    quat_to_rotmat,
+    rotmat_to_quat,
+    se3_exp,
+    se3_log,
+    so3_exp,
+    so3_log,
+    transform_points,
+)
+
+
+def random_poses(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    xi = np.concatenate([rng.normal(0, 3, (n, 3)), rng.normal(0, 1.2, (n, 3))], 1)
+    return se3_exp(xi)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-12, 1e-7, 1e-4, 0.3, 2.0, np.pi - 1e-5, np.pi - 1e-2])
+def test_so3_round_trip_across_angles(angle):
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    w = axis * angle
+    R = so3_exp(w)
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert np.isclose(np.linalg.det(R), 1.0)
+    assert np.allclose(so3_log(R), w, atol=1e-7)
+
+
+def test_so3_exp_matches_opencv_rodrigues():
+    w = np.array([0.4, -1.1, 0.25])
+    assert np.allclose(so3_exp(w), cv2.Rodrigues(w)[0], atol=1e-12)
+
+
+def test_se3_round_trip_and_inverse():
+    T = random_poses(50)
+    assert np.allclose(se3_exp(se3_log(T)), T, atol=1e-9)
+    assert np.allclose(T @ invert_pose(T), np.eye(4), atol=1e-9)
+    small = np.array([1e-9, -2e-9, 3e-9, 1e-10, 2e-10, -1e-10])
+    assert np.allclose(se3_log(se3_exp(small)), small, atol=1e-15)
+
+
+def test_quaternion_round_trip_covers_every_branch():
+    R = random_poses(200, seed=1)[:, :3, :3]
+    R = np.concatenate([R, np.diag([1.0, -1, -1])[None], np.diag([-1.0, 1, -1])[None], np.diag([-1.0, -1, 1])[None]])
+    q = rotmat_to_quat(R)
+    assert np.allclose(np.linalg.norm(q, axis=1), 1)
+    assert np.allclose(quat_to_rotmat(q), R, atol=1e-9)
+
+
+def test_tum_round_trip_through_a_file(tmp_path):
+    T = random_poses(20, seed=2)
+    assert np.allclose(pose_from_tum(pose_to_tum(T)[:, :3], pose_to_tum(T)[:, 3:]), T, atol=1e-12)
+    stamps = 1311868169.0 + np.arange(20) * 0.1
+    write_tum_trajectory(tmp_path / "traj.txt", stamps, T)
+    t2, T2 = read_tum_trajectory(tmp_path / "traj.txt")
+    assert np.allclose(t2, stamps, atol=1e-6)
+    assert np.allclose(T2, T, atol=1e-7)
+
+
+def test_tum_quaternion_order_is_xyzw():
+    # 90 degrees about z: qz = qw = sqrt(1/2).
+    T = pose_from_tum(np.zeros(3), np.array([0.0, 0.0, np.sqrt(0.5), np.sqrt(0.5)]))
+    assert np.allclose(T[:3, :3] @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+
+
+def test_opengl_round_trip_and_axes():
+    T = random_poses(10, seed=3)
+    assert np.allclose(opengl_to_opencv(opencv_to_opengl(T)), T)
+    gl = opencv_to_opengl(T)
+    # The OpenCV camera looks along +z; OpenGL's along -z; both share x right.
+    assert np.allclose(gl[:, :3, 2], -T[:, :3, 2])
+    assert np.allclose(gl[:, :3, 1], -T[:, :3, 1])
+    assert np.allclose(gl[:, :3, 0], T[:, :3, 0])
+
+
+def test_colmap_round_trip_through_pycolmap_rigid3d():
+    T = random_poses(10, seed=4)
+    point_world = np.array([0.3, -1.0, 2.5])
+    for c2w in T:
+        cfw = c2w_to_cam_from_world(c2w)
+        rigid = pycolmap.Rigid3d(cfw)
+        assert np.allclose(rigid3d_to_c2w(rigid), c2w, atol=1e-9)
+        assert np.allclose(cam_from_world_to_c2w(cfw), c2w, atol=1e-12)
+        # COLMAP's own transform of a world point agrees with ours.
+        assert np.allclose(rigid * point_world, transform_points(invert_pose(c2w), point_world), atol=1e-9)
+
+
+def test_project_backproject_round_trip():
+    K = Intrinsics(200.0, 210.0, 161.0, 119.5)
+    rng = np.random.default_rng(5)
+    uv = rng.uniform(0, 320, (100, 2))
+    depth = rng.uniform(0.5, 20, 100)
+    uv2, z = project(backproject(uv, depth, K), K)
+    assert np.allclose(uv2, uv) and np.allclose(z, depth)
+    behind, _ = project(np.array([[0.0, 0.0, -1.0]]), K)
+    assert np.isnan(behind).all()
+
+
+def test_intrinsics_scale_exactly_under_resize():
+    """A bright block's centroid (continuous coordinates, pixel centres at +0.5) scales with the image."""
+    img = np.zeros((240, 320), np.float32)
+    img[100:110, 200:212] = 1.0  # centroid at (206.0, 105.0) in continuous coordinates
+    small = cv2.resize(img, (160, 120), interpolation=cv2.INTER_AREA)
+    v, u = np.indices(small.shape)
+    cu = ((u + 0.5) * small).sum() / small.sum()
+    cv_ = ((v + 0.5) * small).sum() / small.sum()
+    assert np.allclose([cu, cv_], [103.0, 52.5], atol=1e-4)
+    K = Intrinsics(300, 300, 160, 120)
+    point = np.array([[0.4, -0.2, 2.0]])
+    assert np.allclose(project(point, K.scaled(0.5))[0], project(point, K)[0] * 0.5)
+    assert Intrinsics.from_fov(320, 240, 90).fx == pytest.approx(160.0)
