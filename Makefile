@@ -20,7 +20,7 @@ test: install
 
 demo: install
 	$(BIN)/dpsr synth $(DEMO)/corridor --scene corridor --frames 120 --size 320x240 --overwrite
-	$(BIN)/dpsr info --help > /dev/null
+	$(BIN)/dpsr info $(DEMO)/corridor --gt $(DEMO)/corridor
 	@echo "demo scene: $(DEMO)/corridor (images/, depth/, groundtruth.txt, intrinsics.json, transforms.json)"
 
 bench: install
