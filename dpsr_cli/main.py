@@ -32,11 +32,23 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 log = logging.getLogger("dpsr")
-_state = {"verbose": False}
+_state = {"verbose": False, "quiet": False}
 
 
 def _stderr() -> Console:
     return Console(stderr=True, highlight=False, soft_wrap=True)
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is at the time of each record (test runners swap it)."""
+
+    @property
+    def stream(self):  # type: ignore[override]
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value) -> None:
+        pass
 
 
 def _setup_logging(verbose: bool, quiet: bool) -> None:
@@ -47,7 +59,7 @@ def _setup_logging(verbose: bool, quiet: bool) -> None:
 
         handler: logging.Handler = RichHandler(console=_stderr(), show_path=False, show_time=False)
     else:
-        handler = logging.StreamHandler(sys.stderr)
+        handler = _StderrHandler()
         handler.setFormatter(logging.Formatter("%(levelname)s %(message)s"))
     log.addHandler(handler)
     log.setLevel(level)
@@ -93,6 +105,7 @@ def _root(
 ) -> None:
     """dpsr: depth, FBA tracking and incremental local radiance fields for long monocular videos."""
     _state["verbose"] = verbose
+    _state["quiet"] = quiet
     _setup_logging(verbose, quiet)
 
 
@@ -193,6 +206,67 @@ def _print_frames(path: Path, as_json: bool, size, max_side, intrinsics, fov, gt
     if gt is not None:
         g = meta["ground_truth"]
         typer.echo(f"ground truth {g['source']}: {g['matched']} frames matched, {g['missing']} without a pose")
+
+
+def _frame_options(size: Optional[str], max_side: int, intrinsics: Optional[str], fov: Optional[float]):
+    from stages.common.frames import FrameOptions, parse_intrinsics, parse_size
+
+    K = parse_intrinsics(intrinsics)
+    return FrameOptions(parse_size(size), max_side, None if K is None else tuple(K.as_array().tolist()), fov)
+
+
+SIZE_HELP = "Working size WxH (overrides --max-side)."
+MAX_SIDE_HELP = "Shrink frames so the longer side is at most this (0 = original size)."
+INTRINSICS_HELP = "fx,fy,cx,cy in pixels of the original frames."
+FOV_HELP = "Horizontal field of view guess, degrees, when nothing gives intrinsics."
+
+
+@app.command()
+@handle_errors
+def track(
+    frames: Path = typer.Argument(..., help="Folder of frames or a video."),
+    out: Path = typer.Option(..., "--out", "-o", help="Track artifact to write (.h5)."),
+    method: str = typer.Option("colmap", help="colmap: SIFT + sequential matching + incremental mapping (pycolmap)."),
+    overlap: int = typer.Option(10, help="COLMAP: match each frame with this many following frames."),
+    size: Optional[str] = typer.Option(None, help=SIZE_HELP),
+    max_side: int = typer.Option(320, help=MAX_SIDE_HELP),
+    intrinsics: Optional[str] = typer.Option(None, help=INTRINSICS_HELP),
+    fov: Optional[float] = typer.Option(None, help=FOV_HELP),
+    seed: int = typer.Option(0, help="Random seed."),
+) -> None:
+    """Estimate a camera pose for every frame and write a track artifact."""
+    from stages.track.run import TrackConfig, run
+
+    config = TrackConfig(method=method, frames=_frame_options(size, max_side, intrinsics, fov), overlap=overlap, seed=seed)
+    typer.echo(str(run(config, frames, out)))
+
+
+@app.command()
+@handle_errors
+def evaluate(
+    out: Path = typer.Option(..., "--out", "-o", help="Report folder to write."),
+    gt: Optional[Path] = typer.Option(None, help="Ground truth: TUM RGB-D folder, dpsr scene, transforms.json, COLMAP model or TUM file."),
+    poses: Optional[Path] = typer.Option(None, help="Poses to evaluate: a track artifact or a TUM trajectory file."),
+    depth: Optional[Path] = typer.Option(None, help="A depth artifact to score against ground-truth depth."),
+    against: list[str] = typer.Option([], help="Baseline to evaluate beside the inputs: colmap."),
+    colmap: Optional[Path] = typer.Option(None, help="An existing COLMAP track artifact for --against colmap."),
+    frames: Optional[Path] = typer.Option(None, help="Frames, when --against colmap must run COLMAP."),
+    align: str = typer.Option("sim3", help="Trajectory alignment: sim3 | se3 | none."),
+    rpe_delta: float = typer.Option(1.0, help="Distance of the fixed-distance RPE, metres."),
+    depth_max: Optional[float] = typer.Option(None, help="Ignore ground-truth depth beyond this, metres."),
+    size: Optional[str] = typer.Option(None, help=SIZE_HELP),
+    max_side: int = typer.Option(320, help=MAX_SIDE_HELP),
+    intrinsics: Optional[str] = typer.Option(None, help=INTRINSICS_HELP),
+    fov: Optional[float] = typer.Option(None, help=FOV_HELP),
+) -> None:
+    """Score poses and depth against independent ground truth; write metrics.json, report.md and plots."""
+    from stages.evaluate.run import EvaluateConfig, run
+
+    config = EvaluateConfig(align, tuple(against), rpe_delta, depth_max, _frame_options(size, max_side, intrinsics, fov))
+    path = run(config, gt, out, poses=poses, depth=depth, colmap=colmap, frames=frames)
+    if not _state["quiet"]:
+        typer.echo((path / "report.md").read_text())
+    typer.echo(str(path))
 
 
 def main() -> None:

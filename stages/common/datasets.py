@@ -88,7 +88,7 @@ def _match_by_timestamp(stamps: np.ndarray | None, frame_names: list[str], max_d
     if stamps is None or len(stamps) == 0:
         return np.full(len(frame_names), -1)
     frame_stamps = np.array([_stamp_or_nan(n) for n in frame_names])
-    return np.where(np.isfinite(frame_stamps), _associate(np.nan_to_num(frame_stamps, nan=-1e18), stamps, max_dt), -1)
+    return np.where(np.isfinite(frame_stamps), associate_timestamps(np.nan_to_num(frame_stamps, nan=-1e18), stamps, max_dt), -1)
 
 
 def _stamp_or_nan(name: str) -> float:
@@ -199,7 +199,7 @@ def _read_tum_list(path: Path) -> tuple[np.ndarray, list[str]]:
     return np.asarray(stamps), files
 
 
-def _associate(a: np.ndarray, b: np.ndarray, max_dt: float) -> np.ndarray:
+def associate_timestamps(a: np.ndarray, b: np.ndarray, max_dt: float) -> np.ndarray:
     """For each stamp in ``a`` the index of the nearest stamp in ``b`` within ``max_dt`` (else -1)."""
     if len(b) == 0:
         return np.full(len(a), -1)
@@ -225,11 +225,11 @@ def read_tum_rgbd(folder: Path, max_dt: float = 0.02) -> GroundTruth:
             raise DpsrInputError(f"{folder} is not a TUM RGB-D folder: {needed.name} is missing")
     rgb_stamps, rgb_files = _read_tum_list(rgb_list)
     gt_stamps, gt_c2w = read_tum_trajectory(gt_file)
-    pose_idx = _associate(rgb_stamps, gt_stamps, max_dt)
+    pose_idx = associate_timestamps(rgb_stamps, gt_stamps, max_dt)
     depth_paths: list[Path | None] = [None] * len(rgb_files)
     if (folder / "depth.txt").is_file():
         d_stamps, d_files = _read_tum_list(folder / "depth.txt")
-        d_idx = _associate(rgb_stamps, d_stamps, max_dt)
+        d_idx = associate_timestamps(rgb_stamps, d_stamps, max_dt)
         depth_paths = [folder / d_files[j] if j >= 0 else None for j in d_idx]
     keep = np.flatnonzero(pose_idx >= 0)
     if len(keep) == 0:

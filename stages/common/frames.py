@@ -281,3 +281,28 @@ def _undistort_maps(calib: Calibration) -> tuple[np.ndarray, np.ndarray] | None:
     K[1, 2] -= 0.5
     dist = np.asarray(calib.distortion, dtype=np.float64)
     return cv2.initUndistortRectifyMap(K, dist, None, K, (calib.width, calib.height), cv2.CV_32FC1)
+
+
+DEFAULT_MAX_SIDE = 320  # CPU-sized working resolution shared by every stage's default
+
+
+@dataclass
+class FrameOptions:
+    """How a stage loads its frames; part of every stage's config.
+
+    Attributes:
+        size: exact working size ``(W, H)``; overrides ``max_side``.
+        max_side: shrink so the longer side is at most this many pixels (0 = keep the original size).
+        intrinsics: ``fx, fy, cx, cy`` of the original images, overriding any calibration file.
+        fov: horizontal field of view guess in degrees, used when nothing else gives intrinsics.
+    """
+
+    size: tuple[int, int] | None = None
+    max_side: int = DEFAULT_MAX_SIDE
+    intrinsics: tuple[float, float, float, float] | None = None
+    fov: float | None = None
+
+    def load(self, path: Path) -> FrameSet:
+        """Load ``path`` with these options (see :func:`load_frames`)."""
+        K = Intrinsics(*self.intrinsics) if self.intrinsics is not None else None
+        return load_frames(path, size=self.size, max_side=self.max_side or None, intrinsics=K, fov=self.fov)

@@ -1,0 +1,69 @@
+"""Readers that turn other stages' outputs into what the metrics take.
+
+Each kind of input has one reader; a new stage's artifact (fit.h5 for poses, render.h5 for views) is
+supported by adding a branch here, and nothing else changes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..common.artifacts import open_artifact, read_array
+from ..common.datasets import read_tum_trajectory
+from ..common.errors import DpsrInputError
+
+POSE_STAGES = ("track",)
+
+
+@dataclass
+class EstimatedPoses:
+    """Poses to evaluate. ``names`` is empty for a TUM file, which is matched by ``timestamps``."""
+
+    method: str
+    source: Path
+    names: list[str]
+    c2w: np.ndarray
+    registered: np.ndarray
+    timestamps: np.ndarray | None = None
+    frames_source: str = ""
+    wall_s: float | None = None
+
+
+@dataclass
+class DepthPrediction:
+    """Inverse depth (relative) per frame, from a depth artifact."""
+
+    method: str
+    source: Path
+    names: list[str]
+    inv_depth: np.ndarray  # [N, H, W]
+
+
+def read_poses(path: Path) -> EstimatedPoses:
+    """Poses from a track artifact or a TUM trajectory file."""
+    path = Path(path)
+    if path.suffix != ".h5":
+        stamps, c2w = read_tum_trajectory(path)
+        return EstimatedPoses(path.stem, path, [], c2w, np.ones(len(c2w), bool), timestamps=stamps)
+    with open_artifact(path, POSE_STAGES) as (f, header):
+        c2w = read_array(f, "poses/c2w")
+        registered = read_array(f, "poses/registered").astype(bool)
+        method = str(f["track"].attrs.get("method", header.stage)) if "track" in f else header.stage
+        wall = float(f["track"].attrs["wall_s"]) if "track" in f and "wall_s" in f["track"].attrs else None
+    if c2w.shape != (len(header.frame_names), 4, 4) or registered.shape != (len(header.frame_names),):
+        raise DpsrInputError(f"{path.name}: /poses datasets do not match its {len(header.frame_names)} frames")
+    return EstimatedPoses(method, path, header.frame_names, c2w, registered, frames_source=header.frames_source, wall_s=wall)
+
+
+def read_depth(path: Path) -> DepthPrediction:
+    """Inverse depth from a depth artifact (``/depth/inv_depth``)."""
+    path = Path(path)
+    with open_artifact(path, "depth") as (f, header):
+        inv = read_array(f, "depth/inv_depth").astype(np.float32)
+        method = str(f["depth"].attrs.get("model", "depth"))
+    if inv.ndim != 3 or len(inv) != len(header.frame_names):
+        raise DpsrInputError(f"{path.name}: /depth/inv_depth has shape {inv.shape}, expected [{len(header.frame_names)}, H, W]")
+    return DepthPrediction(method, path, header.frame_names, inv)

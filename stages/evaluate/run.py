@@ -1,0 +1,153 @@
+"""``dpsr evaluate``: poses, depth (and, once rendering lands, views) against independent ground truth.
+
+``--against colmap`` puts the COLMAP baseline beside the method under test in the same tables and plots. It
+reuses a colmap track artifact when given (``--colmap``) or found (``colmap.h5`` beside ``--poses`` or in the
+report folder), and otherwise runs the track stage's public ``run`` with ``method="colmap"``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..common.artifacts import read_header
+from ..common.datasets import GroundTruth, associate_timestamps, load_ground_truth
+from ..common.errors import ArtifactError, DpsrInputError
+from ..common.frames import FrameOptions
+from .depth import evaluate_depth, inverse_to_depth
+from .poses import ALIGNMENTS, evaluate_poses
+from .readers import EstimatedPoses, read_depth, read_poses
+from .report import MethodReport, write_report
+
+log = logging.getLogger("dpsr")
+AGAINST = ("colmap",)
+DEPTH_SCALINGS = ("median", "sequence")
+
+
+@dataclass
+class EvaluateConfig:
+    """Options of ``dpsr evaluate``.
+
+    Attributes:
+        align: trajectory alignment before ATE/RPE: ``sim3`` (monocular default), ``se3`` or ``none``.
+        against: baselines to evaluate beside the inputs (``colmap``).
+        rpe_delta_m: distance of the fixed-distance RPE, metres.
+        depth_max_m: ignore ground-truth depth beyond this (metres); ``None`` scores every valid pixel.
+        frames: how frames are loaded when the COLMAP baseline has to be run.
+    """
+
+    align: str = "sim3"
+    against: tuple[str, ...] = ()
+    rpe_delta_m: float = 1.0
+    depth_max_m: float | None = None
+    frames: FrameOptions = field(default_factory=FrameOptions)
+
+
+def run(
+    config: EvaluateConfig,
+    gt: Path | None,
+    out: Path,
+    *,
+    poses: Path | None = None,
+    depth: Path | None = None,
+    colmap: Path | None = None,
+    frames: Path | None = None,
+) -> Path:
+    """Evaluate the given inputs and write a report folder; return its path."""
+    if gt is None:
+        raise DpsrInputError("--gt is required: a TUM RGB-D folder, a dpsr synthetic scene, a transforms.json, a COLMAP model or a TUM trajectory")
+    if config.align not in ALIGNMENTS:
+        raise DpsrInputError(f"--align must be one of {', '.join(ALIGNMENTS)}, got {config.align!r}")
+    unknown = [a for a in config.against if a not in AGAINST]
+    if unknown:
+        raise DpsrInputError(f"--against must be one of {', '.join(AGAINST)}, got {unknown[0]!r}")
+    if poses is None and depth is None and not config.against:
+        raise DpsrInputError("nothing to evaluate: give --poses, --depth or --against colmap")
+    truth = load_ground_truth(gt)
+    out = Path(out)
+    reports: list[MethodReport] = []
+    estimate = read_poses(poses) if poses is not None else None
+    if estimate is not None:
+        reports.append(_pose_report(estimate, truth, config))
+    if "colmap" in config.against:
+        colmap_path = _colmap_track(config, out, poses, colmap, frames, estimate)
+        if estimate is None or Path(colmap_path).resolve() != Path(estimate.source).resolve():
+            baseline = read_poses(colmap_path)
+            if estimate is not None and estimate.names and baseline.names != estimate.names:
+                raise ArtifactError(f"{Path(colmap_path).name} was computed from other frames than {Path(estimate.source).name}")
+            reports.append(_pose_report(baseline, truth, config, method="COLMAP baseline"))
+    if depth is not None:
+        reports.append(_depth_report(depth, truth, config))
+    write_report(out, reports, str(gt))
+    return out
+
+
+def _match(estimate: EstimatedPoses, truth: GroundTruth) -> tuple[list[str], np.ndarray]:
+    """Names and ground-truth indices of the estimate's frames (by name, or by timestamp for TUM files)."""
+    if estimate.names:
+        return estimate.names, truth.match(estimate.names)
+    if truth.timestamps is None:
+        raise DpsrInputError(f"{estimate.source} is a trajectory file; matching it needs ground truth with timestamps")
+    idx = associate_timestamps(estimate.timestamps, truth.timestamps, 0.02)
+    if not (idx >= 0).any():
+        raise DpsrInputError(f"no pose of {estimate.source} is within 20 ms of a ground-truth timestamp")
+    names = [truth.names[i] if i >= 0 and truth.names else f"t={t:.6f}" for i, t in zip(idx, estimate.timestamps)]
+    return names, idx
+
+
+def _pose_report(estimate: EstimatedPoses, truth: GroundTruth, config: EvaluateConfig, method: str | None = None) -> MethodReport:
+    names, idx = _match(estimate, truth)
+    name = method or f"{estimate.method} ({Path(estimate.source).name})"
+    result = evaluate_poses(name, names, estimate.c2w, estimate.registered, idx, truth.c2w, config.align, config.rpe_delta_m)
+    report = MethodReport(name, {"poses": str(estimate.source)}, poses=result)
+    if estimate.wall_s is not None:
+        report.extra["wall_s"] = estimate.wall_s
+    if result.n_missing_gt:
+        report.notes.append(f"{result.n_missing_gt} frames have no ground-truth pose (first: {result.missing_gt[0]})")
+    if result.rpe_trans_per_m is None:
+        report.notes.append(f"no frame pairs {config.rpe_delta_m:g} m (+-10 %) apart, so no fixed-distance RPE")
+    if result.n_unregistered:
+        report.notes.append(f"{result.n_unregistered} frames were not registered (first: {result.unregistered[0]}); ATE/RPE cover the rest")
+    log.info("%s: %d/%d frames matched, ATE %.4g (%.3g%% of path), RPE_t x100 %.4g, RPE_r %.4g deg", name, result.n_matched,
+             result.n_frames, result.ate_rmse, result.ate_percent_of_path, result.rpe_trans_x100, result.rpe_rot_deg)
+    return report
+
+
+def _colmap_track(config, out: Path, poses, colmap, frames, estimate) -> Path:
+    if colmap is not None:
+        return Path(colmap)
+    for candidate in ([Path(poses).parent / "colmap.h5"] if poses is not None else []) + [out / "colmap.h5"]:
+        if candidate.is_file() and read_header(candidate).stage == "track":
+            log.info("reusing the COLMAP track %s", candidate)
+            return candidate
+    source = frames or (Path(estimate.frames_source) if estimate is not None and estimate.frames_source else None)
+    if source is None:
+        raise DpsrInputError("--against colmap needs --frames (or --poses from an artifact that records its frames)")
+    from ..track.run import TrackConfig
+    from ..track.run import run as run_track
+
+    log.info("running the COLMAP baseline on %s", source)
+    return run_track(TrackConfig(method="colmap", frames=config.frames), source, out / "colmap.h5")
+
+
+def _depth_report(path: Path, truth: GroundTruth, config: EvaluateConfig) -> MethodReport:
+    pred = read_depth(path)
+    idx = truth.match(pred.names)
+    names, preds, gts = [], [], []
+    for name, inv, i in zip(pred.names, pred.inv_depth, idx):
+        gt_depth = truth.depth_m(int(i)) if i >= 0 else None
+        if gt_depth is None:
+            continue
+        names.append(name)
+        preds.append(inverse_to_depth(inv, gt_depth.shape))
+        gts.append(gt_depth)
+    if not names:
+        raise DpsrInputError(f"ground truth {truth.source} has no depth for any frame of {Path(path).name}")
+    evaluations = [evaluate_depth(pred.method, names, preds, gts, s, config.depth_max_m) for s in DEPTH_SCALINGS]
+    report = MethodReport(f"depth: {pred.method}", {"depth": str(path)}, depth=evaluations)
+    if len(names) < len(pred.names):
+        report.notes.append(f"{len(pred.names) - len(names)} of {len(pred.names)} frames have no ground-truth depth")
+    return report
