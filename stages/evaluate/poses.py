@@ -32,6 +32,7 @@ class PoseEvaluation:
     align: str
     n_frames: int
     n_matched: int
+    n_registered: int
     n_missing_gt: int
     n_unregistered: int
     gt_path_length: float
@@ -117,6 +118,7 @@ def evaluate_poses(
         align=align,
         n_frames=len(names),
         n_matched=int(use.sum()),
+        n_registered=int(registered.sum()),
         n_missing_gt=int((~has_gt).sum()),
         n_unregistered=int((has_gt & ~registered).sum()),
         gt_path_length=path_length,

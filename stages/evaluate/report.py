@@ -58,7 +58,7 @@ def _results(rep: MethodReport) -> tuple[dict[str, Any], dict[str, Any]]:
     if p is not None:
         results.update(
             align=p.align, n_frames=p.n_frames, n_matched=p.n_matched, n_missing_gt=p.n_missing_gt,
-            n_unregistered=p.n_unregistered, registered_share=(p.n_frames - p.n_unregistered - p.n_missing_gt) / p.n_frames,
+            n_unregistered=p.n_unregistered, registered_share=p.n_registered / p.n_frames,
             gt_path_length_m=p.gt_path_length, ate=p.ate_rmse, ate_mean=p.ate_mean, ate_median=p.ate_median,
             ate_std=float(np.std(p.ate_per_frame)), ate_percent_of_path=p.ate_percent_of_path,
             rpe_trans=p.rpe_trans, rpe_trans_x100=p.rpe_trans_x100, rpe_rot_deg=p.rpe_rot_deg,
@@ -120,13 +120,13 @@ def _markdown(methods: list[dict], ground_truth: str) -> str:
             "ATE: RMSE of camera centres after alignment, in ground-truth units (m) and as % of the ground-truth path. "
             "RPE over consecutive frames: translation x100 (NoPe-NeRF/LocalRF convention), rotation in degrees; "
             "RPE/m: mean over all pairs 1 m apart.\n",
-            "| method | frames | matched | unregistered | no GT | ATE (m) | ATE % path | RPE_t x100 | RPE_r (deg) | RPE_t/m | RPE_r/m (deg) | time (s) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "| method | frames | registered | matched | unregistered | no GT | ATE (m) | ATE % path | RPE_t x100 | RPE_r (deg) | RPE_t/m | RPE_r/m (deg) | time (s) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for m in pose_rows:
             r = m["results"]
             lines.append(
-                f"| {m['method_name']} | {r['n_frames']} | {r['n_matched']} | {r['n_unregistered']} | {r['n_missing_gt']} | "
+                f"| {m['method_name']} | {r['n_frames']} | {100 * r['registered_share']:.0f} % | {r['n_matched']} | {r['n_unregistered']} | {r['n_missing_gt']} | "
                 f"{_fmt(r['ate'])} | {_fmt(r['ate_percent_of_path'], 3)} | {_fmt(r['rpe_trans_x100'])} | {_fmt(r['rpe_rot_deg'])} | "
                 f"{_fmt(r['rpe_trans_per_m'])} | {_fmt(r['rpe_rot_deg_per_m'])} | {_fmt(r.get('wall_s'), 3)} |"
             )

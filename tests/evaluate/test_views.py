@@ -81,3 +81,16 @@ def test_weights_loader_refuses_code(tmp_path):
         LPIPS.from_file(wrong)
     with pytest.raises(DpsrInputError, match="does not exist"):
         find_lpips_weights(tmp_path / "missing.ckpt")
+
+
+def test_evaluate_views_reports_null_lpips_without_weights(monkeypatch, tmp_path):
+    import stages.evaluate.views as views
+
+    monkeypatch.setattr(views, "find_lpips_weights", lambda explicit=None: None)
+    a, b = images(6)
+    result, notes = views.evaluate_views(["x", "y"], [a, b], [a, a])
+    assert result["lpips"] == [None, None] and "LPIPS not computed" in notes[0]
+    assert result["psnr"][0] == float("inf") and result["ssim"][1] < 1.0
+    monkeypatch.setattr(views, "find_lpips_weights", lambda explicit=None: random_lpips_file(tmp_path / "w.ckpt"))
+    result, notes = views.evaluate_views(["x"], [b], [a])
+    assert notes == [] and result["lpips"][0] > 0

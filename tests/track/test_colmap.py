@@ -112,3 +112,17 @@ def test_bad_inputs(walk, tmp_path):
     assert_input_error(runner.invoke(app, ["track", str(scene), "-o", str(tmp_path / "t.h5"), "--method", "magic"]), "--method must be one of")
     assert not (tmp_path / "t.h5").exists()
     assert read_header(track).stage == "track"
+
+
+def test_against_colmap_runs_the_track_stage_when_no_artifact_is_found(walk, tmp_path):
+    scene, _ = walk
+    gt = load_ground_truth(scene)
+    traj = tmp_path / "gt.txt"
+    write_tum_trajectory(traj, gt.timestamps, gt.c2w)
+    out = tmp_path / "report"
+    result = runner.invoke(app, ["-q", "evaluate", "--gt", str(scene), "--poses", str(traj), "--against", "colmap",
+                                 "--frames", str(scene), "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    assert read_header(out / "colmap.h5").stage == "track"
+    methods = json.loads((out / "metrics.json").read_text())["methods"]
+    assert methods[0]["results"]["ate"] < 1e-6 and methods[1]["results"]["registered_share"] >= 0.9
