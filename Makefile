@@ -32,6 +32,7 @@ demo: install
 
 bench: install
 	$(BIN)/python benchmarks/synth_speed.py
+	$(BIN)/python benchmarks/colmap_baseline.py
 
 clean:
 	rm -rf $(DEMO) .pytest_cache

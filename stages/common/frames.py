@@ -33,6 +33,7 @@ log = logging.getLogger("dpsr")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
 DEFAULT_FOV_DEG = 60.0
+GUESSED = "default guess"  # intrinsics_source of frames that had no calibration and no --fov
 _IMAGE_SUBFOLDERS = ("images", "rgb")
 
 
@@ -83,6 +84,11 @@ class FrameSet:
 
     def __len__(self) -> int:
         return len(self.names)
+
+    @property
+    def intrinsics_known(self) -> bool:
+        """Whether the intrinsics come from a calibration (a file or ``--intrinsics``), not a field-of-view guess."""
+        return not (self.intrinsics_source.startswith("--fov") or self.intrinsics_source.startswith(GUESSED))
 
     @property
     def fingerprint(self) -> str:
@@ -263,11 +269,13 @@ def _find_calibration(
             calib = read_transforms_json(tf).calibration
             if calib is not None:
                 return calib.resized(width, height), str(tf)
+    source = f"--fov {fov:g}"
     if fov is None:
         log.warning("no intrinsics found for %s; guessing a %.0f degree horizontal field of view", folder, DEFAULT_FOV_DEG)
         fov = DEFAULT_FOV_DEG
+        source = f"{GUESSED} ({fov:g} degree horizontal field of view)"
     try:
-        return Calibration(width, height, Intrinsics.from_fov(width, height, fov)), f"--fov {fov:g}"
+        return Calibration(width, height, Intrinsics.from_fov(width, height, fov)), source
     except ValueError as exc:
         raise DpsrInputError(str(exc)) from None
 

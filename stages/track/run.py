@@ -52,7 +52,7 @@ def run(config: TrackConfig, frames_path: Path, out: Path) -> Path:
     frames = config.frames.load(frames_path)
     from .colmap import run_colmap
 
-    known = not frames.intrinsics_source.startswith("--fov")
+    known = frames.intrinsics_known
     start = time.perf_counter()
     result = run_colmap(frames, known_intrinsics=known, overlap=config.overlap, seed=config.seed, threads=config.threads)
     wall = time.perf_counter() - start

@@ -1,0 +1,1 @@
+"""Depth priors (``dpsr depth``): a ViT depth network (DPT family) and a weight-free geometric prior."""

@@ -1,0 +1,253 @@
+"""A weight-free multi-view depth prior: DIS flow, two-view geometry and triangulation.
+
+For each frame:
+
+1. try neighbours up to ``max_offset`` frames away on each side; for each, compute DIS optical flow both
+   ways, keep forward-backward consistent pixels, and estimate the relative pose from the essential matrix
+   (RANSAC, known intrinsics);
+2. measure parallax as the flow left after removing the rotation's own flow (the homography K R K^-1);
+   neighbours with too little parallax (near-pure rotation) are skipped, and on each side the one with the
+   most parallax is kept;
+3. triangulate every consistent pixel in closed form along its ray, rejecting pixels far from their epipolar
+   line, behind either camera, or seen under a tiny triangulation angle;
+4. bring the second neighbour's (unit-baseline) depths to the first's scale by their median ratio, fuse
+   them weighted by confidence, fill holes by push-pull interpolation (at low confidence), and normalise
+   the frame so that its median inverse depth is 1.
+
+The scale is arbitrary but consistent within a frame. A frame without any neighbour of enough parallax is
+flagged ``low_parallax`` and gets a flat inverse depth with zero confidence, never a triangulation of noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..common.frames import FrameSet
+from ..common.geometry import pixel_centres
+
+DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST, "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+GOOD_PARALLAX_PX = 4.0  # parallax beyond which more does not help a neighbour's score
+MIN_SUPPORT = 0.5  # a view must agree with the reference on this share of their common pixels
+AGREEMENT = 0.2  # relative inverse-depth difference beyond which a view's pixel is an outlier
+
+
+@dataclass
+class GeometricConfig:
+    """Options of the geometric prior.
+
+    Attributes:
+        max_offset: farthest neighbour tried on each side, in frames.
+        min_parallax_px: median rotation-free flow a neighbour needs, pixels.
+        fb_threshold_px: forward-backward flow disagreement above which a pixel is dropped, pixels.
+        epipolar_threshold_px: distance from the epipolar line above which a pixel is dropped, pixels.
+        min_angle_deg: triangulation angle that earns full confidence (smaller angles earn less).
+        flow_preset: DIS preset, ``ultrafast``, ``fast`` or ``medium``.
+        flow_upsample: compute flow on images enlarged this many times (sub-pixel precision on small frames).
+        min_texture: structure-tensor eigenvalue (of [0, 1] intensities, Sobel 3x3) that earns full confidence.
+    """
+
+    max_offset: int = 3
+    min_parallax_px: float = 1.0
+    fb_threshold_px: float = 1.0
+    epipolar_threshold_px: float = 1.5
+    min_angle_deg: float = 1.0
+    flow_preset: str = "medium"
+    flow_upsample: int = 2
+    min_texture: float = 0.002
+
+
+@dataclass
+class TwoView:
+    """Depth of frame ``i`` triangulated against one neighbour, at unit baseline."""
+
+    depth: np.ndarray  # [H, W] z-depth, 0 where invalid
+    confidence: np.ndarray  # [H, W] in [0, 1]
+    angle_deg: np.ndarray  # [H, W] triangulation angle
+    parallax_px: float
+
+
+def _agreement(a: TwoView, b: TwoView, both: np.ndarray) -> float:
+    """Share of jointly valid pixels whose depths agree within :data:`AGREEMENT` after one median scale."""
+    ratio = a.depth[both] / b.depth[both]
+    return float((np.abs(ratio / np.median(ratio) - 1.0) < AGREEMENT).mean())
+
+
+def fill_holes(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Push-pull interpolation: every pixel with zero weight takes the weighted mean of a coarser level."""
+    levels = [(values * weights, weights)]
+    while min(levels[-1][0].shape) > 2:
+        vw, w = levels[-1]
+        size = (max(1, vw.shape[1] // 2), max(1, vw.shape[0] // 2))
+        levels.append((cv2.resize(vw, size, interpolation=cv2.INTER_AREA), cv2.resize(w, size, interpolation=cv2.INTER_AREA)))
+    vw, w = levels[-1]
+    filled = np.where(w > 0, vw / np.maximum(w, 1e-12), np.nan)
+    if np.isnan(filled).all():
+        return np.zeros_like(values)
+    filled = np.where(np.isnan(filled), np.nanmean(filled), filled)
+    for vw, w in reversed(levels[:-1]):
+        up = cv2.resize(filled, (vw.shape[1], vw.shape[0]), interpolation=cv2.INTER_LINEAR)
+        filled = np.where(w > 1e-6, vw / np.maximum(w, 1e-12), up)
+    return filled.astype(np.float32)
+
+
+class GeometricDepth:
+    """Computes the prior frame by frame, caching flows between nearby frames."""
+
+    def __init__(self, frames: FrameSet, config: GeometricConfig | None = None):
+        self.frames = frames
+        self.config = config or GeometricConfig()
+        self.K = frames.intrinsics
+        self._dis = cv2.DISOpticalFlow_create(DIS_PRESETS[self.config.flow_preset])
+        self._gray: dict[int, np.ndarray] = {}
+        self._texture: dict[int, np.ndarray] = {}
+        self._flow: dict[tuple[int, int], np.ndarray] = {}
+        self._uv = pixel_centres(frames.width, frames.height).astype(np.float32)
+
+    def _image(self, i: int) -> np.ndarray:
+        if i not in self._gray:
+            gray = cv2.cvtColor(self.frames.read(i), cv2.COLOR_RGB2GRAY).astype(np.float32)
+            # Same mean and contrast in every frame, so exposure changes do not read as motion.
+            gray = (gray - gray.mean()) / max(float(gray.std()), 1.0) * 48.0 + 128.0
+            up = self.config.flow_upsample
+            if up > 1:
+                gray = cv2.resize(gray, None, fx=up, fy=up, interpolation=cv2.INTER_CUBIC)
+            self._gray[i] = np.clip(gray, 0, 255).astype(np.uint8)
+        return self._gray[i]
+
+    def texture(self, i: int) -> np.ndarray:
+        """Per-pixel texture weight in [0, 1]: the structure tensor's smaller eigenvalue over a 5x5 window.
+
+        Flow on untextured surfaces is smooth and forward-backward consistent, yet says nothing about motion.
+        """
+        if i not in self._texture:
+            gray = cv2.cvtColor(self.frames.read(i), cv2.COLOR_RGB2GRAY).astype(np.float32) / 255.0
+            gx, gy = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3)
+            xx, yy, xy = (cv2.boxFilter(a, -1, (5, 5)) for a in (gx * gx, gy * gy, gx * gy))
+            lam_min = 0.5 * (xx + yy - np.sqrt((xx - yy) ** 2 + 4 * xy * xy))
+            self._texture[i] = np.clip(lam_min / self.config.min_texture, 0.0, 1.0)
+        return self._texture[i]
+
+    def flow(self, i: int, j: int) -> np.ndarray:
+        """DIS flow from frame ``i`` to frame ``j``, ``[H, W, 2]`` pixels of the working resolution."""
+        if (i, j) not in self._flow:
+            flow = self._dis.calc(self._image(i), self._image(j), None)
+            up = self.config.flow_upsample
+            if up > 1:
+                flow = cv2.resize(flow, (self.frames.width, self.frames.height), interpolation=cv2.INTER_AREA) / up
+            self._flow[(i, j)] = flow
+        return self._flow[(i, j)]
+
+    def _forget_before(self, i: int) -> None:
+        """Drop cached images and flows no later frame will need (bounded memory on long videos)."""
+        low = i - self.config.max_offset
+        for cache in (self._gray, self._texture):
+            for key in [k for k in cache if k < low]:
+                del cache[key]
+        for key in [k for k in self._flow if min(k) < low]:
+            del self._flow[key]
+
+    def two_view(self, i: int, j: int) -> TwoView | None:
+        """Triangulate frame ``i`` against frame ``j``; ``None`` when the pair is unusable or has no parallax."""
+        cfg, K = self.config, self.K
+        fwd, bwd = self.flow(i, j), self.flow(j, i)
+        target = self._uv + fwd
+        back = cv2.remap(bwd, target[..., 0] - 0.5, target[..., 1] - 0.5, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(1e6, 1e6))
+        fb_err = np.linalg.norm(fwd + back, axis=-1)
+        h, w = fb_err.shape
+        inside = (target[..., 0] > 0) & (target[..., 0] < w) & (target[..., 1] > 0) & (target[..., 1] < h)
+        textured = self.texture(i)
+        consistent = inside & (fb_err < cfg.fb_threshold_px) & (textured > 0.1)
+        if consistent.mean() < 0.1:
+            return None
+        ys, xs = np.nonzero(consistent)
+        step = max(1, len(ys) // 2000)
+        p1 = self._uv[ys[::step], xs[::step]].astype(np.float64) - 0.5  # OpenCV: pixel centres at integers
+        p2 = target[ys[::step], xs[::step]].astype(np.float64) - 0.5
+        Kcv = K.matrix()
+        Kcv[:2, 2] -= 0.5
+        E, mask = cv2.findEssentialMat(p1, p2, Kcv, method=cv2.RANSAC, prob=0.999, threshold=cfg.epipolar_threshold_px)
+        if E is None or E.shape != (3, 3) or mask is None or mask.mean() < 0.3:
+            return None
+        _, R, t, _ = cv2.recoverPose(E, p1, p2, Kcv, mask=mask.copy())
+        t = t[:, 0]
+        # Parallax: flow that the rotation alone does not explain.
+        rays = np.stack([(self._uv[..., 0] - K.cx) / K.fx, (self._uv[..., 1] - K.cy) / K.fy, np.ones((h, w), np.float32)], -1)
+        rot = rays @ R.T.astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rot_uv = np.stack([K.fx * rot[..., 0] / rot[..., 2] + K.cx, K.fy * rot[..., 1] / rot[..., 2] + K.cy], -1)
+        parallax = float(np.median(np.linalg.norm(target - rot_uv, axis=-1)[consistent]))
+        if not np.isfinite(parallax) or parallax < cfg.min_parallax_px:
+            return None
+        # Closed-form depth along each ray: X = z * d1 in frame i, R X + t on the ray d2 of frame j.
+        d2 = np.stack([(target[..., 0] - K.cx) / K.fx, (target[..., 1] - K.cy) / K.fy, np.ones((h, w), np.float32)], -1)
+        a = np.cross(rot, d2)
+        b = np.cross(np.broadcast_to(t.astype(np.float32), d2.shape), d2)
+        z = -(a * b).sum(-1) / np.maximum((a * a).sum(-1), 1e-12)
+        point_j = rot * z[..., None] + t.astype(np.float32)
+        # Epipolar check on every pixel: reprojection into j against the flow target.
+        with np.errstate(divide="ignore", invalid="ignore"):
+            proj = np.stack([K.fx * point_j[..., 0] / point_j[..., 2] + K.cx, K.fy * point_j[..., 1] / point_j[..., 2] + K.cy], -1)
+        reproj = np.linalg.norm(proj - target, axis=-1)
+        ray_j = point_j / np.maximum(np.linalg.norm(point_j, axis=-1, keepdims=True), 1e-12)
+        ray_i = (rot / np.linalg.norm(rot, axis=-1, keepdims=True)) * np.sign(z)[..., None]
+        angle = np.degrees(np.arccos(np.clip((ray_i * ray_j).sum(-1), -1, 1)))
+        valid = consistent & (z > 0) & (point_j[..., 2] > 0) & (reproj < cfg.epipolar_threshold_px) & np.isfinite(z)
+        confidence = np.where(valid, np.clip(angle / cfg.min_angle_deg, 0, 1) * np.exp(-(fb_err / cfg.fb_threshold_px) ** 2) * textured, 0.0)
+        return TwoView(np.where(valid, z, 0.0).astype(np.float32), confidence.astype(np.float32), np.where(valid, angle, 0.0).astype(np.float32), parallax)
+
+    @staticmethod
+    def _support(view: TwoView, views: list[TwoView]) -> float:
+        others = []
+        for other in views:
+            if other is view:
+                continue
+            both = (view.confidence > 0.5) & (other.confidence > 0.5)
+            others.append(_agreement(view, other, both) if both.sum() >= 50 else 0.0)
+        return float(np.mean(others)) if others else 1.0
+
+    def predict(self, i: int) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Inverse depth ``[H, W]`` (median 1), confidence ``[H, W]`` and the low-parallax flag of frame ``i``."""
+        n = len(self.frames)
+        self._forget_before(i)
+        views: list[TwoView] = []
+        for j in range(max(0, i - self.config.max_offset), min(n, i + self.config.max_offset + 1)):
+            if j != i:
+                view = self.two_view(i, j)
+                if view is not None:
+                    views.append(view)
+        shape = (self.frames.height, self.frames.width)
+        if not views:
+            return np.ones(shape, np.float32), np.zeros(shape, np.float32), True
+        # The reference fixes the scale. A pair with a wrong relative pose can look as good as any on its own,
+        # so views vote: each scores by the share of pixels on which the others agree with it.
+        scored = [(v, self._support(v, views)) for v in views]
+        ref, _ = max(scored, key=lambda vs: vs[1] * (vs[0].confidence > 0.5).mean() * min(vs[0].parallax_px / GOOD_PARALLAX_PX, 1.0))
+        inv_views, weights = [], []
+        for view in views:
+            both = (ref.confidence > 0.5) & (view.confidence > 0.5)
+            if view is not ref and (both.sum() < 50 or _agreement(ref, view, both) < MIN_SUPPORT):
+                continue
+            scale = 1.0 if view is ref else float(np.median(ref.depth[both] / view.depth[both]))
+            with np.errstate(divide="ignore"):
+                inv_views.append(np.where(view.depth > 0, 1.0 / (view.depth * scale), 0.0))
+            # Inverse depth from a view is about as precise as its triangulation angle is wide.
+            weights.append(view.confidence * view.angle_deg**2)
+        inv_views, weights = np.stack(inv_views), np.stack(weights)
+        fused = (inv_views * weights).sum(0) / np.maximum(weights.sum(0), 1e-12)
+        # One round of outlier rejection against the first fused estimate.
+        keep = np.abs(inv_views - fused) < AGREEMENT * np.maximum(fused, 1e-6)
+        weights = weights * keep
+        total = weights.sum(0)
+        # One fully confident view at the reference angle gives confidence 0.63; agreeing views add to it.
+        confidence = 1.0 - np.exp(-total / self.config.min_angle_deg**2)
+        good = confidence > 0.1
+        if good.mean() < 0.01:
+            return np.ones(shape, np.float32), np.zeros(shape, np.float32), True
+        inv = np.where(good, (inv_views * weights).sum(0) / np.maximum(total, 1e-12), 0.0).astype(np.float32)
+        inv = fill_holes(inv, good.astype(np.float32))
+        inv = np.maximum(inv, 0.0) / max(float(np.median(inv[good])), 1e-12)
+        # Filled pixels are interpolations: they keep a little confidence.
+        return inv.astype(np.float32), np.where(good, confidence, 0.05).astype(np.float32), False
