@@ -33,6 +33,7 @@ demo: install
 bench: install
 	$(BIN)/python benchmarks/synth_speed.py
 	$(BIN)/python benchmarks/colmap_baseline.py
+	$(BIN)/python benchmarks/depth.py
 
 clean:
 	rm -rf $(DEMO) .pytest_cache

@@ -167,6 +167,8 @@ def _print_artifact(meta: dict, as_json: bool) -> None:
     for item in meta["inputs"]:
         out.print(f"  {item['stage']:<8} {item['path']}  sha256 {item['sha256'][:12]}")
     out.print(f"config: {json.dumps(meta['config'], sort_keys=True)}")
+    for g in meta["groups"]:
+        out.print(f"/{g['name']}: " + ", ".join(f"{k}={v}" for k, v in g["attrs"].items()))
     out.print("datasets:")
     for d in meta["datasets"]:
         attrs = ", ".join(f"{k}={v}" for k, v in d["attrs"].items())
@@ -219,6 +221,31 @@ SIZE_HELP = "Working size WxH (overrides --max-side)."
 MAX_SIDE_HELP = "Shrink frames so the longer side is at most this (0 = original size)."
 INTRINSICS_HELP = "fx,fy,cx,cy in pixels of the original frames."
 FOV_HELP = "Horizontal field of view guess, degrees, when nothing gives intrinsics."
+
+
+@app.command()
+@handle_errors
+def depth(
+    frames: Path = typer.Argument(..., help="Folder of frames or a video."),
+    out: Path = typer.Option(..., "--out", "-o", help="Depth artifact to write (.h5)."),
+    model: str = typer.Option("geometric", help="geometric (weight-free) | dpt-hybrid | da2-vits | da2-vitb | da2-vitl."),
+    weights: Optional[Path] = typer.Option(None, help="Official checkpoint of a ViT model (or set $DPSR_WEIGHTS_DIR)."),
+    device: str = typer.Option("auto", help="auto | cpu | cuda."),
+    batch_size: int = typer.Option(4, help="Frames per network forward pass."),
+    bf16: bool = typer.Option(False, help="bfloat16 autocast for the network."),
+    input_size: Optional[int] = typer.Option(None, help="Network input's shorter side [default: the model's own]."),
+    overwrite: bool = typer.Option(False, help="Recompute even if OUT is up to date."),
+    size: Optional[str] = typer.Option(None, help=SIZE_HELP),
+    max_side: int = typer.Option(320, help=MAX_SIDE_HELP),
+    intrinsics: Optional[str] = typer.Option(None, help=INTRINSICS_HELP),
+    fov: Optional[float] = typer.Option(None, help=FOV_HELP),
+) -> None:
+    """Compute a relative inverse-depth prior and its confidence for every frame."""
+    from stages.depth.run import DepthConfig, run
+
+    config = DepthConfig(model=model, weights=weights, frames=_frame_options(size, max_side, intrinsics, fov),
+                         device=device, batch_size=batch_size, bf16=bf16, input_size=input_size)
+    typer.echo(str(run(config, frames, out, overwrite=overwrite)))
 
 
 @app.command()

@@ -100,6 +100,19 @@ def config_to_json(config: Any) -> str:
     return json.dumps(plain(config), sort_keys=True)
 
 
+def _write_provenance(f: h5py.File, stage: str, config: Any, frames: FrameSet | None, inputs: Sequence[InputRef], schema_version: int) -> None:
+    f.attrs["dpsr_stage"] = stage
+    f.attrs["schema_version"] = schema_version
+    f.attrs["dpsr_version"] = __version__
+    f.attrs["created_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
+    f.attrs["config"] = config_to_json(config)
+    f.attrs["inputs"] = json.dumps([dataclasses.asdict(i) for i in inputs])
+    f.attrs["frames_fingerprint"] = frames.fingerprint if frames is not None else ""
+    f.attrs["frames_source"] = str(frames.source) if frames is not None else ""
+    if frames is not None:
+        write_frames_group(f, frames)
+
+
 @contextmanager
 def create_artifact(
     path: Path,
@@ -119,20 +132,59 @@ def create_artifact(
     tmp = path.with_name(path.name + ".tmp")
     try:
         with h5py.File(tmp, "w") as f:
-            f.attrs["dpsr_stage"] = stage
-            f.attrs["schema_version"] = schema_version
-            f.attrs["dpsr_version"] = __version__
-            f.attrs["created_utc"] = datetime.now(timezone.utc).isoformat(timespec="seconds")
-            f.attrs["config"] = config_to_json(config)
-            f.attrs["inputs"] = json.dumps([dataclasses.asdict(i) for i in inputs])
-            f.attrs["frames_fingerprint"] = frames.fingerprint if frames is not None else ""
-            f.attrs["frames_source"] = str(frames.source) if frames is not None else ""
-            if frames is not None:
-                write_frames_group(f, frames)
+            _write_provenance(f, stage, config, frames, inputs, schema_version)
             yield f
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
+        raise
+
+
+@contextmanager
+def resumable_artifact(
+    path: Path,
+    stage: str,
+    config: Any,
+    *,
+    frames: FrameSet,
+    inputs: Sequence[InputRef] = (),
+    schema_version: int = DEFAULT_SCHEMA_VERSION,
+) -> Iterator[tuple[h5py.File, bool]]:
+    """Like :func:`create_artifact`, but an interrupted run keeps its ``.tmp`` file, and a later run with the
+    same stage, config, inputs and frames continues in it.
+
+    Yields:
+        ``(file, resumed)``: the stage records its own progress in the file and skips what is done.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    f, resumed = None, False
+    if tmp.exists():
+        try:
+            f = h5py.File(tmp, "a")
+            same = (
+                f.attrs.get("dpsr_stage") == stage
+                and f.attrs.get("schema_version") == schema_version
+                and f.attrs.get("config") == config_to_json(config)
+                and f.attrs.get("inputs") == json.dumps([dataclasses.asdict(i) for i in inputs])
+                and f.attrs.get("frames_fingerprint") == frames.fingerprint
+            )
+            if not same:
+                f.close()
+                f = None
+        except OSError:  # a partial file too damaged to open: start again
+            f = None
+        resumed = f is not None
+    if f is None:
+        f = h5py.File(tmp, "w")
+        _write_provenance(f, stage, config, frames, inputs, schema_version)
+    try:
+        yield f, resumed
+        f.close()
+        os.replace(tmp, path)
+    except BaseException:
+        f.close()  # kept: not at the output path, so it cannot pass for a finished artifact
         raise
 
 
@@ -260,16 +312,20 @@ def describe(path: Path) -> dict[str, Any]:
     with _open(path) as f:
         header = _header_from(f, path)
         datasets: list[dict[str, Any]] = []
+        groups: list[dict[str, Any]] = []
 
         def visit(name: str, obj: Any) -> None:
+            attrs = {k: _attr_plain(v) for k, v in obj.attrs.items()}
             if isinstance(obj, h5py.Dataset):
-                attrs = {k: _attr_plain(v) for k, v in obj.attrs.items()}
                 datasets.append({"name": name, "shape": list(obj.shape), "dtype": str(obj.dtype), "attrs": attrs})
+            elif attrs:
+                groups.append({"name": name, "attrs": attrs})
 
         f.visititems(visit)
     info = dataclasses.asdict(header)
     info["path"] = str(path)
     info["n_frames"] = len(info.pop("frame_names"))
+    info["groups"] = groups
     info["datasets"] = datasets
     return info
 

@@ -269,11 +269,12 @@ def _find_calibration(
             calib = read_transforms_json(tf).calibration
             if calib is not None:
                 return calib.resized(width, height), str(tf)
-    source = f"--fov {fov:g}"
     if fov is None:
         log.warning("no intrinsics found for %s; guessing a %.0f degree horizontal field of view", folder, DEFAULT_FOV_DEG)
         fov = DEFAULT_FOV_DEG
         source = f"{GUESSED} ({fov:g} degree horizontal field of view)"
+    else:
+        source = f"--fov {fov:g}"
     try:
         return Calibration(width, height, Intrinsics.from_fov(width, height, fov)), source
     except ValueError as exc:

@@ -75,6 +75,20 @@ def _agreement(a: TwoView, b: TwoView, both: np.ndarray) -> float:
     return float((np.abs(ratio / np.median(ratio) - 1.0) < AGREEMENT).mean())
 
 
+def _is_pure_rotation(p1: np.ndarray, p2: np.ndarray, K: np.ndarray, tolerance: float = 0.02) -> bool:
+    """Whether the correspondences fit a homography of the form K R K^-1 (a rotation about the centre).
+
+    A plane seen by a translating camera also fits a homography, but not one that is a rotation, so walls
+    facing the camera still get depth.
+    """
+    H, inliers = cv2.findHomography(p1, p2, cv2.RANSAC, 1.0)
+    if H is None or inliers.mean() < 0.8:
+        return False
+    M = np.linalg.inv(K) @ H @ K
+    M /= np.cbrt(np.linalg.det(M))
+    return bool(np.linalg.norm(M.T @ M - np.eye(3)) < tolerance)
+
+
 def fill_holes(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Push-pull interpolation: every pixel with zero weight takes the weighted mean of a coarser level."""
     levels = [(values * weights, weights)]
@@ -168,6 +182,8 @@ class GeometricDepth:
         p2 = target[ys[::step], xs[::step]].astype(np.float64) - 0.5
         Kcv = K.matrix()
         Kcv[:2, 2] -= 0.5
+        if _is_pure_rotation(p1, p2, Kcv):
+            return None
         E, mask = cv2.findEssentialMat(p1, p2, Kcv, method=cv2.RANSAC, prob=0.999, threshold=cfg.epipolar_threshold_px)
         if E is None or E.shape != (3, 3) or mask is None or mask.mean() < 0.3:
             return None
@@ -247,7 +263,7 @@ class GeometricDepth:
         if good.mean() < 0.01:
             return np.ones(shape, np.float32), np.zeros(shape, np.float32), True
         inv = np.where(good, (inv_views * weights).sum(0) / np.maximum(total, 1e-12), 0.0).astype(np.float32)
-        inv = fill_holes(inv, good.astype(np.float32))
-        inv = np.maximum(inv, 0.0) / max(float(np.median(inv[good])), 1e-12)
+        inv = np.maximum(fill_holes(inv, good.astype(np.float32)), 0.0)
+        inv /= max(float(np.median(inv)), 1e-12)
         # Filled pixels are interpolations: they keep a little confidence.
         return inv.astype(np.float32), np.where(good, confidence, 0.05).astype(np.float32), False

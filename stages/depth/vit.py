@@ -494,8 +494,8 @@ def load_model(spec: VitSpec, weights: Path) -> nn.Module:
         state = state["state_dict"]
     if not isinstance(state, dict):
         raise DpsrInputError(f"{weights} does not hold a state dict")
-    model = build_model(spec)
-    expected = model.state_dict()
+    with torch.device("meta"):  # names and shapes only: no memory, no random init
+        expected = build_model(spec).state_dict()
     missing = [k for k in expected if k not in state]
     unexpected = [k for k in state if k not in expected]
     if missing or unexpected:
@@ -506,6 +506,7 @@ def load_model(spec: VitSpec, weights: Path) -> nn.Module:
     for key, value in expected.items():
         if tuple(state[key].shape) != tuple(value.shape):
             raise DpsrInputError(f"{weights}: {key} has shape {tuple(state[key].shape)}, expected {tuple(value.shape)}")
+    model = build_model(spec)
     model.load_state_dict(state, strict=True)
     return model.eval()
 

@@ -1,0 +1,202 @@
+"""``dpsr depth``: a relative inverse-depth prior and its confidence for every frame.
+
+Models: ``geometric`` (weight-free, the default) and the ViT family of :mod:`stages.depth.vit`
+(``dpt-hybrid``, ``da2-vits``, ``da2-vitb``, ``da2-vitl``) from official checkpoints given with ``--weights`` or
+found in ``$DPSR_WEIGHTS_DIR``. Nothing is ever downloaded.
+
+Every frame's inverse depth is scaled so that its median is 1 (scale is per frame and arbitrary; later stages
+fit their own scale and shift). The artifact is written frame by frame into ``OUT.tmp``: an interrupted run
+resumes there, and a finished run with the same options on the same frames is not redone.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..common import progress
+from ..common.artifacts import InputRef, config_to_json, file_sha256, read_header, resumable_artifact
+from ..common.device import resolve_device
+from ..common.errors import ArtifactError, DpsrInputError
+from ..common.frames import FrameOptions, FrameSet
+from .geometric import GeometricConfig, GeometricDepth
+
+log = logging.getLogger("dpsr")
+
+STAGE = "depth"
+SCHEMA_VERSION = 1
+WEIGHTS_ENV = "DPSR_WEIGHTS_DIR"
+GEOMETRIC = "geometric"
+
+
+@dataclass
+class DepthConfig:
+    """Options of ``dpsr depth``.
+
+    Attributes:
+        model: ``geometric`` or a ViT model name (``dpt-hybrid``, ``da2-vits``, ``da2-vitb``, ``da2-vitl``).
+        weights: the official checkpoint of a ViT model (else ``$DPSR_WEIGHTS_DIR/<its file name>``).
+        frames: how frames are loaded.
+        device: ``auto``, ``cpu`` or ``cuda``.
+        batch_size: frames per network forward pass.
+        bf16: run the network under bfloat16 autocast (faster on CPU).
+        input_size: network input's shorter side in pixels (default: the model's own, 384 or 518).
+        geometric: options of the geometric prior.
+    """
+
+    model: str = GEOMETRIC
+    weights: Path | None = None
+    frames: FrameOptions = field(default_factory=FrameOptions)
+    device: str = "auto"
+    batch_size: int = 4
+    bf16: bool = False
+    input_size: int | None = None
+    geometric: GeometricConfig = field(default_factory=GeometricConfig)
+
+
+def resolve_weights(model: str, weights: Path | None) -> Path:
+    """The checkpoint for ViT ``model``: ``weights``, else ``$DPSR_WEIGHTS_DIR/<official file name>``."""
+    from .vit import SPECS
+
+    spec = SPECS[model]
+    if weights is not None:
+        return Path(weights)
+    folder = os.environ.get(WEIGHTS_ENV)
+    if folder and (Path(folder) / spec.weights_file).is_file():
+        return Path(folder) / spec.weights_file
+    raise DpsrInputError(
+        f"--model {model} needs its weights {spec.weights_file}: pass --weights PATH or put it in ${WEIGHTS_ENV} "
+        f"(nothing is downloaded); --model {GEOMETRIC} needs no weights"
+    )
+
+
+def _check(config: DepthConfig) -> None:
+    from .vit import SPECS
+
+    if config.model != GEOMETRIC and config.model not in SPECS:
+        raise DpsrInputError(f"--model must be one of {', '.join([GEOMETRIC, *SPECS])}, got {config.model!r}")
+    if config.model == GEOMETRIC and config.weights is not None:
+        raise DpsrInputError("--weights was given but --model is geometric; name the network with --model")
+    if config.batch_size < 1:
+        raise DpsrInputError(f"--batch-size must be at least 1, got {config.batch_size}")
+
+
+def run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool = False) -> Path:
+    """Compute the depth prior of the frames in ``frames_path`` into ``out``; return ``out``."""
+    _check(config)
+    frames = config.frames.load(frames_path)
+    out = Path(out)
+    inputs: list[InputRef] = []
+    weights_sha = ""
+    if config.model != GEOMETRIC:
+        weights = resolve_weights(config.model, config.weights)
+        if not weights.is_file():
+            raise DpsrInputError(f"weights file {weights} does not exist")
+        weights_sha = file_sha256(weights)
+        inputs.append(InputRef(str(weights), weights_sha, "weights"))
+    elif not frames.intrinsics_known and not frames.intrinsics_source.startswith("--fov"):
+        raise DpsrInputError(
+            f"the geometric prior needs intrinsics, and none were found for {frames.source}: "
+            "pass --intrinsics fx,fy,cx,cy or --fov DEG, or put an intrinsics.json beside the frames"
+        )
+    if out.exists() and not overwrite and _up_to_date(out, config, frames, inputs):
+        log.info("%s is up to date (same options, same frames); --overwrite recomputes it", out)
+        return out
+
+    start = time.perf_counter()
+    # Load (and so check) the network before any file is opened: a bad checkpoint leaves nothing behind.
+    network = _load_network(config, weights) if config.model != GEOMETRIC else None
+    n, h, w = len(frames), frames.height, frames.width
+    with resumable_artifact(out, STAGE, config, frames=frames, inputs=inputs, schema_version=SCHEMA_VERSION) as (f, resumed):
+        if not resumed:
+            g = f.create_group("depth")
+            chunk = (1, h, w)
+            inv = g.create_dataset("inv_depth", (n, h, w), np.float16, chunks=chunk, compression="gzip", compression_opts=4, shuffle=True)
+            inv.attrs["units"] = "relative inverse depth (1 / scene unit); each frame scaled to median 1"
+            conf = g.create_dataset("confidence", (n, h, w), np.float16, chunks=chunk, compression="gzip", compression_opts=4, shuffle=True)
+            conf.attrs["units"] = "[0, 1]; filled or unmeasured pixels get little or none"
+            g.create_dataset("done", (n,), bool)
+            g.create_dataset("low_parallax", (n,), bool)
+            g.attrs["model"] = config.model
+            g.attrs["weights_sha256"] = weights_sha
+            g.attrs["scale"] = "relative"
+        g = f["depth"]
+        todo = np.flatnonzero(~g["done"][()])
+        if resumed:
+            log.info("resuming %s: %d of %d frames left", out.name, len(todo), n)
+        if config.model == GEOMETRIC:
+            _geometric(config, frames, g, todo)
+        else:
+            _network(config, frames, g, todo, *network)
+        g.attrs["wall_s"] = float(g.attrs.get("wall_s", 0.0)) + time.perf_counter() - start
+    return out
+
+
+def _up_to_date(out: Path, config: DepthConfig, frames: FrameSet, inputs: list[InputRef]) -> bool:
+    import json
+
+    try:
+        header = read_header(out)
+    except ArtifactError:
+        return False
+    return (
+        header.stage == STAGE
+        and header.config == json.loads(config_to_json(config))
+        and header.frames_fingerprint == frames.fingerprint
+        and [i["sha256"] for i in header.inputs] == [i.sha256 for i in inputs]
+    )
+
+
+def _store(g, k: int, inv: np.ndarray, conf: np.ndarray, low_parallax: bool) -> None:
+    if not np.isfinite(inv).all():
+        raise RuntimeError(f"depth of frame {k} is not finite")
+    g["inv_depth"][k] = inv.astype(np.float16)
+    g["confidence"][k] = conf.astype(np.float16)
+    g["low_parallax"][k] = low_parallax
+    g["done"][k] = True
+    g.file.flush()  # what is done survives an interruption
+
+
+def _geometric(config: DepthConfig, frames: FrameSet, g, todo: np.ndarray) -> None:
+    prior = GeometricDepth(frames, config.geometric)
+    g.attrs["input_size"] = (frames.height, frames.width)
+    flagged = 0
+    for k in progress.track(todo.tolist(), "geometric depth"):
+        inv, conf, low = prior.predict(k)
+        flagged += low
+        _store(g, k, inv, conf, low)
+    if flagged:
+        log.warning("%d frames had no neighbour with enough parallax (near-pure rotation): flat depth, zero confidence", flagged)
+
+
+def _load_network(config: DepthConfig, weights: Path):
+    from .vit import SPECS, load_model
+
+    device = resolve_device(config.device)
+    return load_model(SPECS[config.model], weights).to(device), device
+
+
+def _network(config: DepthConfig, frames: FrameSet, g, todo: np.ndarray, model, device: str) -> None:
+    import torch
+    import torch.nn.functional as F
+
+    from .vit import SPECS, preprocess
+
+    spec = SPECS[config.model]
+    autocast = torch.autocast(device_type=device, dtype=torch.bfloat16, enabled=config.bf16)
+    batches = [todo[i : i + config.batch_size] for i in range(0, len(todo), config.batch_size)]
+    for batch in progress.track(batches, f"{config.model} depth", total=len(batches)):
+        rgb = torch.from_numpy(np.stack([frames.read_float(int(k)) for k in batch])).permute(0, 3, 1, 2)
+        x = preprocess(rgb, spec, config.input_size).to(device)
+        g.attrs["input_size"] = tuple(x.shape[-2:])
+        with torch.no_grad(), autocast:
+            pred = model(x).float()
+        pred = F.interpolate(pred[:, None], size=(frames.height, frames.width), mode="bilinear", align_corners=False)[:, 0]
+        for k, inv in zip(batch, pred.clamp_min(0).cpu().numpy()):
+            median = float(np.median(inv[inv > 0])) if (inv > 0).any() else 1.0
+            _store(g, int(k), inv / median, (inv > 0).astype(np.float32), False)

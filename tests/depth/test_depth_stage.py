@@ -1,0 +1,152 @@
+"""dpsr depth: the geometric prior on synthetic data, the artifact's resume and no-op behaviour, bad input."""
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from dpsr_cli.main import app
+from stages.common.artifacts import open_artifact
+from stages.common.datasets import load_ground_truth
+from stages.common.frames import FrameOptions, load_frames
+from stages.common.geometry import Intrinsics
+from stages.depth import vit
+from stages.depth.geometric import GeometricDepth, fill_holes
+from stages.depth.run import DepthConfig, run
+from stages.evaluate.depth import evaluate_depth, inverse_to_depth
+from stages.synth.raycast import Renderer
+from stages.synth.scenes import build_scene
+from stages.synth.trajectory import _look_at
+from tests.conftest import write_images
+from tests.depth.test_vit import TINY_DA2
+
+runner = CliRunner()
+
+
+def abs_rel(frames, inv_depths, scene):
+    gt = load_ground_truth(scene)
+    preds = [inverse_to_depth(inv, (frames.height, frames.width)) for inv in inv_depths]
+    return evaluate_depth("x", frames.names, preds, [gt.depth_m(k) for k in range(len(frames))], "median").mean("abs_rel")
+
+
+def test_geometric_prior_beats_constant_depth(tiny_scene):
+    frames = load_frames(tiny_scene)
+    prior = GeometricDepth(frames)
+    out = [prior.predict(k) for k in range(len(frames))]
+    assert not any(low for _, _, low in out)
+    for inv, conf, _ in out:
+        assert inv.shape == (72, 96) and np.isfinite(inv).all() and (inv >= 0).all()
+        assert np.median(inv) == pytest.approx(1.0, rel=0.05) and 0 <= conf.min() and conf.max() <= 1
+    ours = abs_rel(frames, [o[0] for o in out], tiny_scene)
+    constant = abs_rel(frames, [np.ones((72, 96), np.float32)] * len(frames), tiny_scene)
+    assert ours < 0.6 * constant, (ours, constant)
+
+
+def test_pure_rotation_is_flagged_not_triangulated(tmp_path):
+    scene = build_scene("corridor", np.random.default_rng(0))
+    renderer = Renderer(scene)
+    K = Intrinsics.from_fov(96, 72, 70)
+    folder = tmp_path / "spin"
+    folder.mkdir()
+    import cv2
+
+    start = np.array([scene.path[0][0] + 3.0, scene.path[0][1], 1.5])
+    for k in range(5):
+        rgb, _ = renderer.render(_look_at(start, np.deg2rad(4.0 * k), 0.0, 0.0), K, 96, 72)
+        cv2.imwrite(str(folder / f"{k}.png"), rgb[..., ::-1])
+    frames = load_frames(folder, intrinsics=K)
+    prior = GeometricDepth(frames)
+    flags = [prior.predict(k) for k in range(5)]
+    assert all(low for _, _, low in flags)
+    assert all(conf.max() == 0 for _, conf, _ in flags)
+
+
+def test_fill_holes_interpolates():
+    values = np.tile(np.linspace(1, 2, 16, dtype=np.float32), (16, 1))
+    weights = np.ones_like(values)
+    weights[4:12, 4:12] = 0
+    filled = fill_holes(np.where(weights > 0, values, 0), weights)
+    assert np.abs(filled - values).max() < 0.25 and np.isfinite(filled).all()
+
+
+def test_artifact_no_op_resume_and_overwrite(tiny_scene, tmp_path, monkeypatch):
+    out = tmp_path / "depth.h5"
+    config = DepthConfig(frames=FrameOptions())
+    reference = run(config, tiny_scene, tmp_path / "reference.h5")
+    with open_artifact(reference, "depth") as (f, _):
+        expected = f["depth/inv_depth"][()]
+        assert f["depth/done"][()].all() and f["depth"].attrs["model"] == "geometric"
+        assert f["depth/inv_depth"].chunks == (1, 72, 96) and f["depth/inv_depth"].compression == "gzip"
+
+    calls = []
+    original = GeometricDepth.predict
+
+    def interrupted(self, k):
+        if len(calls) == 5:
+            raise KeyboardInterrupt
+        calls.append(k)
+        return original(self, k)
+
+    monkeypatch.setattr(GeometricDepth, "predict", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run(config, tiny_scene, out)
+    assert not out.exists() and (tmp_path / "depth.h5.tmp").exists()
+    monkeypatch.setattr(GeometricDepth, "predict", lambda self, k: calls.append(k) or original(self, k))
+    calls.clear()
+    run(config, tiny_scene, out)
+    assert sorted(calls) == list(range(5, 12))  # only the frames the first run did not finish
+    assert not (tmp_path / "depth.h5.tmp").exists()
+    with open_artifact(out, "depth", frames=load_frames(tiny_scene)) as (f, _):
+        resumed = f["depth/inv_depth"][()]
+    # Frames 5.. were computed without the cached flows of frames 0..4; results agree to float16 precision.
+    assert np.allclose(resumed[:5], expected[:5]) and np.allclose(resumed, expected, rtol=1e-2, atol=1e-2)
+
+    calls.clear()
+    before = out.stat().st_mtime_ns
+    run(config, tiny_scene, out)
+    assert calls == [] and out.stat().st_mtime_ns == before  # up to date: a no-op
+    run(config, tiny_scene, out, overwrite=True)
+    assert len(calls) == 12
+
+
+def test_network_model_through_the_stage(tiny_scene, tmp_path, monkeypatch):
+    monkeypatch.setitem(vit.SPECS, "tiny-da2", TINY_DA2)
+    weights = tmp_path / "tiny.pth"
+    torch.manual_seed(0)
+    model = vit.build_model(TINY_DA2)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    torch.save(model.state_dict(), weights)
+    result = runner.invoke(app, ["-q", "depth", str(tiny_scene), "-o", str(tmp_path / "d.h5"), "--model", "tiny-da2",
+                                 "--weights", str(weights), "--batch-size", "5", "--bf16", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    with open_artifact(tmp_path / "d.h5", "depth") as (f, header):
+        inv = f["depth/inv_depth"][()]
+        assert f["depth"].attrs["weights_sha256"] == header.inputs[0]["sha256"]
+    assert inv.shape == (12, 72, 96) and np.isfinite(inv).all() and (inv >= 0).all()
+
+
+def assert_input_error(result, fragment):
+    assert result.exit_code == 2, result.output
+    assert fragment in result.output and "Traceback" not in result.output
+
+
+def test_bad_input(tiny_scene, tmp_path, monkeypatch):
+    monkeypatch.delenv("DPSR_WEIGHTS_DIR", raising=False)
+    out = str(tmp_path / "d.h5")
+    assert_input_error(runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--model", "dpt-hybrid"]), "DPSR_WEIGHTS_DIR")
+    wrong = tmp_path / "dpt_hybrid-midas-501f0c75.pt"
+    torch.save({"some.weight": torch.zeros(3)}, wrong)
+    assert_input_error(runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--model", "dpt-hybrid", "--weights", str(wrong)]),
+                       "first missing key pretrained.model.cls_token")
+    monkeypatch.setenv("DPSR_WEIGHTS_DIR", str(tmp_path))
+    assert_input_error(runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--model", "dpt-hybrid"]), "first unexpected key some.weight")
+    assert_input_error(runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--model", "midas-v9"]), "--model must be one of")
+    bare = tmp_path / "bare"
+    write_images(bare, 3)
+    assert_input_error(runner.invoke(app, ["depth", str(bare), "-o", out]), "needs intrinsics")
+    single = tmp_path / "single"
+    write_images(single, 1)
+    assert_input_error(runner.invoke(app, ["depth", str(single), "-o", out, "--fov", "60"]), "at least 2 frames")
+    assert not (tmp_path / "d.h5").exists() and not (tmp_path / "d.h5.tmp").exists()
