@@ -20,13 +20,15 @@ $(STAMP): pyproject.toml requirements/constraints.txt
 test: install
 	$(BIN)/python -m pytest -q
 
-# A 60 m walk down a synthetic corridor, the COLMAP baseline on it, and the report against ground truth.
+# A 30 m walk down a synthetic corridor: the geometric depth prior, the COLMAP baseline, and the report.
 demo: install
-	$(BIN)/dpsr synth $(DEMO)/corridor --scene corridor --frames 120 --size 320x240 --distance 60 --overwrite
+	$(BIN)/dpsr synth $(DEMO)/corridor --scene corridor --frames 150 --size 320x240 --distance 30 --overwrite
 	$(BIN)/dpsr info $(DEMO)/corridor --gt $(DEMO)/corridor
+	$(BIN)/dpsr depth $(DEMO)/corridor -o $(DEMO)/depth.h5 --overwrite
 	$(BIN)/dpsr track $(DEMO)/corridor --method colmap -o $(DEMO)/colmap.h5
-	$(BIN)/dpsr evaluate --gt $(DEMO)/corridor --against colmap --colmap $(DEMO)/colmap.h5 -o $(DEMO)/report
+	$(BIN)/dpsr evaluate --gt $(DEMO)/corridor --against colmap --colmap $(DEMO)/colmap.h5 --depth $(DEMO)/depth.h5 -o $(DEMO)/report
 	@echo "demo scene:  $(DEMO)/corridor (images/, depth/, groundtruth.txt, intrinsics.json, transforms.json)"
+	@echo "depth prior: $(DEMO)/depth.h5 (dpsr info $(DEMO)/depth.h5)"
 	@echo "COLMAP:      $(DEMO)/colmap.h5 (dpsr info $(DEMO)/colmap.h5)"
 	@echo "report:      $(DEMO)/report/report.md, metrics.json, trajectory.png"
 

@@ -5,14 +5,14 @@ For each frame:
 1. try neighbours up to ``max_offset`` frames away on each side; for each, compute DIS optical flow both
    ways, keep forward-backward consistent pixels, and estimate the relative pose from the essential matrix
    (RANSAC, known intrinsics);
-2. measure parallax as the flow left after removing the rotation's own flow (the homography K R K^-1);
-   neighbours with too little parallax (near-pure rotation) are skipped, and on each side the one with the
-   most parallax is kept;
+2. skip a neighbour when a rotation alone (fitted to the flow's bearings) explains most of the flow, or when the
+   flow left after removing the pose's rotation (the parallax) is too small;
 3. triangulate every consistent pixel in closed form along its ray, rejecting pixels far from their epipolar
    line, behind either camera, or seen under a tiny triangulation angle;
-4. bring the second neighbour's (unit-baseline) depths to the first's scale by their median ratio, fuse
-   them weighted by confidence, fill holes by push-pull interpolation (at low confidence), and normalise
-   the frame so that its median inverse depth is 1.
+4. let the views vote for a reference (a pair with a wrong pose disagrees with the others), bring every
+   agreeing view's unit-baseline depths to the reference's scale, fuse them in inverse depth weighted by
+   triangulation angle, drop per-pixel outliers, fill holes by push-pull interpolation (at low confidence),
+   and normalise the frame so that its median inverse depth is 1.
 
 The scale is arbitrary but consistent within a frame. A frame without any neighbour of enough parallax is
 flagged ``low_parallax`` and gets a flat inverse depth with zero confidence, never a triangulation of noise.
@@ -31,6 +31,7 @@ from ..common.geometry import pixel_centres
 DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST, "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
 GOOD_PARALLAX_PX = 4.0  # parallax beyond which more does not help a neighbour's score
 MIN_SUPPORT = 0.5  # a view must agree with the reference on this share of their common pixels
+ROTATION_EXPLAINS_PX = 1.5  # a pair is a pure rotation when a rotation alone moves most pixels this close
 AGREEMENT = 0.2  # relative inverse-depth difference beyond which a view's pixel is an outlier
 
 
@@ -45,7 +46,8 @@ class GeometricConfig:
         epipolar_threshold_px: distance from the epipolar line above which a pixel is dropped, pixels.
         min_angle_deg: triangulation angle that earns full confidence (smaller angles earn less).
         flow_preset: DIS preset, ``ultrafast``, ``fast`` or ``medium``.
-        flow_upsample: compute flow on images enlarged this many times (sub-pixel precision on small frames).
+        flow_min_side: frames whose longer side is shorter are enlarged (by a whole factor) to reach it before
+            computing flow, for sub-pixel precision on small frames.
         min_texture: structure-tensor eigenvalue (of [0, 1] intensities, Sobel 3x3) that earns full confidence.
     """
 
@@ -55,7 +57,7 @@ class GeometricConfig:
     epipolar_threshold_px: float = 1.5
     min_angle_deg: float = 1.0
     flow_preset: str = "medium"
-    flow_upsample: int = 2
+    flow_min_side: int = 320
     min_texture: float = 0.002
 
 
@@ -75,18 +77,23 @@ def _agreement(a: TwoView, b: TwoView, both: np.ndarray) -> float:
     return float((np.abs(ratio / np.median(ratio) - 1.0) < AGREEMENT).mean())
 
 
-def _is_pure_rotation(p1: np.ndarray, p2: np.ndarray, K: np.ndarray, tolerance: float = 0.02) -> bool:
-    """Whether the correspondences fit a homography of the form K R K^-1 (a rotation about the centre).
+def _best_rotation(p1: np.ndarray, p2: np.ndarray, K: np.ndarray, rounds: int = 3) -> np.ndarray:
+    """The rotation that best maps the bearings of ``p1`` onto those of ``p2`` (Kabsch, trimmed to the best
+    80 % each round so that outliers and parallax do not pull it)."""
+    Kinv = np.linalg.inv(K)
 
-    A plane seen by a translating camera also fits a homography, but not one that is a rotation, so walls
-    facing the camera still get depth.
-    """
-    H, inliers = cv2.findHomography(p1, p2, cv2.RANSAC, 1.0)
-    if H is None or inliers.mean() < 0.8:
-        return False
-    M = np.linalg.inv(K) @ H @ K
-    M /= np.cbrt(np.linalg.det(M))
-    return bool(np.linalg.norm(M.T @ M - np.eye(3)) < tolerance)
+    def bearings(p: np.ndarray) -> np.ndarray:
+        b = np.c_[p, np.ones(len(p))] @ Kinv.T
+        return b / np.linalg.norm(b, axis=1, keepdims=True)
+
+    b1, b2 = bearings(p1), bearings(p2)
+    keep = np.ones(len(b1), bool)
+    for _ in range(rounds):
+        u, _, vt = np.linalg.svd(b2[keep].T @ b1[keep])
+        R = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+        err = np.linalg.norm(b2 - b1 @ R.T, axis=1)
+        keep = err <= np.quantile(err, 0.8)
+    return R
 
 
 def fill_holes(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -119,13 +126,14 @@ class GeometricDepth:
         self._texture: dict[int, np.ndarray] = {}
         self._flow: dict[tuple[int, int], np.ndarray] = {}
         self._uv = pixel_centres(frames.width, frames.height).astype(np.float32)
+        self._upsample = max(1, -(-self.config.flow_min_side // max(frames.width, frames.height)))
 
     def _image(self, i: int) -> np.ndarray:
         if i not in self._gray:
             gray = cv2.cvtColor(self.frames.read(i), cv2.COLOR_RGB2GRAY).astype(np.float32)
             # Same mean and contrast in every frame, so exposure changes do not read as motion.
             gray = (gray - gray.mean()) / max(float(gray.std()), 1.0) * 48.0 + 128.0
-            up = self.config.flow_upsample
+            up = self._upsample
             if up > 1:
                 gray = cv2.resize(gray, None, fx=up, fy=up, interpolation=cv2.INTER_CUBIC)
             self._gray[i] = np.clip(gray, 0, 255).astype(np.uint8)
@@ -148,7 +156,7 @@ class GeometricDepth:
         """DIS flow from frame ``i`` to frame ``j``, ``[H, W, 2]`` pixels of the working resolution."""
         if (i, j) not in self._flow:
             flow = self._dis.calc(self._image(i), self._image(j), None)
-            up = self.config.flow_upsample
+            up = self._upsample
             if up > 1:
                 flow = cv2.resize(flow, (self.frames.width, self.frames.height), interpolation=cv2.INTER_AREA) / up
             self._flow[(i, j)] = flow
@@ -163,8 +171,13 @@ class GeometricDepth:
         for key in [k for k in self._flow if min(k) < low]:
             del self._flow[key]
 
-    def two_view(self, i: int, j: int) -> TwoView | None:
-        """Triangulate frame ``i`` against frame ``j``; ``None`` when the pair is unusable or has no parallax."""
+    def two_view(self, i: int, j: int) -> TwoView | None | bool:
+        """Triangulate frame ``i`` against frame ``j``.
+
+        Returns:
+            the view; ``False`` when a rotation alone explains the flow; ``None`` when the pair is unusable
+            otherwise (too little overlap, no pose, too little parallax).
+        """
         cfg, K = self.config, self.K
         fwd, bwd = self.flow(i, j), self.flow(j, i)
         target = self._uv + fwd
@@ -182,21 +195,21 @@ class GeometricDepth:
         p2 = target[ys[::step], xs[::step]].astype(np.float64) - 0.5
         Kcv = K.matrix()
         Kcv[:2, 2] -= 0.5
-        if _is_pure_rotation(p1, p2, Kcv):
-            return None
         E, mask = cv2.findEssentialMat(p1, p2, Kcv, method=cv2.RANSAC, prob=0.999, threshold=cfg.epipolar_threshold_px)
         if E is None or E.shape != (3, 3) or mask is None or mask.mean() < 0.3:
             return None
         _, R, t, _ = cv2.recoverPose(E, p1, p2, Kcv, mask=mask.copy())
         t = t[:, 0]
-        # Parallax: flow that the rotation alone does not explain.
+        # A pair that a rotation alone explains (most pixels within ROTATION_EXPLAINS_PX) has no usable parallax:
+        # it is skipped instead of triangulated. Otherwise parallax is the flow the pose's rotation leaves.
         rays = np.stack([(self._uv[..., 0] - K.cx) / K.fx, (self._uv[..., 1] - K.cy) / K.fy, np.ones((h, w), np.float32)], -1)
-        rot = rays @ R.T.astype(np.float32)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            rot_uv = np.stack([K.fx * rot[..., 0] / rot[..., 2] + K.cx, K.fy * rot[..., 1] / rot[..., 2] + K.cy], -1)
-        parallax = float(np.median(np.linalg.norm(target - rot_uv, axis=-1)[consistent]))
+        R_only = _best_rotation(p1, p2, Kcv)
+        if (self._residuals(rays, R_only, target)[consistent] < ROTATION_EXPLAINS_PX).mean() > 0.6:
+            return False
+        parallax = float(np.median(self._residuals(rays, R, target)[consistent]))
         if not np.isfinite(parallax) or parallax < cfg.min_parallax_px:
             return None
+        rot = rays @ R.T.astype(np.float32)
         # Closed-form depth along each ray: X = z * d1 in frame i, R X + t on the ray d2 of frame j.
         d2 = np.stack([(target[..., 0] - K.cx) / K.fx, (target[..., 1] - K.cy) / K.fy, np.ones((h, w), np.float32)], -1)
         a = np.cross(rot, d2)
@@ -214,6 +227,14 @@ class GeometricDepth:
         confidence = np.where(valid, np.clip(angle / cfg.min_angle_deg, 0, 1) * np.exp(-(fb_err / cfg.fb_threshold_px) ** 2) * textured, 0.0)
         return TwoView(np.where(valid, z, 0.0).astype(np.float32), confidence.astype(np.float32), np.where(valid, angle, 0.0).astype(np.float32), parallax)
 
+    def _residuals(self, rays: np.ndarray, R: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Per pixel, the distance between its flow target and where rotation ``R`` alone would move it."""
+        K = self.K
+        rot = rays @ R.T.astype(np.float32)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = np.stack([K.fx * rot[..., 0] / rot[..., 2] + K.cx, K.fy * rot[..., 1] / rot[..., 2] + K.cy], -1)
+        return np.linalg.norm(target - uv, axis=-1)
+
     @staticmethod
     def _support(view: TwoView, views: list[TwoView]) -> float:
         others = []
@@ -229,13 +250,17 @@ class GeometricDepth:
         n = len(self.frames)
         self._forget_before(i)
         views: list[TwoView] = []
+        rotations = tried = 0
         for j in range(max(0, i - self.config.max_offset), min(n, i + self.config.max_offset + 1)):
             if j != i:
                 view = self.two_view(i, j)
-                if view is not None:
+                tried += 1
+                rotations += view is False
+                if isinstance(view, TwoView):
                     views.append(view)
         shape = (self.frames.height, self.frames.width)
-        if not views:
+        # A camera turning in place: most pairs are rotations, and what remains is flow error, not parallax.
+        if not views or rotations > tried / 2:
             return np.ones(shape, np.float32), np.zeros(shape, np.float32), True
         # The reference fixes the scale. A pair with a wrong relative pose can look as good as any on its own,
         # so views vote: each scores by the share of pixels on which the others agree with it.
