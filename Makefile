@@ -36,6 +36,7 @@ bench: install
 	$(BIN)/python benchmarks/synth_speed.py
 	$(BIN)/python benchmarks/colmap_baseline.py
 	$(BIN)/python benchmarks/depth.py
+	$(BIN)/python benchmarks/track.py
 
 clean:
 	rm -rf $(DEMO) .pytest_cache

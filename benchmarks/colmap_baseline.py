@@ -28,7 +28,7 @@ DEFAULT_TUM = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "
 def row(name: str, frames: Path, gt: Path, work: Path, frame_options: FrameOptions) -> str:
     import json
 
-    artifact = track(TrackConfig(frames=frame_options), frames, work / f"{name}.h5")
+    artifact = track(TrackConfig(method="colmap", frames=frame_options), frames, work / f"{name}.h5")
     report = evaluate(EvaluateConfig(), gt, work / f"{name}_report", poses=artifact)
     r = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]
     per_m = "n/a" if r["rpe_trans_per_m"] is None else f"{r['rpe_trans_per_m']:.4f}"

@@ -253,8 +253,13 @@ def depth(
 def track(
     frames: Path = typer.Argument(..., help="Folder of frames or a video."),
     out: Path = typer.Option(..., "--out", "-o", help="Track artifact to write (.h5)."),
-    method: str = typer.Option("colmap", help="colmap: SIFT + sequential matching + incremental mapping (pycolmap)."),
-    overlap: int = typer.Option(10, help="COLMAP: match each frame with this many following frames."),
+    depth: Optional[Path] = typer.Option(None, help="Depth artifact of the same frames (needed by fba)."),
+    method: str = typer.Option("fba", help="fba: feature-metric BA from the depth prior | colmap: the pycolmap baseline."),
+    features: str = typer.Option("learned", help="fba: learned (UNet, shipped weights) | image (intensity pyramid)."),
+    weights: Optional[Path] = typer.Option(None, help="fba: feature weights from dpsr train-fba [default: shipped]."),
+    points: int = typer.Option(400, help="fba: points aligned per frame."),
+    export_tum: Optional[Path] = typer.Option(None, help="Also write the trajectory as a TUM file (for evo)."),
+    overlap: int = typer.Option(10, help="colmap: match each frame with this many following frames."),
     size: Optional[str] = typer.Option(None, help=SIZE_HELP),
     max_side: int = typer.Option(320, help=MAX_SIDE_HELP),
     intrinsics: Optional[str] = typer.Option(None, help=INTRINSICS_HELP),
@@ -263,9 +268,29 @@ def track(
 ) -> None:
     """Estimate a camera pose for every frame and write a track artifact."""
     from stages.track.run import TrackConfig, run
+    from stages.track.tracker import FBAConfig
 
-    config = TrackConfig(method=method, frames=_frame_options(size, max_side, intrinsics, fov), overlap=overlap, seed=seed)
-    typer.echo(str(run(config, frames, out)))
+    config = TrackConfig(method=method, frames=_frame_options(size, max_side, intrinsics, fov), features=features,
+                         weights=weights, fba=FBAConfig(points=points), overlap=overlap, seed=seed)
+    typer.echo(str(run(config, frames, out, depth=depth, export_tum=export_tum)))
+
+
+@app.command("train-fba")
+@handle_errors
+def train_fba(
+    out: Path = typer.Argument(..., help="Weights file to write (.pt)."),
+    data: list[Path] = typer.Option([], help="TUM-style or dpsr scene folders with poses and depth [default: render synthetic scenes]."),
+    steps: int = typer.Option(1500, help="Optimiser steps (one pair each)."),
+    frames: int = typer.Option(60, help="Frames per synthetic training scene."),
+    scenes_per_kind: int = typer.Option(2, help="Synthetic scenes of each kind (corridor, rooms, outdoor)."),
+    lr: float = typer.Option(1e-3, help="Adam learning rate."),
+    seed: int = typer.Option(0, help="Seed of data, perturbations and initialisation."),
+) -> None:
+    """Train the FBA feature network through unrolled LM (ground truth is used here only)."""
+    from stages.track.train import TrainConfig, train
+
+    config = TrainConfig(steps=steps, frames=frames, scenes_per_kind=scenes_per_kind, lr=lr, seed=seed)
+    typer.echo(str(train(config, out, data)))
 
 
 @app.command()

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from evo import main_ape, main_rpe
 from evo.core.metrics import PoseRelation, Unit
+from evo.core.geometry import GeometryException
 from evo.core.trajectory import PosePath3D
 
 from ..common.errors import DpsrInputError
@@ -96,6 +97,13 @@ def evaluate_poses(
     ref = _path(gt_c2w[gt_index[use]])
     est = _path(est_c2w[use])
     do_align, scale = align != "none", align == "sim3"
+    try:
+        return _evaluate(method, names, est_c2w, registered, gt_index, gt_c2w, align, rpe_delta_m, use, has_gt, ref, est, do_align, scale)
+    except GeometryException as exc:
+        raise DpsrInputError(f"{method}: cannot align the trajectory to the ground truth ({exc}); are all its poses alike?") from None
+
+
+def _evaluate(method, names, est_c2w, registered, gt_index, gt_c2w, align, rpe_delta_m, use, has_gt, ref, est, do_align, scale) -> PoseEvaluation:
     # evo aligns in place, so every call gets its own copies.
     ape = main_ape.ape(copy.deepcopy(ref), copy.deepcopy(est), PoseRelation.translation_part, align=do_align, correct_scale=scale)
     kwargs = dict(align=do_align, correct_scale=scale)

@@ -1,27 +1,31 @@
 """``dpsr track``: camera poses for every frame, as a track artifact.
 
-Methods: ``colmap`` (the pycolmap baseline). The track artifact layout (docs/artifacts.md) is shared by every
-method, so evaluation and fitting read any of them the same way.
+Methods: ``fba`` (feature-metric bundle adjustment from the depth prior, the default) and ``colmap`` (the
+pycolmap baseline). The track artifact layout (docs/artifacts.md) is shared by every method, so evaluation and
+fitting read any of them the same way.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from ..common.artifacts import create_artifact
+from ..common.artifacts import InputRef, create_artifact, file_sha256, open_artifact, read_array
+from ..common.datasets import write_tum_trajectory
 from ..common.errors import DpsrInputError
-from ..common.frames import FrameOptions
+from ..common.frames import FrameOptions, FrameSet
+from .tracker import FBAConfig
 
 log = logging.getLogger("dpsr")
 
 STAGE = "track"
 SCHEMA_VERSION = 1
-METHODS = ("colmap",)
+METHODS = ("fba", "colmap")
+FEATURES = ("learned", "image")
 
 
 @dataclass
@@ -29,27 +33,62 @@ class TrackConfig:
     """Options of ``dpsr track``.
 
     Attributes:
-        method: ``colmap``.
+        method: ``fba`` or ``colmap``.
         frames: how frames are loaded (working size, intrinsics).
+        features: FBA: ``learned`` (the UNet, shipped weights unless ``weights``) or ``image`` (intensity pyramid).
+        weights: FBA: a feature-network weights file from ``dpsr train-fba``.
+        fba: FBA solver and tracker options.
         overlap: COLMAP sequential matching: each frame is matched with this many following frames.
         seed: random seed of the mapper.
         threads: CPU threads for COLMAP (-1 = all).
     """
 
-    method: str = "colmap"
+    method: str = "fba"
     frames: FrameOptions = field(default_factory=FrameOptions)
+    features: str = "learned"
+    weights: Path | None = None
+    fba: FBAConfig = field(default_factory=FBAConfig)
     overlap: int = 10
     seed: int = 0
     threads: int = -1
 
 
-def run(config: TrackConfig, frames_path: Path, out: Path) -> Path:
-    """Track the frames in ``frames_path`` and write ``out`` (a track artifact); return ``out``."""
+def run(config: TrackConfig, frames_path: Path, out: Path, depth: Path | None = None, export_tum: Path | None = None) -> Path:
+    """Track the frames in ``frames_path`` and write ``out`` (a track artifact); return ``out``.
+
+    ``depth`` (a depth artifact of the same frames) is required by ``fba``. ``export_tum`` also writes the
+    trajectory as a TUM file.
+    """
     if config.method not in METHODS:
         raise DpsrInputError(f"--method must be one of {', '.join(METHODS)}, got {config.method!r}")
     if config.overlap < 1:
         raise DpsrInputError(f"--overlap must be at least 1, got {config.overlap}")
+    if config.features not in FEATURES:
+        raise DpsrInputError(f"--features must be one of {', '.join(FEATURES)}, got {config.features!r}")
+    if config.method == "fba" and depth is None:
+        raise DpsrInputError("--method fba needs --depth depth.h5 (from dpsr depth on the same frames)")
     frames = config.frames.load(frames_path)
+    out = Path(out)
+    if config.method == "colmap":
+        _run_colmap(config, frames, out)
+    else:
+        _run_fba(config, frames, Path(depth), out)
+    if export_tum is not None:
+        with open_artifact(out, STAGE) as (f, _):
+            c2w, registered = f["poses/c2w"][()], f["poses/registered"][()]
+        write_tum_trajectory(Path(export_tum), _timestamps(frames.names)[registered], c2w[registered])
+    return out
+
+
+def _timestamps(names: list[str]) -> np.ndarray:
+    """Frame names that are timestamps (TUM) keep them; others are numbered at 10 Hz."""
+    try:
+        return np.array([float(Path(n).stem) for n in names])
+    except ValueError:
+        return np.arange(len(names)) / 10.0
+
+
+def _run_colmap(config: TrackConfig, frames: FrameSet, out: Path) -> None:
     from .colmap import run_colmap
 
     known = frames.intrinsics_known
@@ -58,19 +97,9 @@ def run(config: TrackConfig, frames_path: Path, out: Path) -> Path:
     wall = time.perf_counter() - start
     n_reg = int(result.registered.sum())
     log.info("COLMAP registered %d of %d frames (%d models, %d points) in %.1f s", n_reg, len(frames), result.n_models, result.n_points3d, wall)
-    out = Path(out)
     with create_artifact(out, STAGE, config, frames=frames, schema_version=SCHEMA_VERSION) as f:
-        poses = f.create_group("poses")
-        c2w = poses.create_dataset("c2w", data=result.c2w)
-        c2w.attrs["convention"] = "camera-to-world, OpenCV camera axes (x right, y down, z forward)"
-        c2w.attrs["units"] = "scene units (arbitrary scale for monocular methods)"
-        c2w.attrs["unregistered"] = "identity; see /poses/registered"
-        poses.create_dataset("registered", data=result.registered)
-        track = f.create_group("track")
-        track.attrs["method"] = config.method
-        track.attrs["wall_s"] = wall
-        track.attrs["n_registered"] = n_reg
-        track.attrs["registered_share"] = n_reg / len(frames)
+        _write_poses(f, result.c2w, result.registered)
+        track = _track_group(f, config.method, wall, n_reg, len(frames))
         track.attrs["intrinsics_known"] = known
         track.attrs["n_models"] = result.n_models
         track.attrs["n_points3d"] = result.n_points3d
@@ -83,4 +112,77 @@ def run(config: TrackConfig, frames_path: Path, out: Path) -> Path:
         obs.attrs["units"] = "2D features with a triangulated 3D point, per frame"
         track.create_dataset("log", data=result.log_text)
     out.with_name(out.name + ".colmap.log").write_text(result.log_text)
-    return out
+
+
+def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> None:
+    import torch
+
+    from .features import ImagePyramid, load_unet
+    from .tracker import Tracker
+
+    if not frames.intrinsics_known and not frames.intrinsics_source.startswith("--fov"):
+        raise DpsrInputError(
+            f"FBA needs intrinsics, and none were found for {frames.source}: pass --intrinsics fx,fy,cx,cy or --fov DEG"
+        )
+    with open_artifact(depth, "depth", frames=frames) as (f, _):
+        inv = read_array(f, "depth/inv_depth").astype(np.float32)
+        conf = read_array(f, "depth/confidence").astype(np.float32)
+        prior_model = str(f["depth"].attrs.get("model", ""))
+    if inv.shape[1:] != (frames.height, frames.width):
+        raise DpsrInputError(f"{depth.name} is {inv.shape[2]}x{inv.shape[1]}; these frames load at {frames.width}x{frames.height} (use the same --size/--max-side)")
+    torch.manual_seed(config.seed)
+    inputs = [InputRef.of(depth)]
+    weights_sha = ""
+    if config.features == "learned":
+        features = load_unet(config.weights)
+        weights_file = Path(config.weights) if config.weights is not None else _default_weights()
+        weights_sha = file_sha256(weights_file)
+        inputs.append(InputRef(str(weights_file), weights_sha, "weights"))
+    else:
+        features = ImagePyramid()
+    start = time.perf_counter()
+    # Network priors are affine-invariant (unknown shift); the geometric prior's inverse depth is not.
+    fba = replace(config.fba, fit_shift=prior_model != "geometric")
+    result = Tracker(frames, inv, conf, features, fba).run()
+    wall = time.perf_counter() - start
+    failed = int((~result.converged[1:]).sum())
+    log.info("FBA (%s features) tracked %d frames at %.1f frames/s; %d pairs flagged", config.features, len(frames), len(frames) / wall, failed)
+    with create_artifact(out, STAGE, config, frames=frames, inputs=inputs, schema_version=SCHEMA_VERSION) as f:
+        _write_poses(f, result.c2w, np.ones(len(frames), bool))
+        rel = f["poses"].create_dataset("relative", data=result.relative)
+        rel.attrs["convention"] = "T_{k-1 -> k}: maps camera k-1 points to camera k; identity for frame 0"
+        track = _track_group(f, config.method, wall, len(frames), len(frames))
+        track.attrs["features"] = config.features
+        track.attrs["weights_sha256"] = weights_sha
+        track.attrs["frames_per_s"] = len(frames) / wall
+        track.attrs["n_failed"] = failed
+        for name in ("converged", "cost", "iterations", "inlier_ratio", "keyframe"):
+            track.create_dataset(name, data=getattr(result, name))
+        ds = track.create_dataset("depth_scale", data=result.depth_scale)
+        ds.attrs["meaning"] = "alpha, beta of inv_depth_aligned = alpha * inv_depth_prior + beta (1 / scene unit)"
+        k = track.create_dataset("intrinsics", data=frames.intrinsics.as_array())
+        k.attrs["order"] = "fx fy cx cy"
+
+
+def _default_weights() -> Path:
+    from .features import DEFAULT_WEIGHTS
+
+    return DEFAULT_WEIGHTS
+
+
+def _write_poses(f, c2w: np.ndarray, registered: np.ndarray) -> None:
+    poses = f.create_group("poses")
+    ds = poses.create_dataset("c2w", data=c2w)
+    ds.attrs["convention"] = "camera-to-world, OpenCV camera axes (x right, y down, z forward)"
+    ds.attrs["units"] = "scene units (arbitrary scale for monocular methods)"
+    ds.attrs["unregistered"] = "identity; see /poses/registered"
+    poses.create_dataset("registered", data=registered)
+
+
+def _track_group(f, method: str, wall: float, n_registered: int, n: int):
+    track = f.create_group("track")
+    track.attrs["method"] = method
+    track.attrs["wall_s"] = wall
+    track.attrs["n_registered"] = n_registered
+    track.attrs["registered_share"] = n_registered / n
+    return track

@@ -21,7 +21,7 @@ runner = CliRunner()
 def walk(tmp_path_factory):
     root = tmp_path_factory.mktemp("colmap")
     scene = synth(SynthConfig(frames=30, width=160, height=120, distance=6.0, workers=1, seed=11), root / "scene")
-    track = run(TrackConfig(frames=FrameOptions()), scene, root / "run" / "colmap.h5")
+    track = run(TrackConfig(method="colmap", frames=FrameOptions()), scene, root / "run" / "colmap.h5")
     return scene, track
 
 

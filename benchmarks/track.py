@@ -1,0 +1,75 @@
+"""Tracking against ground truth: FBA (shipped weights), FBA with --features image, and COLMAP.
+
+Datasets: a 300-frame synthetic corridor walk at 160x120 (30 m, 0.1 m per frame), and a real TUM sequence
+(default ../shared/data/tum_fr2_desk, 20 frames, at 320x240). FBA uses the weight-free geometric depth prior.
+Columns: ATE after Sim(3) alignment (m and % of the ground-truth path), RPE over consecutive frames
+(translation x100, rotation in degrees), frames/s of the tracking stage, and frames flagged as failed
+(FBA: converged = False; COLMAP: not registered).
+Run: `make bench` or `.venv/bin/python benchmarks/track.py [--tum PATH]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+from pathlib import Path
+
+from stages.common import progress
+from stages.common.artifacts import open_artifact
+from stages.common.frames import FrameOptions
+from stages.depth.run import DepthConfig
+from stages.depth.run import run as depth
+from stages.evaluate.run import EvaluateConfig
+from stages.evaluate.run import run as evaluate
+from stages.synth.run import SynthConfig
+from stages.synth.run import run as synth
+from stages.track.run import TrackConfig
+from stages.track.run import run as track
+
+DEFAULT_TUM = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum_fr2_desk"
+
+
+def rows(name: str, frames: Path, work: Path, options: FrameOptions) -> list[str]:
+    prior = depth(DepthConfig(frames=options), frames, work / f"{name}_depth.h5")
+    out = []
+    for label, config in (
+        ("FBA (learned)", TrackConfig(method="fba", features="learned", frames=options)),
+        ("FBA (--features image)", TrackConfig(method="fba", features="image", frames=options)),
+        ("COLMAP", TrackConfig(method="colmap", frames=options)),
+    ):
+        artifact = track(config, frames, work / f"{name}_{config.method}_{config.features}.h5", depth=prior)
+        with open_artifact(artifact, "track") as (f, _):
+            t = f["track"]
+            n = len(f["poses/c2w"])
+            failed = int((~t["converged"][()][1:]).sum()) if "converged" in t else n - int(t.attrs["n_registered"])
+            fps = n / float(t.attrs["wall_s"])
+        report = evaluate(EvaluateConfig(), frames, work / f"{name}_{label[:6]}_report", poses=artifact)
+        r = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]
+        out.append(f"| {name} | {label} | {r['ate']:.4f} | {r['ate_percent_of_path']:.2f} | {r['gt_path_length_m']:.1f} | "
+                   f"{r['rpe_trans_x100']:.3f} | {r['rpe_rot_deg']:.3f} | {fps:.1f} | {failed} of {n} |")
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--tum", type=Path, default=DEFAULT_TUM)
+    parser.add_argument("--frames", type=int, default=300)
+    args = parser.parse_args()
+    progress.set_enabled(False)
+    print(f"cores: {os.cpu_count()}; Sim(3) alignment; ATE % of the evaluated frames' ground-truth path\n")
+    print("| dataset | method | ATE (m) | ATE % path | path (m) | RPE_t x100 | RPE_r (deg) | frames/s | failed |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        scene = synth(SynthConfig(frames=args.frames, width=160, height=120, distance=args.frames * 0.1), work / "corridor")
+        for line in rows("corridor 160x120", scene, work, FrameOptions(max_side=0)):
+            print(line, flush=True)
+        if args.tum.is_dir():
+            for line in rows("tum_fr2_desk 320x240", args.tum, work, FrameOptions(max_side=320)):
+                print(line, flush=True)
+
+
+if __name__ == "__main__":
+    main()

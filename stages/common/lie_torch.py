@@ -1,0 +1,39 @@
+"""SE(3) in torch for the code that optimises poses (same conventions as :mod:`stages.common.geometry`)."""
+
+from __future__ import annotations
+
+import torch
+
+
+def hat(w: torch.Tensor) -> torch.Tensor:
+    """Skew-symmetric matrices, ``[..., 3] -> [..., 3, 3]``."""
+    zero = torch.zeros_like(w[..., 0])
+    return torch.stack(
+        [
+            torch.stack([zero, -w[..., 2], w[..., 1]], -1),
+            torch.stack([w[..., 2], zero, -w[..., 0]], -1),
+            torch.stack([-w[..., 1], w[..., 0], zero], -1),
+        ],
+        -2,
+    )
+
+
+def se3_exp(xi: torch.Tensor) -> torch.Tensor:
+    """Twists ``(rho, omega)`` ``[..., 6]`` to ``[..., 4, 4]``; differentiable, Taylor-expanded near zero."""
+    rho, w = xi[..., :3], xi[..., 3:]
+    theta2 = (w * w).sum(-1, keepdim=True)[..., None]
+    theta = torch.sqrt(theta2.clamp_min(1e-24))
+    small = theta2 < 1e-8
+    a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
+    b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / theta2.clamp_min(1e-24))
+    c = torch.where(small, 1 / 6 - theta2 / 120, (theta - torch.sin(theta)) / (theta2 * theta).clamp_min(1e-24))
+    W = hat(w)
+    eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand(W.shape)
+    WW = W @ W
+    R = eye + a * W + b * WW
+    V = eye + b * W + c * WW
+    T = torch.zeros(xi.shape[:-1] + (4, 4), dtype=xi.dtype, device=xi.device)
+    T[..., :3, :3] = R
+    T[..., :3, 3] = (V @ rho[..., None])[..., 0]
+    T[..., 3, 3] = 1.0
+    return T

@@ -1,0 +1,197 @@
+"""Feature-metric alignment of two frames: Levenberg-Marquardt on SE(3), coarse to fine (PixLoc-style).
+
+Points ``P`` of frame a (back-projected with its depth prior) are moved by the relative pose ``T`` (a -> b)
+and looked up in frame b's features. The residual is ``r = F_b[pi(T P)] - F_a[p]``; its Jacobian is the
+feature gradient x the projection Jacobian x the SE(3) generator, ``J = dF/du * du/dP' * [I | -[P']x]`` for
+the left update ``T <- exp(delta) T``. Each step solves ``delta = -(H + lambda diag H)^-1 J^T W r`` with
+``W`` = confidences x Cauchy weights; lambda adapts (down on success, up on failure) and iterations stop on
+convergence. The same code, with a fixed number of always-accepted steps, is differentiable for training.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from ..common.lie_torch import hat, se3_exp
+from .features import Level
+
+
+@dataclass
+class LMConfig:
+    """Solver options.
+
+    Attributes:
+        iterations: LM iterations per level, coarse to fine.
+        cauchy: scale of the Cauchy robust cost, in feature-residual units (features are unit vectors).
+        lambda_init: initial damping.
+        tolerance: stop when the update's norm falls below this.
+    """
+
+    iterations: tuple[int, ...] = (12, 12, 12)
+    cauchy: float = 0.3
+    lambda_init: float = 1e-3
+    tolerance: float = 1e-5
+
+
+@dataclass
+class AlignResult:
+    T: torch.Tensor  # [4, 4] a -> b
+    cost: float
+    initial_cost: float
+    iterations: int
+    inlier_ratio: float
+    per_level: list[torch.Tensor]  # T after each level (for the training loss)
+
+
+def sample(maps: torch.Tensor, uv: torch.Tensor, width: int, height: int) -> torch.Tensor:
+    """Bilinear lookup of ``maps [C, h, w]`` at full-resolution pixel coordinates ``uv [N, 2]`` -> ``[N, C]``.
+
+    Every level covers the whole image, so normalised coordinates are the same at every resolution.
+    """
+    grid = torch.stack([2 * uv[:, 0] / width - 1, 2 * uv[:, 1] / height - 1], -1)
+    return F.grid_sample(maps[None], grid[None, None], mode="bilinear", padding_mode="border", align_corners=False)[0, :, 0].T
+
+
+def gradients(features: torch.Tensor) -> torch.Tensor:
+    """Central-difference x and y gradients of ``[D, h, w]`` features, stacked ``[2D, h, w]`` (level pixels)."""
+    padded = F.pad(features[None], (1, 1, 1, 1), mode="replicate")[0]
+    gx = (padded[:, 1:-1, 2:] - padded[:, 1:-1, :-2]) / 2
+    gy = (padded[:, 2:, 1:-1] - padded[:, :-2, 1:-1]) / 2
+    return torch.cat([gx, gy], 0)
+
+
+@dataclass
+class Prepared:
+    """A level ready for lookups: features, their x/y gradients and the confidence stacked ``[3D + 1, h, w]``,
+    so every LM evaluation is a single ``grid_sample``."""
+
+    maps: torch.Tensor
+    dim: int
+
+
+def prepare(levels: list[Level]) -> list[Prepared]:
+    """Stack each level's maps once per frame (not once per LM step)."""
+    return [Prepared(torch.cat([l.features[0], gradients(l.features[0]), l.confidence[0]], 0), l.features.shape[1]) for l in levels]
+
+
+def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Camera points ``[N, 3]`` to pixels ``[N, 2]`` with ``K = (fx, fy, cx, cy)``; also returns z."""
+    z = points[:, 2].clamp_min(1e-6)
+    return torch.stack([K[0] * points[:, 0] / z + K[2], K[1] * points[:, 1] / z + K[3]], -1), points[:, 2]
+
+
+def residuals_and_jacobian(
+    T: torch.Tensor, points: torch.Tensor, ref: torch.Tensor, level: Prepared, K: torch.Tensor, size: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Residuals ``[N, D]``, Jacobians ``[N, D, 6]`` w.r.t. a left twist, confidences ``[N]`` and validity ``[N]``."""
+    width, height = size
+    moved = points @ T[:3, :3].T + T[:3, 3]
+    uv, z = project(moved, K)
+    valid = (z > 1e-3) & (uv[:, 0] >= 0) & (uv[:, 0] <= width) & (uv[:, 1] >= 0) & (uv[:, 1] <= height)
+    d = level.dim
+    sampled = sample(level.maps, uv, width, height)
+    r = sampled[:, :d] - ref
+    h_l, w_l = level.maps.shape[-2:]
+    # Feature gradients are per level pixel; one full-resolution pixel is w_l / width level pixels.
+    J_uv = torch.stack([sampled[:, d : 2 * d] * (w_l / width), sampled[:, 2 * d : 3 * d] * (h_l / height)], -1)
+    zc = z.clamp_min(1e-6)
+    x, y = moved[:, 0], moved[:, 1]
+    zero = torch.zeros_like(zc)
+    J_proj = torch.stack(
+        [torch.stack([K[0] / zc, zero, -K[0] * x / zc**2], -1), torch.stack([zero, K[1] / zc, -K[1] * y / zc**2], -1)], -2
+    )
+    eye = torch.eye(3, dtype=points.dtype).expand(len(points), 3, 3)
+    J_pose = torch.cat([eye, -hat(moved)], -1)  # d(exp(delta) P') / d delta at 0, delta = (rho, omega)
+    J = J_uv @ (J_proj @ J_pose)
+    return r, J, sampled[:, 3 * d], valid
+
+
+def align(
+    points: torch.Tensor,
+    refs: list[torch.Tensor],
+    ref_conf: list[torch.Tensor],
+    levels: list[Prepared],
+    K: torch.Tensor,
+    size: tuple[int, int],
+    T_init: torch.Tensor,
+    config: LMConfig,
+    differentiable: bool = False,
+) -> AlignResult:
+    """Align points of frame a (with their features ``refs`` per level) to frame b's prepared ``levels``,
+    coarse to fine."""
+    T = T_init
+    c2 = config.cauchy**2
+    per_level, total_iters = [], 0
+    cost = float("inf")
+    # The start pose's cost at the finest level, so that the final cost can say whether the solve helped.
+    r0, _, conf0, valid0 = residuals_and_jacobian(T_init, points, refs[-1], levels[-1], K, size)
+    w0 = ref_conf[-1] * conf0 * valid0
+    initial_cost = float(((w0 * c2 * torch.log1p((r0 * r0).sum(-1) / c2)).sum() / w0.sum().clamp_min(1e-9)).detach())
+    for level, ref, conf_a, iters in zip(levels, refs, ref_conf, config.iterations):
+        lam = config.lambda_init
+
+        def evaluate(T_: torch.Tensor):
+            r, J, conf_b, valid = residuals_and_jacobian(T_, points, ref, level, K, size)
+            s = (r * r).sum(-1)
+            return r, J, s, conf_a * conf_b * valid, valid
+
+        def cost_of(s: torch.Tensor, w: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+            w = w * mask
+            return (w * c2 * torch.log1p(s / c2)).sum() / w.sum().clamp_min(1e-9)
+
+        r, J, s, w, valid = evaluate(T)
+        for _ in range(iters):
+            weight = w / (1 + s / c2)
+            H = torch.einsum("n,ndi,ndj->ij", weight, J, J)
+            g = torch.einsum("n,ndi,nd->i", weight, J, r)
+            damped = H + lam * torch.diag(torch.diagonal(H)) + 1e-9 * torch.eye(6, dtype=H.dtype)
+            delta = -torch.linalg.solve(damped, g)
+            T_new = se3_exp(delta) @ T
+            total_iters += 1
+            if differentiable:
+                T = T_new
+                r, J, s, w, valid = evaluate(T)
+                continue
+            r_n, J_n, s_n, w_n, valid_n = evaluate(T_new)
+            # Compare on the points visible in both poses: points crossing the border must not bias the step.
+            both = valid & valid_n
+            if cost_of(s_n, w_n, both) < cost_of(s, w, both):
+                T, r, J, s, w, valid = T_new, r_n, J_n, s_n, w_n, valid_n
+                lam = max(lam * 0.1, 1e-6)
+            else:
+                lam *= 10.0
+                if lam > 1e4:
+                    break
+            if float(delta.norm()) < config.tolerance:
+                break
+        cost_t = cost_of(s, w, valid)
+        per_level.append(T)
+        cost = float(cost_t.detach())
+    inliers = float(((s < c2) & valid).float().mean().detach())
+    return AlignResult(T, cost, initial_cost, total_iters, inliers, per_level)
+
+
+def select_points(image: "np.ndarray", valid: "np.ndarray", count: int) -> "np.ndarray":
+    """Up to ``count`` well-spread, gradient-rich pixels where ``valid`` holds: the strongest gradient in each
+    cell of a grid, strongest cells first. Returns integer pixel indices ``[M, 2]`` as (row, col)."""
+    import numpy as np
+
+    gray = image.mean(-1) if image.ndim == 3 else image
+    gy, gx = np.gradient(gray.astype(np.float32))
+    magnitude = np.hypot(gx, gy)
+    magnitude[~valid] = 0
+    h, w = gray.shape
+    cell = max(2, int(np.sqrt(h * w / (1.5 * count))))
+    hc, wc = h // cell, w // cell
+    blocks = magnitude[: hc * cell, : wc * cell].reshape(hc, cell, wc, cell).transpose(0, 2, 1, 3).reshape(hc, wc, -1)
+    best = blocks.argmax(-1)
+    strength = blocks.max(-1)
+    rows = (np.arange(hc)[:, None] * cell + best // cell).ravel()
+    cols = (np.arange(wc)[None, :] * cell + best % cell).ravel()
+    strength = strength.ravel()
+    order = np.argsort(-strength)
+    order = order[strength[order] > 1e-3][:count]
+    return np.stack([rows[order], cols[order]], -1)

@@ -1,0 +1,233 @@
+"""Sequential FBA tracking: frame-to-frame and frame-to-keyframe alignment with depth-scale consistency.
+
+For each new frame b (previous frame a, current keyframe k):
+
+1. Points of a (gradient-rich, with a confident aligned depth) are aligned into b coarse to fine, from the
+   constant-velocity guess and, unless that converged cleanly, also from the identity; the lower cost wins.
+2. The result is refined against the keyframe (its own points, the two finer levels), which cuts drift; it is
+   kept when it converges at least as well.
+3. b's depth prior is brought to the trajectory's scale: a robust fit ``inv = alpha * prior + beta`` against
+   the inverse depths that a's points predict in b (the shift only for affine-invariant network priors,
+   ``fit_shift``). On a steady walk this keeps the scale from drifting as far as the prior's depths are right;
+   a prior that compresses far depths still drifts slowly (see the benchmark).
+4. Failure detection: a pair whose cost did not drop, whose inlier share is below ``min_inliers``, or whose
+   motion jumps beyond ``jump_factor`` times the recent median is flagged ``converged = False``; its pose then
+   falls back to constant velocity.
+
+Keyframe rule: b becomes the keyframe when fewer than ``keyframe_overlap`` of the keyframe's points still
+project into b, or the baseline exceeds ``keyframe_baseline`` x the keyframe's median depth, or the rotation
+exceeds ``keyframe_rotation_deg``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..common import progress
+from ..common.frames import FrameSet
+from ..common.geometry import backproject, invert_pose, pixel_centres, so3_log
+from .fba import AlignResult, LMConfig, Prepared, align, prepare, sample, select_points
+from .features import Level
+
+log = logging.getLogger("dpsr")
+
+
+@dataclass
+class FBAConfig:
+    """Options of the FBA tracker (see the module docstring)."""
+
+    points: int = 400
+    lm: LMConfig = field(default_factory=LMConfig)
+    min_confidence: float = 0.3
+    fit_shift: bool = False
+    scale_confidence: float = 0.6
+    min_inliers: float = 0.3
+    jump_factor: float = 3.0
+    keyframe_overlap: float = 0.6
+    keyframe_baseline: float = 0.15
+    keyframe_rotation_deg: float = 10.0
+
+
+@dataclass
+class TrackResult:
+    c2w: np.ndarray
+    relative: np.ndarray  # [N, 4, 4] T_{k-1 -> k} (camera k-1 points to camera k); identity for frame 0
+    converged: np.ndarray
+    cost: np.ndarray
+    iterations: np.ndarray
+    inlier_ratio: np.ndarray
+    depth_scale: np.ndarray  # [N, 2] alpha, beta of inv_depth = alpha * prior + beta
+    keyframe: np.ndarray
+
+
+def _as_pose(T: torch.Tensor) -> np.ndarray:
+    """A float32 solver pose as float64, with its rotation projected back onto SO(3)."""
+    out = T.double().numpy().copy()
+    u, _, vt = np.linalg.svd(out[:3, :3])
+    out[:3, :3] = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    return out
+
+
+@dataclass
+class _Anchor:
+    """A frame's points, ready to be aligned into another frame."""
+
+    index: int
+    points: torch.Tensor
+    uv: torch.Tensor
+    refs: list[torch.Tensor]
+    confs: list[torch.Tensor]
+    median_depth: float
+
+
+class Tracker:
+    """Tracks a frame set given per-frame relative inverse-depth priors and a feature extractor."""
+
+    def __init__(self, frames: FrameSet, inv_prior: np.ndarray, confidence: np.ndarray, features, config: FBAConfig):
+        self.frames, self.prior, self.conf = frames, inv_prior, confidence
+        self.features, self.config = features, config
+        self.K = torch.tensor(frames.intrinsics.as_array(), dtype=torch.float32)
+        self.size = (frames.width, frames.height)
+        self._levels: dict[int, list[Level]] = {}
+        self._prepared: dict[int, list[Prepared]] = {}
+        self._uv = pixel_centres(frames.width, frames.height)
+
+    def levels(self, k: int) -> list[Level]:
+        if k not in self._levels:
+            image = torch.from_numpy(self.frames.read_float(k)).permute(2, 0, 1)[None]
+            with torch.no_grad():
+                self._levels[k] = self.features(image)
+        return self._levels[k]
+
+    def prepared(self, k: int) -> list[Prepared]:
+        if k not in self._prepared:
+            self._prepared[k] = prepare(self.levels(k))
+        return self._prepared[k]
+
+    def _forget(self, keep: set[int]) -> None:
+        for cache in (self._levels, self._prepared):
+            for k in [k for k in cache if k not in keep]:
+                del cache[k]
+
+    def anchor(self, k: int, alpha: float, beta: float) -> _Anchor | None:
+        inv = alpha * self.prior[k] + beta
+        valid = (self.conf[k] > self.config.min_confidence) & (inv > 1e-6)
+        rc = select_points(self.frames.read_float(k), valid, self.config.points)
+        if len(rc) < 20:
+            return None
+        uv = self._uv[rc[:, 0], rc[:, 1]]
+        depth = 1.0 / inv[rc[:, 0], rc[:, 1]]
+        points = torch.tensor(backproject(uv, depth, self.frames.intrinsics), dtype=torch.float32)
+        uvt = torch.tensor(uv, dtype=torch.float32)
+        levels = self.levels(k)
+        refs = [sample(l.features[0], uvt, *self.size) for l in levels]
+        confs = [sample(l.confidence[0], uvt, *self.size)[:, 0] for l in levels]
+        return _Anchor(k, points, uvt, refs, confs, float(np.median(depth)))
+
+    def _align(self, anchor: _Anchor, target: int, T0: np.ndarray, lm: LMConfig) -> AlignResult:
+        with torch.no_grad():
+            return align(anchor.points, anchor.refs, anchor.confs, self.prepared(target), self.K, self.size,
+                         torch.tensor(T0, dtype=torch.float32), lm)
+
+    def _good(self, r: AlignResult) -> bool:
+        return r.cost <= r.initial_cost and r.inlier_ratio >= self.config.min_inliers
+
+    def run(self) -> TrackResult:
+        n, cfg = len(self.frames), self.config
+        c2w = np.tile(np.eye(4), (n, 1, 1))
+        relative = np.tile(np.eye(4), (n, 1, 1))
+        converged = np.ones(n, bool)
+        cost, iters, inliers = np.zeros(n), np.zeros(n, np.int64), np.ones(n)
+        scale = np.tile([1.0, 0.0], (n, 1))
+        keyframe = np.zeros(n, bool)
+        keyframe[0] = True
+        prev = self.anchor(0, *scale[0])
+        key = prev
+        steps: list[float] = []
+        fine_only = LMConfig(iterations=(0,) + tuple(cfg.lm.iterations[1:]), cauchy=cfg.lm.cauchy, lambda_init=cfg.lm.lambda_init, tolerance=cfg.lm.tolerance)
+        for b in progress.track(range(1, n), "tracking (FBA)", total=n - 1):
+            a = b - 1
+            velocity = relative[a]
+            if prev is None:  # no usable points in a: keep moving as before
+                relative[b], converged[b] = velocity, False
+                c2w[b] = c2w[a] @ invert_pose(relative[b])
+                prev = self.anchor(b, *scale[a])
+                continue
+            best = self._align(prev, b, velocity, cfg.lm)
+            if not (self._good(best) and best.inlier_ratio > 0.5):
+                other = self._align(prev, b, np.eye(4), cfg.lm)
+                if other.cost < best.cost:
+                    best = other
+            T_ab = _as_pose(best.T)
+            ok = self._good(best)
+            step = float(np.linalg.norm(T_ab[:3, 3]))
+            recent = float(np.median(steps[-5:])) if steps else None
+            if recent is not None and step > cfg.jump_factor * recent + 0.02 * prev.median_depth:
+                ok = False
+            if not ok:
+                T_ab = velocity  # a flagged pair falls back to constant velocity
+            c2w_b = c2w[a] @ invert_pose(T_ab)
+            # Refine against the keyframe when it is not the previous frame.
+            if ok and key is not None and key.index != a:
+                T_kb0 = invert_pose(c2w_b) @ c2w[key.index]
+                refined = self._align(key, b, T_kb0, fine_only)
+                if self._good(refined) and refined.inlier_ratio >= 0.8 * best.inlier_ratio:
+                    c2w_b = c2w[key.index] @ invert_pose(_as_pose(refined.T))
+            c2w[b] = c2w_b
+            relative[b] = invert_pose(c2w[b]) @ c2w[a]
+            converged[b], cost[b], iters[b], inliers[b] = ok, best.cost, best.iterations, best.inlier_ratio
+            if ok:
+                steps.append(float(np.linalg.norm(relative[b][:3, 3])))
+            scale[b] = self._fit_scale(prev, relative[b], b, scale[a])
+            prev = self.anchor(b, *scale[b])
+            if key is None or self._new_keyframe(key, c2w[key.index], c2w[b]):
+                key, keyframe[b] = prev, True
+            self._forget({b, key.index if key is not None else b})
+        return TrackResult(c2w, relative, converged, cost, iters, inliers, scale, keyframe)
+
+    def _fit_scale(self, anchor: _Anchor, T_ab: np.ndarray, b: int, fallback: np.ndarray) -> np.ndarray:
+        """Fit ``1 / z_predicted = alpha * prior_b + beta`` on a's confident points seen in b."""
+        P = anchor.points.double().numpy() @ T_ab[:3, :3].T + T_ab[:3, 3]
+        K = self.frames.intrinsics
+        z = P[:, 2]
+        u = K.fx * P[:, 0] / np.maximum(z, 1e-6) + K.cx
+        v = K.fy * P[:, 1] / np.maximum(z, 1e-6) + K.cy
+        inside = (z > 1e-6) & (u >= 0) & (u < self.frames.width) & (v >= 0) & (v < self.frames.height)
+        if inside.sum() < 20:
+            return fallback
+        r, c = v[inside].astype(int), u[inside].astype(int)
+        x = self.prior[b][r, c].astype(np.float64)
+        y = 1.0 / z[inside]
+        good = self.conf[b][r, c] > self.config.scale_confidence
+        if good.sum() < 20:
+            return fallback
+        x, y = x[good], y[good]
+        # Huber IRLS: scale (and, for affine-invariant network priors, shift), from the median ratio.
+        columns = [x, np.ones_like(x)] if self.config.fit_shift else [x]
+        alpha, beta = float(np.median(y / np.maximum(x, 1e-9))), 0.0
+        for _ in range(5):
+            res = alpha * x + beta - y
+            delta = 1.345 * 1.4826 * max(float(np.median(np.abs(res))), 1e-9)
+            w = delta / np.maximum(np.abs(res), delta)
+            A = np.stack(columns, 1) * np.sqrt(w)[:, None]
+            solution = np.linalg.lstsq(A, y * np.sqrt(w), rcond=None)[0]
+            alpha, beta = float(solution[0]), float(solution[1]) if self.config.fit_shift else 0.0
+        if alpha <= 0 or not np.isfinite(alpha):
+            return fallback
+        return np.array([alpha, beta])
+
+    def _new_keyframe(self, key: _Anchor, c2w_key: np.ndarray, c2w_b: np.ndarray) -> bool:
+        cfg = self.config
+        T = invert_pose(c2w_b) @ c2w_key
+        P = key.points.double().numpy() @ T[:3, :3].T + T[:3, 3]
+        K = self.frames.intrinsics
+        z = np.maximum(P[:, 2], 1e-6)
+        u, v = K.fx * P[:, 0] / z + K.cx, K.fy * P[:, 1] / z + K.cy
+        inside = ((P[:, 2] > 0) & (u >= 0) & (u < self.frames.width) & (v >= 0) & (v < self.frames.height)).mean()
+        baseline = np.linalg.norm(T[:3, 3]) / max(key.median_depth, 1e-9)
+        rotation = np.degrees(np.linalg.norm(so3_log(T[:3, :3])))
+        return inside < cfg.keyframe_overlap or baseline > cfg.keyframe_baseline or rotation > cfg.keyframe_rotation_deg

@@ -1,0 +1,99 @@
+"""dpsr track --method fba end to end, the shipped feature weights, and bad input."""
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from dpsr_cli.main import app
+from stages.common.artifacts import open_artifact
+from stages.common.datasets import read_tum_trajectory
+from stages.common.frames import FrameOptions
+from stages.depth.run import DepthConfig
+from stages.depth.run import run as depth_run
+from stages.synth.run import SynthConfig
+from stages.synth.run import run as synth
+from stages.track.fba import LMConfig
+from stages.track.features import DEFAULT_WEIGHTS, ImagePyramid, UNetFeatures, load_unet
+from stages.track.train import PairSource, TrainConfig, make_pair, success_rate
+from tests.conftest import write_images
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def depth_of_tiny(tiny_scene, tmp_path_factory):
+    return depth_run(DepthConfig(frames=FrameOptions()), tiny_scene, tmp_path_factory.mktemp("fba") / "depth.h5")
+
+
+@pytest.mark.parametrize("features", ["image", "learned"])
+def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features):
+    out, tum = tmp_path / "track.h5", tmp_path / "traj.txt"
+    result = runner.invoke(app, ["-q", "track", str(tiny_scene), "--depth", str(depth_of_tiny), "--features", features,
+                                 "-o", str(out), "--export-tum", str(tum)])
+    assert result.exit_code == 0, result.output
+    with open_artifact(out, "track") as (f, header):
+        c2w = f["poses/c2w"][()]
+        for name in ("converged", "cost", "iterations", "inlier_ratio", "keyframe", "depth_scale"):
+            assert len(f["track"][name]) == 12
+        assert f["track"].attrs["features"] == features
+        assert (f["track"].attrs["weights_sha256"] != "") == (features == "learned")
+    assert header.inputs[0]["stage"] == "depth"
+    assert np.allclose(c2w[0], np.eye(4)) and np.isfinite(c2w).all()
+    _, poses = read_tum_trajectory(tum)
+    assert np.allclose(poses, c2w, atol=1e-6)
+    report = tmp_path / "report"
+    result = runner.invoke(app, ["-q", "evaluate", "--gt", str(tiny_scene), "--poses", str(out), "-o", str(report)])
+    assert result.exit_code == 0, result.output
+
+
+def test_shipped_weights_load_and_are_small():
+    model = load_unet()
+    assert isinstance(model, UNetFeatures)
+    assert DEFAULT_WEIGHTS.stat().st_size < 5e6
+    levels = model(torch.rand(1, 3, 48, 64))
+    assert [l.stride for l in levels] == [16, 4, 1]
+    assert torch.allclose(levels[2].features.norm(dim=1), torch.ones(1, 48, 64), atol=1e-4)
+
+
+def test_learned_features_converge_from_wider_perturbations(tmp_path):
+    """On held-out synthetic pairs (a seed the weights never saw), the shipped features reach the true pose
+    more often than the intensity pyramid from a wide start: up to 30 degrees and 40 % of the median depth,
+    wider than the training range (12 degrees, 25 %)."""
+    scene = synth(SynthConfig(scene="corridor", frames=40, width=160, height=120, distance=6.0, seed=777, workers=1), tmp_path / "heldout")
+    from stages.common.datasets import load_ground_truth
+    from stages.common.frames import load_frames
+
+    frames = load_frames(scene)
+    gt = load_ground_truth(scene)
+    source = PairSource(frames, gt.c2w, [gt.depth_m(k) for k in range(len(frames))])
+    cfg = TrainConfig(max_rotation_deg=30.0, max_translation=0.4)
+    rng = np.random.default_rng(123)
+    pairs = [make_pair(source, rng, cfg) for _ in range(50)]
+    lm = LMConfig()
+    learned = success_rate(load_unet(), pairs, lm, (160, 120))
+    image = success_rate(ImagePyramid(), pairs, lm, (160, 120))
+    assert learned > image, (learned, image)
+
+
+def assert_input_error(result, fragment):
+    assert result.exit_code == 2, result.output
+    assert fragment in result.output and "Traceback" not in result.output
+
+
+def test_bad_input(tiny_scene, depth_of_tiny, tmp_path):
+    out = str(tmp_path / "t.h5")
+    assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "-o", out]), "needs --depth")
+    other = synth(SynthConfig(frames=3, width=96, height=72, distance=1.0, workers=1, seed=9), tmp_path / "other")
+    assert_input_error(runner.invoke(app, ["track", str(other), "--depth", str(depth_of_tiny), "-o", out]), "was computed from 12 frames")
+    bare = tmp_path / "bare"
+    write_images(bare, 3)
+    assert_input_error(runner.invoke(app, ["track", str(bare), "--depth", str(depth_of_tiny), "-o", out]), "needs intrinsics")
+    single = tmp_path / "single"
+    write_images(single, 1)
+    assert_input_error(runner.invoke(app, ["track", str(single), "--depth", str(depth_of_tiny), "-o", out]), "at least 2 frames")
+    assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--features", "sift", "-o", out]), "--features")
+    bad = tmp_path / "w.pt"
+    bad.write_bytes(b"nope")
+    assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--weights", str(bad), "-o", out]), "cannot read FBA feature weights")
+    assert not (tmp_path / "t.h5").exists()
