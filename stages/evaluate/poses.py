@@ -18,6 +18,7 @@ import numpy as np
 from evo import main_ape, main_rpe
 from evo.core.metrics import PoseRelation, Unit
 from evo.core.geometry import GeometryException
+from evo.core.lie_algebra import LieAlgebraException
 from evo.core.trajectory import PosePath3D
 
 from ..common.errors import DpsrInputError
@@ -101,6 +102,8 @@ def evaluate_poses(
         return _evaluate(method, names, est_c2w, registered, gt_index, gt_c2w, align, rpe_delta_m, use, has_gt, ref, est, do_align, scale)
     except GeometryException as exc:
         raise DpsrInputError(f"{method}: cannot align the trajectory to the ground truth ({exc}); are all its poses alike?") from None
+    except LieAlgebraException as exc:
+        raise DpsrInputError(f"{method}: a pose is not a rigid transform ({exc})") from None
 
 
 def _evaluate(method, names, est_c2w, registered, gt_index, gt_c2w, align, rpe_delta_m, use, has_gt, ref, est, do_align, scale) -> PoseEvaluation:

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..common.artifacts import InputRef, create_artifact, file_sha256, open_artifact, read_array
 from ..common.datasets import write_tum_trajectory
+from ..common.device import seed_everything
 from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
 from .tracker import FBAConfig
@@ -115,8 +116,6 @@ def _run_colmap(config: TrackConfig, frames: FrameSet, out: Path) -> None:
 
 
 def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> None:
-    import torch
-
     from .features import ImagePyramid, load_unet
     from .tracker import Tracker
 
@@ -130,7 +129,7 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
         prior_model = str(f["depth"].attrs.get("model", ""))
     if inv.shape[1:] != (frames.height, frames.width):
         raise DpsrInputError(f"{depth.name} is {inv.shape[2]}x{inv.shape[1]}; these frames load at {frames.width}x{frames.height} (use the same --size/--max-side)")
-    torch.manual_seed(config.seed)
+    seed_everything(config.seed)
     inputs = [InputRef.of(depth)]
     weights_sha = ""
     if config.features == "learned":

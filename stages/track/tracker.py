@@ -64,12 +64,17 @@ class TrackResult:
     keyframe: np.ndarray
 
 
-def _as_pose(T: torch.Tensor) -> np.ndarray:
-    """A float32 solver pose as float64, with its rotation projected back onto SO(3)."""
-    out = T.double().numpy().copy()
+def _orthonormal(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation projected onto SO(3), so that long chains of products stay rigid."""
+    out = np.array(T, dtype=np.float64)
     u, _, vt = np.linalg.svd(out[:3, :3])
     out[:3, :3] = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
     return out
+
+
+def _as_pose(T: torch.Tensor) -> np.ndarray:
+    """A float32 solver pose as a rigid float64 transform."""
+    return _orthonormal(T.double().numpy())
 
 
 @dataclass
@@ -154,7 +159,7 @@ class Tracker:
             velocity = relative[a]
             if prev is None:  # no usable points in a: keep moving as before
                 relative[b], converged[b] = velocity, False
-                c2w[b] = c2w[a] @ invert_pose(relative[b])
+                c2w[b] = _orthonormal(c2w[a] @ invert_pose(relative[b]))
                 prev = self.anchor(b, *scale[a])
                 continue
             best = self._align(prev, b, velocity, cfg.lm)
@@ -177,8 +182,8 @@ class Tracker:
                 refined = self._align(key, b, T_kb0, fine_only)
                 if self._good(refined) and refined.inlier_ratio >= 0.8 * best.inlier_ratio:
                     c2w_b = c2w[key.index] @ invert_pose(_as_pose(refined.T))
-            c2w[b] = c2w_b
-            relative[b] = invert_pose(c2w[b]) @ c2w[a]
+            c2w[b] = _orthonormal(c2w_b)
+            relative[b] = _orthonormal(invert_pose(c2w[b]) @ c2w[a])
             converged[b], cost[b], iters[b], inliers[b] = ok, best.cost, best.iterations, best.inlier_ratio
             if ok:
                 steps.append(float(np.linalg.norm(relative[b][:3, 3])))

@@ -27,7 +27,7 @@ from ..common.frames import FrameOptions, FrameSet
 from ..common.geometry import backproject, invert_pose, pixel_centres
 from ..common.lie_torch import se3_exp
 from .fba import LMConfig, align, prepare, project, sample, select_points
-from .features import ImagePyramid, UNetFeatures
+from .features import UNetFeatures
 
 log = logging.getLogger("dpsr")
 
@@ -194,4 +194,3 @@ def success_rate(features, pairs, lm: LMConfig, size: tuple[int, int], threshold
     return hits / len(pairs)
 
 
-__all__ = ["TrainConfig", "train", "success_rate", "make_pair", "align_pair", "ImagePyramid"]
