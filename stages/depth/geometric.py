@@ -7,11 +7,11 @@ For each frame:
    (RANSAC, known intrinsics);
 2. skip a neighbour when a rotation alone (fitted to the flow's bearings) explains most of the flow, or when the
    flow left after removing the pose's rotation (the parallax) is too small;
-3. triangulate every consistent pixel in closed form along its ray, rejecting pixels far from their epipolar
-   line, behind either camera, or seen under a tiny triangulation angle;
+3. triangulate every consistent, textured pixel in closed form along its ray, rejecting pixels far from their
+   epipolar line or behind either camera;
 4. let the views vote for a reference (a pair with a wrong pose disagrees with the others), bring every
-   agreeing view's unit-baseline depths to the reference's scale, fuse them in inverse depth weighted by
-   triangulation angle, drop per-pixel outliers, fill holes by push-pull interpolation (at low confidence),
+   agreeing view's unit-baseline depths to the reference's scale, fuse them in inverse depth weighted by each
+   view's parallax, drop per-pixel outliers, fill holes by push-pull interpolation (at low confidence),
    and normalise the frame so that its median inverse depth is 1.
 
 The scale is arbitrary but consistent within a frame. A frame without any neighbour of enough parallax is
@@ -44,7 +44,6 @@ class GeometricConfig:
         min_parallax_px: median rotation-free flow a neighbour needs, pixels.
         fb_threshold_px: forward-backward flow disagreement above which a pixel is dropped, pixels.
         epipolar_threshold_px: distance from the epipolar line above which a pixel is dropped, pixels.
-        min_angle_deg: triangulation angle that earns full confidence (smaller angles earn less).
         flow_preset: DIS preset, ``ultrafast``, ``fast`` or ``medium``.
         flow_min_side: frames whose longer side is shorter are enlarged (by a whole factor) to reach it before
             computing flow, for sub-pixel precision on small frames.
@@ -55,7 +54,6 @@ class GeometricConfig:
     min_parallax_px: float = 1.0
     fb_threshold_px: float = 1.0
     epipolar_threshold_px: float = 1.5
-    min_angle_deg: float = 1.0
     flow_preset: str = "medium"
     flow_min_side: int = 320
     min_texture: float = 0.002
@@ -67,7 +65,6 @@ class TwoView:
 
     depth: np.ndarray  # [H, W] z-depth, 0 where invalid
     confidence: np.ndarray  # [H, W] in [0, 1]
-    angle_deg: np.ndarray  # [H, W] triangulation angle
     parallax_px: float
 
 
@@ -220,12 +217,9 @@ class GeometricDepth:
         with np.errstate(divide="ignore", invalid="ignore"):
             proj = np.stack([K.fx * point_j[..., 0] / point_j[..., 2] + K.cx, K.fy * point_j[..., 1] / point_j[..., 2] + K.cy], -1)
         reproj = np.linalg.norm(proj - target, axis=-1)
-        ray_j = point_j / np.maximum(np.linalg.norm(point_j, axis=-1, keepdims=True), 1e-12)
-        ray_i = (rot / np.linalg.norm(rot, axis=-1, keepdims=True)) * np.sign(z)[..., None]
-        angle = np.degrees(np.arccos(np.clip((ray_i * ray_j).sum(-1), -1, 1)))
         valid = consistent & (z > 0) & (point_j[..., 2] > 0) & (reproj < cfg.epipolar_threshold_px) & np.isfinite(z)
-        confidence = np.where(valid, np.clip(angle / cfg.min_angle_deg, 0, 1) * np.exp(-(fb_err / cfg.fb_threshold_px) ** 2) * textured, 0.0)
-        return TwoView(np.where(valid, z, 0.0).astype(np.float32), confidence.astype(np.float32), np.where(valid, angle, 0.0).astype(np.float32), parallax)
+        confidence = np.where(valid, np.exp(-(fb_err / cfg.fb_threshold_px) ** 2) * textured, 0.0)
+        return TwoView(np.where(valid, z, 0.0).astype(np.float32), confidence.astype(np.float32), parallax)
 
     def _residuals(self, rays: np.ndarray, R: np.ndarray, target: np.ndarray) -> np.ndarray:
         """Per pixel, the distance between its flow target and where rotation ``R`` alone would move it."""
@@ -274,16 +268,18 @@ class GeometricDepth:
             scale = 1.0 if view is ref else float(np.median(ref.depth[both] / view.depth[both]))
             with np.errstate(divide="ignore"):
                 inv_views.append(np.where(view.depth > 0, 1.0 / (view.depth * scale), 0.0))
-            # Inverse depth from a view is about as precise as its triangulation angle is wide.
-            weights.append(view.confidence * view.angle_deg**2)
+            # Inverse depth from a view is about as precise as its parallax is large. The weight is per view, not
+            # per pixel: a pixel's own angle carries its flow noise, and weighting by it would favour pixels
+            # whose noise happens to enlarge the parallax, biasing far depths towards the camera.
+            weights.append(view.confidence * view.parallax_px**2)
         inv_views, weights = np.stack(inv_views), np.stack(weights)
         fused = (inv_views * weights).sum(0) / np.maximum(weights.sum(0), 1e-12)
         # One round of outlier rejection against the first fused estimate.
         keep = np.abs(inv_views - fused) < AGREEMENT * np.maximum(fused, 1e-6)
         weights = weights * keep
         total = weights.sum(0)
-        # One fully confident view at the reference angle gives confidence 0.63; agreeing views add to it.
-        confidence = 1.0 - np.exp(-total / self.config.min_angle_deg**2)
+        # One fully confident view with GOOD_PARALLAX_PX of parallax gives confidence 0.63; agreeing views add.
+        confidence = 1.0 - np.exp(-total / GOOD_PARALLAX_PX**2)
         good = confidence > 0.1
         if good.mean() < 0.01:
             return np.ones(shape, np.float32), np.zeros(shape, np.float32), True
