@@ -4,7 +4,9 @@ Datasets: a 300-frame synthetic corridor walk at 160x120 (30 m, 0.1 m per frame)
 (default ../shared/data/tum_fr2_desk, 20 frames, at 320x240). FBA uses the weight-free geometric depth prior.
 Columns: ATE after Sim(3) alignment (m and % of the ground-truth path), RPE over consecutive frames
 (translation x100, rotation in degrees), frames/s of the tracking stage, and frames flagged as failed
-(FBA: converged = False; COLMAP: not registered).
+(FBA: converged = False; COLMAP: not registered). On the corridor, a last row runs FBA on the ground-truth
+depth (scaled to median 1 per frame, so the scale is still fitted): the tracker's accuracy without the prior's
+error.
 Run: `make bench` or `.venv/bin/python benchmarks/track.py [--tum PATH]`.
 """
 
@@ -16,8 +18,11 @@ import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from stages.common import progress
-from stages.common.artifacts import open_artifact
+from stages.common.artifacts import create_artifact, open_artifact
+from stages.common.datasets import load_ground_truth
 from stages.common.frames import FrameOptions
 from stages.depth.run import DepthConfig
 from stages.depth.run import run as depth
@@ -31,21 +36,40 @@ from stages.track.run import run as track
 DEFAULT_TUM = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum_fr2_desk"
 
 
-def rows(name: str, frames: Path, work: Path, options: FrameOptions) -> list[str]:
+def oracle_depth(frames_path: Path, options: FrameOptions, out: Path) -> Path:
+    """A depth artifact holding the ground-truth inverse depth, scaled to median 1 per frame like a prior (so the
+    tracker still has to fit every frame's scale): the tracker's accuracy without the prior's error."""
+    frames = options.load(frames_path)
+    gt = load_ground_truth(frames_path)
+    inv = np.stack([1.0 / np.maximum(gt.depth_m(k), 1e-3) for k in range(len(frames))])
+    inv /= np.median(inv, axis=(1, 2), keepdims=True)
+    with create_artifact(out, "depth", {"model": "ground truth (oracle)"}, frames=frames) as f:
+        g = f.create_group("depth")
+        g.create_dataset("inv_depth", data=inv.astype(np.float16))
+        g.create_dataset("confidence", data=np.ones_like(inv, dtype=np.float16))
+        g.attrs["model"] = "geometric"  # scale-only fit, as for the multi-view prior
+    return out
+
+
+def rows(name: str, frames: Path, work: Path, options: FrameOptions, oracle: bool = False) -> list[str]:
     prior = depth(DepthConfig(frames=options), frames, work / f"{name}_depth.h5")
     out = []
-    for label, config in (
-        ("FBA (learned)", TrackConfig(method="fba", features="learned", frames=options)),
-        ("FBA (--features image)", TrackConfig(method="fba", features="image", frames=options)),
-        ("COLMAP", TrackConfig(method="colmap", frames=options)),
-    ):
-        artifact = track(config, frames, work / f"{name}_{config.method}_{config.features}.h5", depth=prior)
+    runs = [
+        ("FBA (learned)", TrackConfig(method="fba", features="learned", frames=options), prior),
+        ("FBA (--features image)", TrackConfig(method="fba", features="image", frames=options), prior),
+        ("COLMAP", TrackConfig(method="colmap", frames=options), prior),
+    ]
+    if oracle:
+        runs.append(("FBA (learned), ground-truth depth", TrackConfig(method="fba", features="learned", frames=options),
+                     oracle_depth(frames, options, work / f"{name}_oracle.h5")))
+    for label, config, depth_artifact in runs:
+        artifact = track(config, frames, work / f"{name}_{label[:12].replace(' ', '_')}.h5", depth=depth_artifact)
         with open_artifact(artifact, "track") as (f, _):
             t = f["track"]
             n = len(f["poses/c2w"])
             failed = int((~t["converged"][()][1:]).sum()) if "converged" in t else n - int(t.attrs["n_registered"])
             fps = n / float(t.attrs["wall_s"])
-        report = evaluate(EvaluateConfig(), frames, work / f"{name}_{label[:6]}_report", poses=artifact)
+        report = evaluate(EvaluateConfig(), frames, work / f"{name}_{label[:12].replace(' ', '_')}_report", poses=artifact)
         r = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]
         out.append(f"| {name} | {label} | {r['ate']:.4f} | {r['ate_percent_of_path']:.2f} | {r['gt_path_length_m']:.1f} | "
                    f"{r['rpe_trans_x100']:.3f} | {r['rpe_rot_deg']:.3f} | {fps:.1f} | {failed} of {n} |")
@@ -64,7 +88,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         scene = synth(SynthConfig(frames=args.frames, width=160, height=120, distance=args.frames * 0.1), work / "corridor")
-        for line in rows("corridor 160x120", scene, work, FrameOptions(max_side=0)):
+        for line in rows("corridor 160x120", scene, work, FrameOptions(max_side=0), oracle=True):
             print(line, flush=True)
         if args.tum.is_dir():
             for line in rows("tum_fr2_desk 320x240", args.tum, work, FrameOptions(max_side=320)):
