@@ -20,15 +20,17 @@ $(STAMP): pyproject.toml requirements/constraints.txt
 test: install
 	$(BIN)/python -m pytest -q
 
-# A 30 m walk down a synthetic corridor: the geometric depth prior, the COLMAP baseline, and the report.
+# A 30 m walk down a synthetic corridor: the geometric depth prior, FBA tracking, the COLMAP baseline, the report.
 demo: install
 	$(BIN)/dpsr synth $(DEMO)/corridor --scene corridor --frames 150 --size 320x240 --distance 30 --overwrite
 	$(BIN)/dpsr info $(DEMO)/corridor --gt $(DEMO)/corridor
 	$(BIN)/dpsr depth $(DEMO)/corridor -o $(DEMO)/depth.h5 --overwrite
+	$(BIN)/dpsr track $(DEMO)/corridor --depth $(DEMO)/depth.h5 -o $(DEMO)/track.h5 --export-tum $(DEMO)/track.txt
 	$(BIN)/dpsr track $(DEMO)/corridor --method colmap -o $(DEMO)/colmap.h5
-	$(BIN)/dpsr evaluate --gt $(DEMO)/corridor --against colmap --colmap $(DEMO)/colmap.h5 --depth $(DEMO)/depth.h5 -o $(DEMO)/report
+	$(BIN)/dpsr evaluate --gt $(DEMO)/corridor --poses $(DEMO)/track.h5 --against colmap --colmap $(DEMO)/colmap.h5 --depth $(DEMO)/depth.h5 -o $(DEMO)/report
 	@echo "demo scene:  $(DEMO)/corridor (images/, depth/, groundtruth.txt, intrinsics.json, transforms.json)"
 	@echo "depth prior: $(DEMO)/depth.h5 (dpsr info $(DEMO)/depth.h5)"
+	@echo "FBA track:   $(DEMO)/track.h5, $(DEMO)/track.txt (TUM)"
 	@echo "COLMAP:      $(DEMO)/colmap.h5 (dpsr info $(DEMO)/colmap.h5)"
 	@echo "report:      $(DEMO)/report/report.md, metrics.json, trajectory.png"
 
