@@ -284,12 +284,15 @@ def train_fba(
     frames: int = typer.Option(60, help="Frames per synthetic training scene."),
     scenes_per_kind: int = typer.Option(2, help="Synthetic scenes of each kind (corridor, rooms, outdoor)."),
     lr: float = typer.Option(1e-3, help="Adam learning rate."),
+    max_rotation: float = typer.Option(12.0, help="Start-pose rotation error, up to this many degrees."),
+    max_translation: float = typer.Option(0.25, help="Start-pose translation error, up to this share of the median depth."),
     seed: int = typer.Option(0, help="Seed of data, perturbations and initialisation."),
 ) -> None:
     """Train the FBA feature network through unrolled LM (ground truth is used here only)."""
     from stages.track.train import TrainConfig, train
 
-    config = TrainConfig(steps=steps, frames=frames, scenes_per_kind=scenes_per_kind, lr=lr, seed=seed)
+    config = TrainConfig(steps=steps, frames=frames, scenes_per_kind=scenes_per_kind, lr=lr, seed=seed,
+                         max_rotation_deg=max_rotation, max_translation=max_translation)
     typer.echo(str(train(config, out, data)))
 
 
