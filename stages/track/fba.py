@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -174,11 +175,9 @@ def align(
     return AlignResult(T, cost, initial_cost, total_iters, inliers, per_level)
 
 
-def select_points(image: "np.ndarray", valid: "np.ndarray", count: int) -> "np.ndarray":
+def select_points(image: np.ndarray, valid: np.ndarray, count: int) -> np.ndarray:
     """Up to ``count`` well-spread, gradient-rich pixels where ``valid`` holds: the strongest gradient in each
     cell of a grid, strongest cells first. Returns integer pixel indices ``[M, 2]`` as (row, col)."""
-    import numpy as np
-
     gray = image.mean(-1) if image.ndim == 3 else image
     gy, gx = np.gradient(gray.astype(np.float32))
     magnitude = np.hypot(gx, gy)

@@ -116,7 +116,7 @@ def _run_colmap(config: TrackConfig, frames: FrameSet, out: Path) -> None:
 
 
 def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> None:
-    from .features import ImagePyramid, load_unet
+    from .features import DEFAULT_WEIGHTS, ImagePyramid, load_unet
     from .tracker import Tracker
 
     if not frames.intrinsics_known and not frames.intrinsics_source.startswith("--fov"):
@@ -134,7 +134,7 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
     weights_sha = ""
     if config.features == "learned":
         features = load_unet(config.weights)
-        weights_file = Path(config.weights) if config.weights is not None else _default_weights()
+        weights_file = Path(config.weights) if config.weights is not None else DEFAULT_WEIGHTS
         weights_sha = file_sha256(weights_file)
         inputs.append(InputRef(str(weights_file), weights_sha, "weights"))
     else:
@@ -161,12 +161,6 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
         ds.attrs["meaning"] = "alpha, beta of inv_depth_aligned = alpha * inv_depth_prior + beta (1 / scene unit)"
         k = track.create_dataset("intrinsics", data=frames.intrinsics.as_array())
         k.attrs["order"] = "fx fy cx cy"
-
-
-def _default_weights() -> Path:
-    from .features import DEFAULT_WEIGHTS
-
-    return DEFAULT_WEIGHTS
 
 
 def _write_poses(f, c2w: np.ndarray, registered: np.ndarray) -> None:

@@ -29,7 +29,7 @@ import torch
 
 from ..common import progress
 from ..common.frames import FrameSet
-from ..common.geometry import backproject, invert_pose, pixel_centres, so3_log
+from ..common.geometry import backproject, invert_pose, pixel_centres, project, so3_log, transform_points
 from .fba import AlignResult, LMConfig, Prepared, align, prepare, sample, select_points
 from .features import Level
 
@@ -97,13 +97,19 @@ class Tracker:
         self.features, self.config = features, config
         self.K = torch.tensor(frames.intrinsics.as_array(), dtype=torch.float32)
         self.size = (frames.width, frames.height)
+        self._images: dict[int, np.ndarray] = {}
         self._levels: dict[int, list[Level]] = {}
         self._prepared: dict[int, list[Prepared]] = {}
         self._uv = pixel_centres(frames.width, frames.height)
 
+    def image(self, k: int) -> np.ndarray:
+        if k not in self._images:
+            self._images[k] = self.frames.read_float(k)
+        return self._images[k]
+
     def levels(self, k: int) -> list[Level]:
         if k not in self._levels:
-            image = torch.from_numpy(self.frames.read_float(k)).permute(2, 0, 1)[None]
+            image = torch.from_numpy(self.image(k)).permute(2, 0, 1)[None]
             with torch.no_grad():
                 self._levels[k] = self.features(image)
         return self._levels[k]
@@ -114,14 +120,14 @@ class Tracker:
         return self._prepared[k]
 
     def _forget(self, keep: set[int]) -> None:
-        for cache in (self._levels, self._prepared):
+        for cache in (self._images, self._levels, self._prepared):
             for k in [k for k in cache if k not in keep]:
                 del cache[k]
 
     def anchor(self, k: int, alpha: float, beta: float) -> _Anchor | None:
         inv = alpha * self.prior[k] + beta
         valid = (self.conf[k] > self.config.min_confidence) & (inv > 1e-6)
-        rc = select_points(self.frames.read_float(k), valid, self.config.points)
+        rc = select_points(self.image(k), valid, self.config.points)
         if len(rc) < 20:
             return None
         uv = self._uv[rc[:, 0], rc[:, 1]]
@@ -194,17 +200,19 @@ class Tracker:
             self._forget({b, key.index if key is not None else b})
         return TrackResult(c2w, relative, converged, cost, iters, inliers, scale, keyframe)
 
+    def _project(self, anchor: _Anchor, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The anchor's points moved by ``T``: pixels, z-depth, and whether each lands in front, in the image."""
+        uv, z = project(transform_points(T, anchor.points.double().numpy()), self.frames.intrinsics)
+        with np.errstate(invalid="ignore"):
+            inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < self.frames.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.frames.height)
+        return uv, z, inside
+
     def _fit_scale(self, anchor: _Anchor, T_ab: np.ndarray, b: int, fallback: np.ndarray) -> np.ndarray:
         """Fit ``1 / z_predicted = alpha * prior_b + beta`` on a's confident points seen in b."""
-        P = anchor.points.double().numpy() @ T_ab[:3, :3].T + T_ab[:3, 3]
-        K = self.frames.intrinsics
-        z = P[:, 2]
-        u = K.fx * P[:, 0] / np.maximum(z, 1e-6) + K.cx
-        v = K.fy * P[:, 1] / np.maximum(z, 1e-6) + K.cy
-        inside = (z > 1e-6) & (u >= 0) & (u < self.frames.width) & (v >= 0) & (v < self.frames.height)
+        uv, z, inside = self._project(anchor, T_ab)
         if inside.sum() < 20:
             return fallback
-        r, c = v[inside].astype(int), u[inside].astype(int)
+        r, c = uv[inside, 1].astype(int), uv[inside, 0].astype(int)
         x = self.prior[b][r, c].astype(np.float64)
         y = 1.0 / z[inside]
         good = self.conf[b][r, c] > self.config.scale_confidence
@@ -228,11 +236,7 @@ class Tracker:
     def _new_keyframe(self, key: _Anchor, c2w_key: np.ndarray, c2w_b: np.ndarray) -> bool:
         cfg = self.config
         T = invert_pose(c2w_b) @ c2w_key
-        P = key.points.double().numpy() @ T[:3, :3].T + T[:3, 3]
-        K = self.frames.intrinsics
-        z = np.maximum(P[:, 2], 1e-6)
-        u, v = K.fx * P[:, 0] / z + K.cx, K.fy * P[:, 1] / z + K.cy
-        inside = ((P[:, 2] > 0) & (u >= 0) & (u < self.frames.width) & (v >= 0) & (v < self.frames.height)).mean()
+        inside = self._project(key, T)[2].mean()
         baseline = np.linalg.norm(T[:3, 3]) / max(key.median_depth, 1e-9)
         rotation = np.degrees(np.linalg.norm(so3_log(T[:3, :3])))
         return inside < cfg.keyframe_overlap or baseline > cfg.keyframe_baseline or rotation > cfg.keyframe_rotation_deg
