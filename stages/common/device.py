@@ -32,3 +32,26 @@ def seed_everything(seed: int) -> np.random.Generator:
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
     return np.random.default_rng(seed)
+
+
+def _libc():
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    try:
+        return ctypes.CDLL(name) if name else None
+    except OSError:
+        return None
+
+
+def trim_memory() -> None:
+    """Hand free heap pages back to the system now (glibc's ``malloc_trim``; no-op elsewhere).
+
+    Training allocates tensors of a different size every step (masked samples), which fragments glibc's
+    heap: a fit's resident memory grew from 1.9 to 5.9 GB over 400 steps; trimming every 100 steps kept it
+    at 1.1-1.2 GB, at no measurable cost, where a fixed mmap threshold cost a quarter of the speed.
+    """
+    libc = _libc()
+    if libc is not None and hasattr(libc, "malloc_trim"):
+        libc.malloc_trim(0)

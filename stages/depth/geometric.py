@@ -25,10 +25,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..common.flow import DenseFlow, forward_backward_error, normalised_rays, triangulate_along_rays
 from ..common.frames import FrameSet
 from ..common.geometry import pixel_centres
 
-DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST, "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
 GOOD_PARALLAX_PX = 4.0  # parallax beyond which more does not help a neighbour's score
 MIN_SUPPORT = 0.5  # a view must agree with the reference on this share of their common pixels
 ROTATION_EXPLAINS_PX = 1.5  # a pair is a pure rotation when a rotation alone moves most pixels this close
@@ -118,22 +118,15 @@ class GeometricDepth:
         self.frames = frames
         self.config = config or GeometricConfig()
         self.K = frames.intrinsics
-        self._dis = cv2.DISOpticalFlow_create(DIS_PRESETS[self.config.flow_preset])
+        self._flow_of = DenseFlow(frames.width, frames.height, self.config.flow_preset, self.config.flow_min_side)
         self._gray: dict[int, np.ndarray] = {}
         self._texture: dict[int, np.ndarray] = {}
         self._flow: dict[tuple[int, int], np.ndarray] = {}
         self._uv = pixel_centres(frames.width, frames.height).astype(np.float32)
-        self._upsample = max(1, -(-self.config.flow_min_side // max(frames.width, frames.height)))
 
     def _image(self, i: int) -> np.ndarray:
         if i not in self._gray:
-            gray = cv2.cvtColor(self.frames.read(i), cv2.COLOR_RGB2GRAY).astype(np.float32)
-            # Same mean and contrast in every frame, so exposure changes do not read as motion.
-            gray = (gray - gray.mean()) / max(float(gray.std()), 1.0) * 48.0 + 128.0
-            up = self._upsample
-            if up > 1:
-                gray = cv2.resize(gray, None, fx=up, fy=up, interpolation=cv2.INTER_CUBIC)
-            self._gray[i] = np.clip(gray, 0, 255).astype(np.uint8)
+            self._gray[i] = self._flow_of.prepare(self.frames.read(i))
         return self._gray[i]
 
     def texture(self, i: int) -> np.ndarray:
@@ -152,11 +145,7 @@ class GeometricDepth:
     def flow(self, i: int, j: int) -> np.ndarray:
         """DIS flow from frame ``i`` to frame ``j``, ``[H, W, 2]`` pixels of the working resolution."""
         if (i, j) not in self._flow:
-            flow = self._dis.calc(self._image(i), self._image(j), None)
-            up = self._upsample
-            if up > 1:
-                flow = cv2.resize(flow, (self.frames.width, self.frames.height), interpolation=cv2.INTER_AREA) / up
-            self._flow[(i, j)] = flow
+            self._flow[(i, j)] = self._flow_of(self._image(i), self._image(j))
         return self._flow[(i, j)]
 
     def _forget_before(self, i: int) -> None:
@@ -178,10 +167,7 @@ class GeometricDepth:
         cfg, K = self.config, self.K
         fwd, bwd = self.flow(i, j), self.flow(j, i)
         target = self._uv + fwd
-        back = cv2.remap(bwd, target[..., 0] - 0.5, target[..., 1] - 0.5, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(1e6, 1e6))
-        fb_err = np.linalg.norm(fwd + back, axis=-1)
-        h, w = fb_err.shape
-        inside = (target[..., 0] > 0) & (target[..., 0] < w) & (target[..., 1] > 0) & (target[..., 1] < h)
+        fb_err, inside = forward_backward_error(self._uv, fwd, bwd)
         textured = self.texture(i)
         consistent = inside & (fb_err < cfg.fb_threshold_px) & (textured > 0.1)
         if consistent.mean() < 0.1:
@@ -199,25 +185,16 @@ class GeometricDepth:
         t = t[:, 0]
         # A pair that a rotation alone explains (most pixels within ROTATION_EXPLAINS_PX) has no usable parallax:
         # it is skipped instead of triangulated. Otherwise parallax is the flow the pose's rotation leaves.
-        rays = np.stack([(self._uv[..., 0] - K.cx) / K.fx, (self._uv[..., 1] - K.cy) / K.fy, np.ones((h, w), np.float32)], -1)
+        rays = normalised_rays(self._uv, K)
         R_only = _best_rotation(p1, p2, Kcv)
         if (self._residuals(rays, R_only, target)[consistent] < ROTATION_EXPLAINS_PX).mean() > 0.6:
             return False
         parallax = float(np.median(self._residuals(rays, R, target)[consistent]))
         if not np.isfinite(parallax) or parallax < cfg.min_parallax_px:
             return None
-        rot = rays @ R.T.astype(np.float32)
-        # Closed-form depth along each ray: X = z * d1 in frame i, R X + t on the ray d2 of frame j.
-        d2 = np.stack([(target[..., 0] - K.cx) / K.fx, (target[..., 1] - K.cy) / K.fy, np.ones((h, w), np.float32)], -1)
-        a = np.cross(rot, d2)
-        b = np.cross(np.broadcast_to(t.astype(np.float32), d2.shape), d2)
-        z = -(a * b).sum(-1) / np.maximum((a * a).sum(-1), 1e-12)
-        point_j = rot * z[..., None] + t.astype(np.float32)
-        # Epipolar check on every pixel: reprojection into j against the flow target.
-        with np.errstate(divide="ignore", invalid="ignore"):
-            proj = np.stack([K.fx * point_j[..., 0] / point_j[..., 2] + K.cx, K.fy * point_j[..., 1] / point_j[..., 2] + K.cy], -1)
-        reproj = np.linalg.norm(proj - target, axis=-1)
-        valid = consistent & (z > 0) & (point_j[..., 2] > 0) & (reproj < cfg.epipolar_threshold_px) & np.isfinite(z)
+        # Epipolar check on every pixel: reprojection into j against the flow target (infinite behind j).
+        z, reproj = triangulate_along_rays(rays, target, K, R, t)
+        valid = consistent & (z > 0) & (reproj < cfg.epipolar_threshold_px) & np.isfinite(z)
         confidence = np.where(valid, np.exp(-(fb_err / cfg.fb_threshold_px) ** 2) * textured, 0.0)
         return TwoView(np.where(valid, z, 0.0).astype(np.float32), confidence.astype(np.float32), parallax)
 

@@ -15,7 +15,7 @@ from ..common.artifacts import open_artifact, read_array
 from ..common.datasets import read_tum_trajectory
 from ..common.errors import DpsrInputError
 
-POSE_STAGES = ("track",)
+POSE_STAGES = ("track", "fit")
 
 
 @dataclass
@@ -51,11 +51,36 @@ def read_poses(path: Path) -> EstimatedPoses:
     with open_artifact(path, POSE_STAGES) as (f, header):
         c2w = read_array(f, "poses/c2w")
         registered = read_array(f, "poses/registered").astype(bool)
-        method = str(f["track"].attrs.get("method", header.stage)) if "track" in f else header.stage
-        wall = float(f["track"].attrs["wall_s"]) if "track" in f and "wall_s" in f["track"].attrs else None
+        group = f[header.stage] if header.stage in f else None
+        method = header.stage if group is None else f"{header.stage}:{group.attrs.get('method', group.attrs.get('mode', ''))}".rstrip(":")
+        wall = float(group.attrs["wall_s"]) if group is not None and "wall_s" in group.attrs else None
     if c2w.shape != (len(header.frame_names), 4, 4) or registered.shape != (len(header.frame_names),):
         raise DpsrInputError(f"{path.name}: /poses datasets do not match its {len(header.frame_names)} frames")
     return EstimatedPoses(method, path, header.frame_names, c2w, registered, frames_source=header.frames_source, wall_s=wall)
+
+
+@dataclass
+class RenderedViews:
+    """Rendered images from a render artifact."""
+
+    source: Path
+    names: list[str]
+    rgb: np.ndarray  # [N, H, W, 3] uint8
+    selection: str
+    sha1: list[str]  # content hash of the frame each view reproduces ("" for arbitrary poses)
+
+
+def read_render(path: Path) -> RenderedViews:
+    """Views from a render artifact (``/render/rgb`` and ``/render/names``)."""
+    path = Path(path)
+    with open_artifact(path, "render") as (f, _):
+        rgb = read_array(f, "render/rgb")
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in f["render/names"][()]]
+        selection = str(f["render"].attrs.get("selection", ""))
+        sha1 = [h.decode() if isinstance(h, bytes) else str(h) for h in f["render/sha1"][()]] if "render/sha1" in f else [""] * len(names)
+    if rgb.ndim != 4 or rgb.shape[0] != len(names) or rgb.shape[-1] != 3:
+        raise DpsrInputError(f"{path.name}: /render/rgb has shape {rgb.shape}, expected [{len(names)}, H, W, 3]")
+    return RenderedViews(path, names, rgb, selection, sha1)
 
 
 def read_depth(path: Path) -> DepthPrediction:

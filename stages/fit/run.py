@@ -1,0 +1,230 @@
+"""``dpsr fit``: radiance fields of the scene, as a fit artifact.
+
+With ``--poses`` (a track artifact, or ground truth) the poses are held fixed and one local field is
+trained on all training frames: the paper's "w COLMAP" setting. Every ``holdout``-th frame (frame 0
+included) is held out of the training, as LocalRF does, and the split is recorded.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from ..common import progress
+from ..common.artifacts import InputRef, create_artifact, open_artifact, read_array
+from ..common.datasets import load_ground_truth
+from ..common.device import resolve_device, seed_everything, trim_memory
+from ..common.errors import DpsrInputError
+from ..common.frames import FrameOptions, FrameSet
+from ..common.geometry import Intrinsics
+from ..common.radiance.field import FieldSpec, VMField
+from ..common.radiance.volume import SamplingSpec, render_image
+from .scale import prior_scales
+from .trainer import DepthAlignment, FieldTrainer, FrameStore, PoseSet, TrainSpec
+
+log = logging.getLogger("dpsr")
+
+STAGE = "fit"
+SCHEMA_VERSION = 1
+
+
+@dataclass
+class FitConfig:
+    """Options of ``dpsr fit``.
+
+    Attributes:
+        frames: how frames are loaded.
+        train: optimisation schedule of a field.
+        sampling: ray sampling (``sampling.surface = 0`` turns depth-guided sampling off).
+        field: ranks and shader of a field.
+        holdout: every ``holdout``-th frame is a test view (0 = none).
+        radius: world units per field unit; 0 = from the camera path and the scene depth.
+        device: ``auto``, ``cpu`` or ``cuda``.
+        seed: random seed (initialisation and ray selection).
+    """
+
+    frames: FrameOptions = field(default_factory=FrameOptions)
+    train: TrainSpec = field(default_factory=TrainSpec)
+    sampling: SamplingSpec = field(default_factory=SamplingSpec)
+    field: FieldSpec = field(default_factory=FieldSpec)
+    holdout: int = 10
+    radius: float = 0.0
+    device: str = "auto"
+    seed: int = 0
+
+
+@dataclass
+class Inputs:
+    """What a fit reads, resolved and checked."""
+
+    frames: FrameSet
+    c2w: np.ndarray
+    intrinsics: Intrinsics
+    pose_source: str
+    prior: np.ndarray | None  # [N, H, W] inverse depth at the fit's resolution
+    confidence: np.ndarray | None
+    prior_model: str
+    refs: list[InputRef]
+
+
+def test_split(n: int, holdout: int) -> np.ndarray:
+    """``[n]`` bool, True for held-out frames: every ``holdout``-th, frame 0 included (LocalRF)."""
+    test = np.zeros(n, bool)
+    if holdout > 0:
+        test[::holdout] = True
+    return test
+
+
+def run(config: FitConfig, frames_path: Path, out: Path, poses: Path | str, depth: Path | None = None) -> Path:
+    """Fit the frames in ``frames_path`` with poses from ``poses`` held fixed; write ``out``; return it."""
+    _check(config)
+    device = resolve_device(config.device)
+    frames = config.frames.load(frames_path)
+    inputs = _read_inputs(frames, Path(frames_path), poses, depth)
+    test = test_split(len(frames), config.holdout)
+    if test.all():
+        raise DpsrInputError(f"--holdout {config.holdout} leaves no training frame among {len(frames)}")
+    rng = seed_everything(config.seed)
+    start = time.perf_counter()
+
+    store = FrameStore(frames.width, frames.height, device)
+    for i in range(len(frames)):
+        store.add(i, frames.read(i), None if inputs.prior is None else inputs.prior[i], None if inputs.confidence is None else inputs.confidence[i])
+    # Network priors are affine-invariant (unknown shift); the geometric prior's inverse depth is not.
+    alignment = DepthAlignment(len(frames), shift=inputs.prior_model != "geometric")
+    centre, radius, scene_depth = _field_frame(config, inputs, store, alignment)
+    log.info("field centre %s, radius %.3g (scene depth %.3g, in the poses' units)", np.round(centre, 3).tolist(), radius, scene_depth)
+
+    generator = torch.Generator().manual_seed(config.seed)
+    vm = VMField(config.field, min(config.train.start_res, config.train.final_res), centre, radius, generator).to(device)
+    pose_set = PoseSet(inputs.c2w).to(device)
+    pose_set.delta.requires_grad_(False)
+    train_spec = config.train
+    trainer = FieldTrainer(vm, pose_set, inputs.intrinsics.as_array(), store, alignment, train_spec, config.sampling, rng)
+    train_ids = [int(i) for i in np.nonzero(~test)[0]]
+    for step in progress.track(range(train_spec.iters), "fit"):
+        trainer.step(train_ids)
+        if step % 100 == 99:
+            trim_memory()
+    train_s = time.perf_counter() - start
+    rays_per_s = train_spec.iters * train_spec.rays / train_s
+
+    test_ids = [int(i) for i in np.nonzero(test)[0]]
+    psnrs = _test_psnr(vm, pose_set, inputs.intrinsics, store, test_ids, config.sampling)
+    wall = time.perf_counter() - start
+    mean_psnr = float(np.mean(psnrs)) if psnrs else float("nan")
+    log.info("fit %d iterations in %.0f s (%.0f rays/s); held-out PSNR %.2f dB on %d frames", train_spec.iters, train_s, rays_per_s, mean_psnr, len(test_ids))
+
+    with create_artifact(out, STAGE, config, frames=frames, inputs=inputs.refs, schema_version=SCHEMA_VERSION) as f:
+        poses_g = f.create_group("poses")
+        ds = poses_g.create_dataset("c2w", data=pose_set.matrices())
+        ds.attrs["convention"] = "camera-to-world, OpenCV camera axes (x right, y down, z forward)"
+        ds.attrs["units"] = f"the units of the pose source ({inputs.pose_source})"
+        poses_g.create_dataset("registered", data=np.ones(len(frames), bool))
+        g = f.create_group("fit")
+        g.attrs.update({"mode": "fixed-poses", "pose_source": inputs.pose_source, "prior_model": inputs.prior_model,
+                        "wall_s": wall, "train_s": train_s, "rays_per_s": rays_per_s, "n_fields": 1,
+                        "test_psnr_mean": mean_psnr, "device": device})
+        k = g.create_dataset("intrinsics", data=inputs.intrinsics.as_array())
+        k.attrs["order"] = "fx fy cx cy"
+        g.create_dataset("test", data=test).attrs["meaning"] = f"held out of training: every {config.holdout}-th frame, frame 0 included"
+        ab = g.create_dataset("depth_alignment", data=np.nan_to_num(alignment.scale_shift, nan=0.0))
+        ab.attrs["meaning"] = "a, b: inverse depth in world units = a * prior + b; 0, 0 where never fitted"
+        g.create_dataset("test_psnr", data=np.asarray(psnrs, np.float64)).attrs["frames"] = np.asarray(test_ids, np.int64)
+        fg = f.create_group("fields/000")
+        vm.write(fg)
+        fg.attrs["frames"] = np.asarray(train_ids, np.int64)
+        fg.attrs["frame_range"] = np.asarray([0, len(frames)], np.int64)
+        for name in ("step", "total", "photometric", "depth", "psnr"):
+            fg.create_dataset(f"log/{name}", data=np.asarray(getattr(trainer.log, name), np.float64))
+    return Path(out)
+
+
+def _check(config: FitConfig) -> None:
+    t, s = config.train, config.sampling
+    for name, value in (("--iters", t.iters), ("--rays", t.rays), ("--samples", s.strat), ("--final-res", t.final_res)):
+        if value < 1:
+            raise DpsrInputError(f"{name} must be at least 1, got {value}")
+    if s.surface < 0:
+        raise DpsrInputError(f"--surface-samples must be 0 or more, got {s.surface}")
+
+
+def _read_inputs(frames: FrameSet, frames_path: Path, poses: Path | str, depth: Path | None) -> Inputs:
+    refs: list[InputRef] = []
+    K = frames.intrinsics
+    if str(poses) == "gt":
+        poses = frames_path if (frames_path / "groundtruth.txt").exists() or (frames_path / "transforms.json").exists() else frames_path.parent
+    poses = Path(poses)
+    if poses.suffix == ".h5":
+        with open_artifact(poses, "track", frames=frames) as (f, _):
+            c2w = read_array(f, "poses/c2w")
+            registered = read_array(f, "poses/registered").astype(bool)
+            if "track/intrinsics" in f:
+                K = Intrinsics(*read_array(f, "track/intrinsics").tolist())
+            source = f"track:{f['track'].attrs.get('method', '?')}"
+        refs.append(InputRef.of(poses))
+        if not registered.all():
+            missing = [frames.names[i] for i in np.nonzero(~registered)[0][:3]]
+            raise DpsrInputError(f"{poses.name} has no pose for {int((~registered).sum())} of {len(frames)} frames (e.g. {', '.join(missing)}); fit needs every frame posed")
+    else:
+        truth = load_ground_truth(poses)
+        idx = truth.match(frames.names)
+        if (idx < 0).any():
+            missing = [frames.names[i] for i in np.nonzero(idx < 0)[0][:3]]
+            raise DpsrInputError(f"ground truth {poses} has no pose for {int((idx < 0).sum())} of {len(frames)} frames (e.g. {', '.join(missing)})")
+        c2w = truth.c2w[idx]
+        source = "ground-truth"
+        refs.append(InputRef(str(poses), "", "ground-truth"))
+    prior = confidence = None
+    model = ""
+    if depth is not None:
+        with open_artifact(depth, "depth", frames=frames) as (f, _):
+            prior = read_array(f, "depth/inv_depth").astype(np.float32)
+            confidence = read_array(f, "depth/confidence").astype(np.float32)
+            model = str(f["depth"].attrs.get("model", ""))
+        refs.append(InputRef.of(depth))
+        if prior.shape[1:] != (frames.height, frames.width):
+            prior = np.stack([cv2.resize(p, (frames.width, frames.height), interpolation=cv2.INTER_AREA) for p in prior])
+            confidence = np.stack([cv2.resize(c, (frames.width, frames.height), interpolation=cv2.INTER_AREA) for c in confidence])
+    return Inputs(frames, c2w, K, source, prior, confidence, model, refs)
+
+
+def _field_frame(config: FitConfig, inputs: Inputs, store: FrameStore, alignment: DepthAlignment) -> tuple[np.ndarray, float, float]:
+    """Centre and radius of the field, and the scene's median depth; seeds the prior alignment."""
+    positions = inputs.c2w[:, :3, 3]
+    centre = positions.mean(0)
+    half_extent = float(np.abs(positions - centre).max())
+    scene_depth = 0.0
+    if inputs.prior is not None:
+        n = len(inputs.frames)
+        images = {i: inputs.frames.read(i) for i in range(n)}
+        scales = prior_scales(images, inputs.c2w, dict(enumerate(inputs.prior)), dict(enumerate(inputs.confidence)), inputs.intrinsics)
+        if scales:
+            fallback = float(np.median(list(scales.values())))
+            for i in range(n):
+                alignment.set(i, 1.0 / scales.get(i, fallback))
+            scene_depth = float(np.median([scales.get(i, fallback) / max(float(np.median(inputs.prior[i])), 1e-9) for i in range(n)]))
+        else:
+            log.warning("could not measure the depth prior's scale from the poses (too little parallax); the field will guide its own samples at first")
+    radius = config.radius or max(1.1 * half_extent, scene_depth) or 1.0
+    return centre, radius, scene_depth
+
+
+def _test_psnr(vm: VMField, poses: PoseSet, K: Intrinsics, store: FrameStore, ids: list[int], sampling: SamplingSpec) -> list[float]:
+    """PSNR of each held-out frame, rendered at the store's resolution."""
+    psnrs = []
+    intr = torch.as_tensor(K.as_array(), dtype=torch.float32, device=store.device)
+    for i in ids:
+        c2w = poses(torch.tensor([i], device=store.device))[0]
+        rgb = render_image(vm, intr, c2w, store.width, store.height, sampling)["rgb"].clamp(0, 1)
+        target = store.rgb[i].float().reshape(store.height, store.width, 3) / 255.0
+        mse = float((rgb - target).square().mean())
+        psnrs.append(-10 * math.log10(max(mse, 1e-10)))
+    return psnrs

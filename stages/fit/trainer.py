@@ -1,0 +1,290 @@
+"""Training one local field on a set of frames: the core that the incremental loop schedules.
+
+A :class:`FieldTrainer` owns one :class:`~stages.common.radiance.field.VMField`, its optimiser and its
+resolution / occupancy schedule. It draws ray batches from frames held in a :class:`FrameStore`, with
+cameras from a :class:`PoseSet` (fixed, or refined jointly), and fits each frame's depth-prior alignment
+from the field's own rendered depth as it goes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..common.lie_torch import se3_exp
+from ..common.radiance.field import FieldSpec, VMField, resolution_schedule
+from ..common.radiance.rays import camera_rays
+from ..common.radiance.volume import SamplingSpec, render_rays
+from .losses import normalised_depth_loss, photometric_loss
+
+
+@dataclass
+class TrainSpec:
+    """Optimisation schedule of one field.
+
+    Attributes:
+        iters: optimiser steps.
+        rays: rays per step.
+        frames_per_batch: frames each step draws its rays from (the depth loss normalises per frame).
+        lr_factors, lr_network: Adam learning rates of the VM factors and of the basis + shader.
+        lr_decay: learning rates fall exponentially to this fraction of their start over ``iters``.
+        start_res: voxels per axis at the start (64 means 64^3 voxels' worth; at most ``final_res``).
+        final_res: voxels per axis after the last upsampling.
+        upsample_at: fractions of ``iters`` at which the factors are upsampled (log-spaced voxel counts).
+        occupancy_at: fractions of ``iters`` at which the occupancy mask is recomputed.
+        photometric_weight, depth_weight: lambda_1 and lambda_2 of the paper.
+        tv_weight, l1_weight: total-variation and L1 regularisers of the density factors.
+        prior_confidence: prior pixels below this confidence neither guide samples nor enter L_d.
+        align_every: steps between refits of the per-frame prior alignment.
+        align_start: fraction of ``iters`` before which the alignment is not refitted (the field's depth is
+            not yet worth fitting to; frames keep the alignment they started with).
+        align_shift: fit a shift as well as a scale of the prior's inverse depth (affine-invariant priors).
+    """
+
+    iters: int = 3000
+    rays: int = 2048
+    frames_per_batch: int = 8
+    lr_factors: float = 0.02
+    lr_network: float = 1e-3
+    lr_decay: float = 0.1
+    start_res: int = 64
+    final_res: int = 128
+    upsample_at: tuple[float, ...] = (0.1, 0.2, 0.35, 0.5)
+    occupancy_at: tuple[float, ...] = (0.15, 0.3, 0.5)
+    photometric_weight: float = 0.25
+    depth_weight: float = 0.1
+    tv_weight: float = 0.05
+    l1_weight: float = 1e-4
+    prior_confidence: float = 0.3
+    align_every: int = 100
+    align_start: float = 0.3
+    align_shift: bool = False
+
+
+class FrameStore:
+    """Frames held in memory for training: colours, prior inverse depth and its confidence, by frame index."""
+
+    def __init__(self, width: int, height: int, device: str = "cpu") -> None:
+        self.width, self.height, self.device = width, height, device
+        self.rgb: dict[int, torch.Tensor] = {}
+        self.prior: dict[int, torch.Tensor] = {}
+        self.confidence: dict[int, torch.Tensor] = {}
+
+    def add(self, index: int, rgb: np.ndarray, prior_inv: np.ndarray | None, confidence: np.ndarray | None) -> None:
+        """Hold frame ``index``: ``rgb [H, W, 3]`` uint8, prior inverse depth and confidence ``[H, W]`` (or None)."""
+        self.rgb[index] = torch.from_numpy(rgb.reshape(-1, 3)).to(self.device)
+        if prior_inv is not None and confidence is not None:
+            self.prior[index] = torch.from_numpy(prior_inv.reshape(-1).astype(np.float32)).to(self.device)
+            self.confidence[index] = torch.from_numpy(confidence.reshape(-1).astype(np.float32)).to(self.device)
+
+    def release(self, index: int) -> None:
+        """Forget frame ``index``."""
+        for store in (self.rgb, self.prior, self.confidence):
+            store.pop(index, None)
+
+    def __contains__(self, index: int) -> bool:
+        return index in self.rgb
+
+    @property
+    def indices(self) -> list[int]:
+        return sorted(self.rgb)
+
+
+class PoseSet(torch.nn.Module):
+    """Camera-to-world poses as a fixed base times a learnable twist: ``c2w_k = base_k exp(xi_k)``."""
+
+    def __init__(self, c2w: np.ndarray) -> None:
+        super().__init__()
+        self.register_buffer("base", torch.as_tensor(np.asarray(c2w), dtype=torch.float32).clone())
+        self.delta = torch.nn.Parameter(torch.zeros(len(c2w), 6))
+
+    def forward(self, index: torch.Tensor) -> torch.Tensor:
+        return self.base[index] @ se3_exp(self.delta[index])
+
+    def matrices(self) -> np.ndarray:
+        """All current poses as float64 ``[N, 4, 4]``."""
+        with torch.no_grad():
+            return self(torch.arange(len(self.base), device=self.base.device)).double().cpu().numpy()
+
+
+class DepthAlignment:
+    """Per-frame affine alignment of the prior's inverse depth to the field's: ``inv = a * prior + b``.
+
+    Fitted by Huber-weighted least squares on rays whose rendered depth is settled (high accumulation) and
+    whose prior is confident, from the batches the training already renders.
+    """
+
+    def __init__(self, n_frames: int, shift: bool, min_rays: int = 64) -> None:
+        self.scale_shift = np.full((n_frames, 2), np.nan)
+        self.shift = shift
+        self.min_rays = min_rays
+        self._samples: dict[int, list[np.ndarray]] = {}
+
+    def set(self, index: int, a: float, b: float = 0.0) -> None:
+        self.scale_shift[index] = (a, b)
+
+    def known(self, index: torch.Tensor) -> torch.Tensor:
+        return torch.from_numpy(np.isfinite(self.scale_shift[index.cpu().numpy(), 0])).to(index.device)
+
+    def aligned_inverse(self, index: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
+        ab = torch.from_numpy(self.scale_shift[index.cpu().numpy()]).float().to(prior.device)
+        return ab[:, 0] * prior + ab[:, 1]
+
+    def observe(self, index: np.ndarray, prior: np.ndarray, rendered_inv: np.ndarray) -> None:
+        for k in np.unique(index):
+            sel = index == k
+            self._samples.setdefault(int(k), []).append(np.stack([prior[sel], rendered_inv[sel]], -1))
+
+    def refit(self) -> None:
+        """Refit every observed frame with enough rays, then forget the observations."""
+        for k, chunks in self._samples.items():
+            data = np.concatenate(chunks)
+            if len(data) < self.min_rays:
+                continue
+            x, y = data[:, 0], data[:, 1]
+            A = np.stack([x, np.ones_like(x)], -1) if self.shift else x[:, None]
+            w = np.ones_like(x)
+            for _ in range(4):
+                sw = np.sqrt(w)
+                coef = np.linalg.lstsq(A * sw[:, None], y * sw, rcond=None)[0]
+                r = np.abs(A @ coef - y) / max(float(np.median(np.abs(y))), 1e-9)
+                w = np.where(r < 0.1, 1.0, 0.1 / np.maximum(r, 1e-12))
+            a, b = (coef[0], coef[1]) if self.shift else (coef[0], 0.0)
+            if a > 0:
+                self.scale_shift[k] = (a, b)
+        self.forget()
+
+    def forget(self) -> None:
+        """Drop the observations gathered so far."""
+        self._samples.clear()
+
+
+@dataclass
+class StepLog:
+    """Loss curves, one entry per logged step."""
+
+    step: list[int] = field(default_factory=list)
+    total: list[float] = field(default_factory=list)
+    photometric: list[float] = field(default_factory=list)
+    depth: list[float] = field(default_factory=list)
+    psnr: list[float] = field(default_factory=list)
+
+    def add(self, step: int, losses: dict[str, float]) -> None:
+        self.step.append(step)
+        for name in ("total", "photometric", "depth", "psnr"):
+            getattr(self, name).append(losses.get(name, float("nan")))
+
+
+class FieldTrainer:
+    """Trains one field on frames of a :class:`FrameStore`.
+
+    Args:
+        field: the field (its centre and radius set).
+        poses: cameras of every frame; their twists are optimised when ``pose_lr`` is given.
+        intrinsics: ``fx, fy, cx, cy`` at the store's resolution.
+        store: the frames.
+        alignment: per-frame prior alignment (shared across fields: it is a property of the frames).
+        spec: schedule; sampling: ray sampling.
+        generator: numpy generator for ray selection.
+    """
+
+    def __init__(self, field: VMField, poses: PoseSet, intrinsics: np.ndarray, store: FrameStore, alignment: DepthAlignment,
+                 spec: TrainSpec, sampling: SamplingSpec, generator: np.random.Generator, use_depth_guide: bool = True) -> None:
+        self.field, self.poses, self.store, self.alignment = field, poses, store, alignment
+        self.spec, self.sampling = spec, sampling
+        self.K = torch.as_tensor(np.asarray(intrinsics, np.float32), device=store.device)
+        self.rng = generator
+        self.use_depth_guide = use_depth_guide
+        self.step_count = 0
+        self.log = StepLog()
+        self.upsample_steps = {max(1, int(round(f * spec.iters))): n for f, n in zip(spec.upsample_at, resolution_schedule(min(spec.start_res, spec.final_res) ** 3, spec.final_res, len(spec.upsample_at)))}
+        self.occupancy_steps = {max(1, int(round(f * spec.iters))) for f in spec.occupancy_at}
+        self._make_optimizer()
+
+    def _make_optimizer(self) -> None:
+        scale = self.spec.lr_decay ** (self.step_count / max(self.spec.iters, 1))
+        self.optimizer = torch.optim.Adam(
+            [
+                {"params": self.field.factor_parameters(), "lr": self.spec.lr_factors * scale, "base": self.spec.lr_factors},
+                {"params": self.field.network_parameters(), "lr": self.spec.lr_network * scale, "base": self.spec.lr_network},
+            ],
+            betas=(0.9, 0.999),
+        )
+
+    def _batch(self, frames: list[int]) -> dict[str, torch.Tensor]:
+        spec, store = self.spec, self.store
+        per_frame = max(1, spec.rays // spec.frames_per_batch)
+        chosen = self.rng.choice(frames, size=spec.frames_per_batch, replace=len(frames) < spec.frames_per_batch)
+        pixels = self.rng.integers(0, store.width * store.height, size=(len(chosen), per_frame))
+        device = store.device
+        index = torch.from_numpy(np.repeat(chosen, per_frame)).to(device)
+        pix = torch.from_numpy(pixels.reshape(-1)).to(device)
+        rgb = torch.cat([store.rgb[int(k)][torch.from_numpy(p).to(device)] for k, p in zip(chosen, pixels)]).float() / 255.0
+        uv = torch.stack([pix % store.width, pix // store.width], -1).float() + 0.5
+        batch = {"index": index, "uv": uv, "rgb": rgb, "shape": torch.tensor([len(chosen), per_frame])}
+        if all(int(k) in store.prior for k in chosen):
+            batch["prior"] = torch.cat([store.prior[int(k)][torch.from_numpy(p).to(device)] for k, p in zip(chosen, pixels)])
+            batch["confidence"] = torch.cat([store.confidence[int(k)][torch.from_numpy(p).to(device)] for k, p in zip(chosen, pixels)])
+        return batch
+
+    def _guide(self, batch: dict[str, torch.Tensor]) -> torch.Tensor | None:
+        """Aligned prior depth where the prior is confident and aligned; NaN elsewhere (the field guides itself)."""
+        if not self.use_depth_guide or "prior" not in batch:
+            return None
+        inv = self.alignment.aligned_inverse(batch["index"], batch["prior"])
+        usable = (batch["confidence"] >= self.spec.prior_confidence) & (inv > 0) & self.alignment.known(batch["index"])
+        return torch.where(usable, 1 / inv.clamp_min(1e-9), torch.full_like(inv, float("nan")))
+
+    def _schedule(self) -> None:
+        if self.step_count in self.upsample_steps:
+            self.field.upsample(self.upsample_steps[self.step_count])
+            self._make_optimizer()
+        if self.step_count in self.occupancy_steps:
+            self.field.update_occupancy()
+
+    def step(self, frames: list[int], extra_loss=None) -> dict[str, float]:
+        """One optimiser step on rays from ``frames``; ``extra_loss(batch, out)`` adds terms (the incremental loop's)."""
+        spec = self.spec
+        self.step_count += 1
+        self._schedule()
+        scale = spec.lr_decay ** (self.step_count / max(spec.iters, 1))
+        for group in self.optimizer.param_groups:
+            group["lr"] = group["base"] * scale
+        batch = self._batch(frames)
+        c2w = self.poses(batch["index"])
+        origins, dirs = camera_rays(self.K, c2w, batch["uv"])
+        out = render_rays(self.field, origins, dirs, self.sampling, guide=self._guide(batch), training=True)
+        photo = photometric_loss(out["rgb"], batch["rgb"])
+        loss = spec.photometric_weight * photo
+        losses = {"photometric": float(photo.detach()), "psnr": -10 * math.log10(max(float(photo.detach()), 1e-10))}
+        rendered_inv = 1 / out["depth"].clamp_min(1e-6)
+        if "prior" in batch:
+            shape = tuple(batch["shape"].tolist())
+            confident = (batch["confidence"] >= spec.prior_confidence).reshape(shape)
+            if spec.depth_weight > 0:
+                depth = normalised_depth_loss(rendered_inv.reshape(shape), batch["prior"].reshape(shape), confident)
+                loss = loss + spec.depth_weight * depth
+                losses["depth"] = float(depth.detach())
+            settled = (out["acc"] > 0.9) & confident.reshape(-1)
+            self.alignment.observe(batch["index"][settled].cpu().numpy(), batch["prior"][settled].cpu().numpy(), rendered_inv[settled].detach().cpu().numpy())
+        if spec.tv_weight > 0:
+            loss = loss + spec.tv_weight * self.field.tv_loss()
+        if spec.l1_weight > 0:
+            loss = loss + spec.l1_weight * self.field.l1_loss()
+        if extra_loss is not None:
+            loss = loss + extra_loss(batch, out, losses)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        losses["total"] = float(loss.detach())
+        if self.step_count % spec.align_every == 0:
+            if self.step_count >= spec.align_start * spec.iters:
+                self.alignment.refit()
+            else:
+                self.alignment.forget()
+        if self.step_count % 10 == 0 or self.step_count == 1:
+            self.log.add(self.step_count, losses)
+        return losses

@@ -1,0 +1,1 @@
+"""Rendering (``dpsr render``): views, depth maps and video from a fit artifact."""

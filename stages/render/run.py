@@ -1,0 +1,196 @@
+"""``dpsr render``: images, depth and video from a fit artifact.
+
+Views are the fit's own frames (``--frames train|test|all``) or arbitrary poses from a file (``--poses``,
+TUM or transforms.json, in the fit's world frame). Each view is rendered by the field whose centre is
+nearest its camera; where two fields are nearly as close, their colours and depths are blended with a
+weight that ramps from 0 (the nearer field alone) to 1/2 (equidistant), so a video crossing the switch
+does not jump.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+import torch
+
+from ..common import progress
+from ..common.artifacts import InputRef, create_artifact, open_artifact, read_array
+from ..common.datasets import load_ground_truth
+from ..common.device import resolve_device
+from ..common.errors import DpsrInputError
+from ..common.geometry import Intrinsics
+from ..common.radiance.field import VMField
+from ..common.radiance.volume import SamplingSpec, render_image
+
+log = logging.getLogger("dpsr")
+
+STAGE = "render"
+SCHEMA_VERSION = 1
+SELECTIONS = ("train", "test", "all")
+BLEND_START = 0.7  # blending starts when the nearest field is this close, relative to the second nearest
+
+
+@dataclass
+class RenderConfig:
+    """Options of ``dpsr render``.
+
+    Attributes:
+        frames: which of the fit's frames to render: ``train``, ``test`` (held out) or ``all``.
+        size: output ``(W, H)``; default the fit's working size (intrinsics scale with it).
+        chunk: rays rendered at once (memory against speed).
+        device: ``auto``, ``cpu`` or ``cuda``.
+        fps: frame rate of ``--video``.
+    """
+
+    frames: str = "test"
+    size: tuple[int, int] | None = None
+    chunk: int = 4096
+    device: str = "auto"
+    fps: float = 10.0
+
+
+@dataclass
+class Views:
+    names: list[str]
+    c2w: np.ndarray
+    sha1: list[str]  # content hash of the frame each view reproduces; empty for arbitrary poses
+
+
+@dataclass
+class Scene:
+    """What rendering needs from a fit artifact."""
+
+    fields: list[VMField]
+    sampling: SamplingSpec
+    intrinsics: Intrinsics
+    width: int
+    height: int
+    names: list[str]
+    c2w: np.ndarray
+    test: np.ndarray
+    sha1: list[str]
+
+
+def read_scene(path: Path, device: str = "cpu") -> Scene:
+    """Fields, sampling, camera and frames of a fit artifact."""
+    with open_artifact(path, "fit") as (f, header):
+        if "fields" not in f or not len(f["fields"]):
+            raise DpsrInputError(f"{Path(path).name} holds no field")
+        fields = [VMField.read(f["fields"][key], device) for key in sorted(f["fields"])]
+        sampling = SamplingSpec(**json.loads(f.attrs["config"])["sampling"])
+        K = Intrinsics(*read_array(f, "fit/intrinsics").tolist())
+        width, height = int(f["frames/intrinsics"].attrs["width"]), int(f["frames/intrinsics"].attrs["height"])
+        c2w = read_array(f, "poses/c2w")
+        test = read_array(f, "fit/test").astype(bool)
+        sha1 = [h.decode() if isinstance(h, bytes) else str(h) for h in f["frames/sha1"][()]]
+    return Scene(fields, sampling, K, width, height, header.frame_names, c2w, test, sha1)
+
+
+def field_weights(centres: np.ndarray, position: np.ndarray) -> list[tuple[int, float]]:
+    """Which fields render a camera at ``position``, with their blend weights (summing to 1)."""
+    dist = np.linalg.norm(centres - position, axis=-1)
+    order = np.argsort(dist)
+    if len(order) == 1:
+        return [(int(order[0]), 1.0)]
+    near, second = dist[order[0]], dist[order[1]]
+    ratio = near / max(second, 1e-12)
+    w = 0.5 * float(np.clip((ratio - BLEND_START) / (1 - BLEND_START), 0.0, 1.0))
+    return [(int(order[0]), 1 - w)] + ([(int(order[1]), w)] if w > 0 else [])
+
+
+def run(config: RenderConfig, fit: Path, out: Path, poses: Path | None = None, video: Path | None = None) -> Path:
+    """Render views of ``fit`` into the folder ``out`` (``render.h5``, PNGs); return the render.h5 path."""
+    if config.frames not in SELECTIONS:
+        raise DpsrInputError(f"--frames must be one of {', '.join(SELECTIONS)}, got {config.frames!r}")
+    if config.chunk < 1:
+        raise DpsrInputError(f"--chunk must be at least 1, got {config.chunk}")
+    device = resolve_device(config.device)
+    scene = read_scene(fit, device)
+    views = _views(scene, config.frames, poses)
+    if not views.names:
+        raise DpsrInputError(f"--frames {config.frames} selects no frame of {Path(fit).name} (it holds {len(scene.names)}, {int(scene.test.sum())} held out)")
+    width, height = config.size or (scene.width, scene.height)
+    K = scene.intrinsics.scaled(width / scene.width, height / scene.height)
+    intr = torch.as_tensor(K.as_array(), dtype=torch.float32, device=device)
+    centres = np.stack([f.centre.cpu().numpy() for f in scene.fields]).astype(np.float64)
+    n = len(views.names)
+    rgb = np.zeros((n, height, width, 3), np.uint8)
+    depth = np.zeros((n, height, width), np.float32)
+    acc = np.zeros((n, height, width), np.float32)
+    start = time.perf_counter()
+    for i in progress.track(range(n), "render"):
+        c2w = torch.as_tensor(views.c2w[i], dtype=torch.float32, device=device)
+        colour = np.zeros((height, width, 3), np.float32)
+        for k, w in field_weights(centres, views.c2w[i][:3, 3]):
+            out_k = render_image(scene.fields[k], intr, c2w, width, height, scene.sampling, config.chunk)
+            colour += w * out_k["rgb"].clamp(0, 1).cpu().numpy()
+            depth[i] += w * out_k["depth"].cpu().numpy()
+            acc[i] += w * out_k["acc"].cpu().numpy()
+        rgb[i] = np.round(colour * 255).astype(np.uint8)
+    wall = time.perf_counter() - start
+    log.info("rendered %d views at %dx%d in %.1f s", n, width, height, wall)
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "render.h5"
+    with create_artifact(path, STAGE, config, inputs=[InputRef.of(Path(fit))], schema_version=SCHEMA_VERSION) as f:
+        g = f.create_group("render")
+        g.attrs.update({"selection": "poses file" if poses is not None else config.frames, "wall_s": wall, "width": width, "height": height})
+        g.create_dataset("names", data=np.array(views.names, dtype=object), dtype=h5py.string_dtype())
+        sha = g.create_dataset("sha1", data=np.array(views.sha1, dtype=object), dtype=h5py.string_dtype())
+        sha.attrs["meaning"] = "sha1 of the frame file each view reproduces (as in the fit's /frames/sha1); empty for --poses views"
+        g.create_dataset("rgb", data=rgb, chunks=(1, height, width, 3), compression="gzip").attrs["units"] = "sRGB uint8"
+        g.create_dataset("depth", data=depth.astype(np.float16), chunks=(1, height, width), compression="gzip").attrs["units"] = "z-depth, world units of the fit"
+        g.create_dataset("acc", data=acc.astype(np.float16), chunks=(1, height, width), compression="gzip").attrs["meaning"] = "opacity reached before the far bound"
+        ds = g.create_dataset("c2w", data=views.c2w)
+        ds.attrs["convention"] = "camera-to-world, OpenCV camera axes"
+        g.create_dataset("intrinsics", data=K.as_array()).attrs["order"] = "fx fy cx cy"
+    _write_images(out, views.names, rgb, depth)
+    if video is not None:
+        _write_video(Path(video), rgb, config.fps)
+    return path
+
+
+def _views(scene: Scene, selection: str, poses: Path | None) -> Views:
+    if poses is not None:
+        truth = load_ground_truth(poses)
+        names = truth.names or [f"{t:.6f}" for t in truth.timestamps]
+        return Views(names, truth.c2w, [""] * len(names))
+    keep = {"train": ~scene.test, "test": scene.test, "all": np.ones_like(scene.test)}[selection]
+    idx = np.nonzero(keep)[0]
+    return Views([scene.names[i] for i in idx], scene.c2w[idx], [scene.sha1[i] for i in idx])
+
+
+def colour_depth(depth: np.ndarray) -> np.ndarray:
+    """A depth map as a BGR image: inverse depth, normalised by its 2nd-98th percentiles, TURBO colour map."""
+    inv = 1.0 / np.maximum(depth, 1e-6)
+    lo, hi = np.percentile(inv, [2, 98])
+    norm = np.clip((inv - lo) / max(hi - lo, 1e-12), 0, 1)
+    return cv2.applyColorMap((norm * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+
+
+def _write_images(out: Path, names: list[str], rgb: np.ndarray, depth: np.ndarray) -> None:
+    (out / "rgb").mkdir(exist_ok=True)
+    (out / "depth").mkdir(exist_ok=True)
+    for name, image, d in zip(names, rgb, depth):
+        stem = Path(name).stem
+        cv2.imwrite(str(out / "rgb" / f"{stem}.png"), image[..., ::-1])
+        cv2.imwrite(str(out / "depth" / f"{stem}.png"), colour_depth(d))
+
+
+def _write_video(path: Path, rgb: np.ndarray, fps: float) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = rgb.shape[1:3]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    if not writer.isOpened():
+        raise DpsrInputError(f"OpenCV cannot write the video {path} (try a .mp4 or .avi name)")
+    for image in rgb:
+        writer.write(np.ascontiguousarray(image[..., ::-1]))
+    writer.release()

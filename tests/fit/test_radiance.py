@@ -1,0 +1,141 @@
+"""The radiance core: VM factors, contraction, sampling, compositing, field I/O."""
+
+import h5py
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from stages.common.radiance.field import FieldSpec, VMField, contract, dense_volume, resolution_schedule, vm_features, vm_features_separate
+from stages.common.radiance.rays import camera_rays, stratified_samples, surface_samples, unit_box_exit
+from stages.common.radiance.volume import SamplingSpec, composite, render_rays
+
+
+def _field(resolution=9, seed=0):
+    return VMField(FieldSpec(density_rank=3, app_rank=4, hidden=16), resolution, np.zeros(3), 1.0, torch.Generator().manual_seed(seed))
+
+
+def test_vm_factors_equal_the_dense_grid_they_stand_for():
+    field = _field()
+    coords = torch.rand(500, 3, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    with torch.no_grad():
+        from_factors = vm_features(field.density_planes, field.density_lines, coords).sum(0)  # [R, N]
+        dense = dense_volume(field.density_planes, field.density_lines)  # [R, z, y, x]
+        grid = coords.reshape(1, -1, 1, 1, 3)
+        trilinear = F.grid_sample(dense[None], grid, mode="bilinear", align_corners=True)[0, :, :, 0, 0]
+    assert torch.allclose(from_factors, trilinear, atol=1e-5)
+
+
+def test_stacked_layout_matches_one_call_per_plane():
+    field = _field()
+    coords = torch.rand(300, 3) * 2 - 1
+    a = vm_features(field.app_planes, field.app_lines, coords)
+    b = vm_features_separate(field.app_planes, field.app_lines, coords)
+    assert torch.allclose(a, b, atol=1e-6)
+
+
+def test_contraction_is_continuous_at_the_boundary_and_bounded():
+    direction = torch.nn.functional.normalize(torch.randn(200, 3), dim=-1)
+    direction = direction / direction.abs().amax(-1, keepdim=True)  # on the unit cube's surface
+    inside, outside = contract(direction * (1 - 1e-6)), contract(direction * (1 + 1e-6))
+    assert torch.allclose(inside, outside, atol=1e-5)
+    far = contract(torch.randn(1000, 3) * 1e4)
+    assert far.abs().max() <= 2.0 and far.abs().amax(-1).min() > 1.99
+    near = torch.rand(100, 3) * 2 - 1
+    assert torch.equal(contract(near), near)
+
+
+def test_depth_guided_samples_concentrate_around_the_prior():
+    centre = torch.full((2000,), 3.0)
+    near = torch.full((2000,), 0.1)
+    t = surface_samples(centre, 0.05, 16, near, 100.0, random=True)
+    assert abs(float(t.mean()) - 3.0) < 0.01
+    assert float(((t - 3.0).abs() < 3 * 0.15).float().mean()) > 0.99
+    fixed = surface_samples(centre[:1], 0.05, 16, near[:1], 100.0, random=False)
+    assert torch.allclose(fixed.mean(), torch.tensor(3.0), atol=1e-4)
+    # Against stratified sampling, a far larger share of the guided samples lands near the surface.
+    strat = stratified_samples(near, torch.full((2000,), 5.0), 100.0, 16, jitter=True)
+    assert float(((strat - 3.0).abs() < 0.3).float().mean()) < 0.2
+
+
+def test_stratified_samples_are_sorted_and_span_near_to_far():
+    t = stratified_samples(torch.full((5,), 0.1), torch.full((5,), 2.0), 50.0, 32, jitter=True)
+    assert (t[:, 1:] >= t[:, :-1]).all()
+    assert (t >= 0.1).all() and (t <= 50.0).all() and t[:, -1].min() > 20
+
+
+def test_composite_gives_the_known_answer_on_a_hand_made_ray():
+    # Two slabs: the first absorbs half the light, the second everything left.
+    t = torch.tensor([[1.0, 2.0, 3.0]])
+    sigma = torch.tensor([[np.log(2.0), 0.0, 50.0]])
+    rgb = torch.tensor([[[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]]])
+    out = composite(sigma.float(), rgb, t, torch.ones(1))
+    assert torch.allclose(out["weights"], torch.tensor([[0.5, 0.0, 0.5]]), atol=1e-5)
+    assert torch.allclose(out["rgb"], torch.tensor([[0.5, 0.0, 0.5]]), atol=1e-5)
+    assert torch.allclose(out["depth"], torch.tensor([2.0]), atol=1e-4)  # 0.5 * 1 + 0.5 * 3
+    assert torch.allclose(out["acc"], torch.tensor([0.5]), atol=1e-5)  # reached before the open-ended last sample
+
+
+def test_rays_follow_opencv_axes_and_z_depth():
+    K = torch.tensor([100.0, 100.0, 50.0, 40.0])
+    c2w = torch.eye(4)[None].repeat(2, 1, 1)
+    c2w[1, :3, 3] = torch.tensor([1.0, 2.0, 3.0])
+    o, d = camera_rays(K, c2w, torch.tensor([[50.0, 40.0], [150.0, 40.0]]))
+    assert torch.allclose(d[0], torch.tensor([0.0, 0.0, 1.0]))
+    assert torch.allclose(d[1], torch.tensor([1.0, 0.0, 1.0]))  # right of centre: +x, z stays 1
+    assert torch.allclose(o[1], torch.tensor([1.0, 2.0, 3.0]))
+    assert torch.allclose(unit_box_exit(torch.zeros(1, 3), torch.tensor([[0.0, 0.0, 0.5]])), torch.tensor([2.0]))
+
+
+def test_a_surface_placed_in_the_factors_renders_at_its_depth():
+    field = _field(resolution=33)
+    with torch.no_grad():
+        field.density_planes.zero_()
+        field.density_lines.zero_()
+        # Pair (x, y) x line z: a slab at field z = 0.5 (factor coordinate 0.25).
+        field.density_planes[0, 0] = 1.0
+        z = torch.linspace(-1, 1, 33)
+        field.density_lines[0, 0, :, 0] = 30.0 * torch.exp(-((z - 0.25) / 0.03) ** 2)
+    o, d = torch.zeros(4, 3), torch.tensor([[0.0, 0.0, 1.0]]).repeat(4, 1)
+    out = render_rays(field, o, d, SamplingSpec(strat=256, surface=0, bf16=False))
+    # The slab is one voxel (0.125 field units) either side of z = 0.5; the ray stops in its front half.
+    assert ((out["depth"] > 0.375) & (out["depth"] < 0.51)).all()
+    assert (out["acc"] > 0.99).all()
+
+
+def test_upsampling_keeps_the_field_and_occupancy_skips_empty_space():
+    field = _field(resolution=17)
+    coords = torch.rand(200, 3) * 1.6 - 0.8
+    before = field.density(coords)
+    field.upsample(33)
+    assert field.density_planes.shape[-1] == 33 and field.density_planes.is_contiguous(memory_format=torch.channels_last)
+    assert torch.allclose(field.density(coords), before, rtol=0.05, atol=1e-4)
+    with torch.no_grad():
+        field.density_planes.zero_()
+        field.density_planes[0, 0, :10] = 40.0  # dense only where the factor coordinate y < -0.4
+        field.density_lines.fill_(1.0)
+    field.update_occupancy(cells=64)
+    # Inside the uncontracted cube (|coordinate| < 0.5): occupied at y = -0.45, skipped at y = 0.3.
+    pts = torch.tensor([[0.0, -0.45, 0.0], [0.1, 0.3, -0.1], [0.0, 0.3, 0.2]])
+    assert field.occupied(pts).tolist() == [True, False, False]
+
+
+def test_field_round_trips_through_hdf5(tmp_path):
+    field = _field()
+    field.update_occupancy(cells=8, min_share=0.0)
+    with h5py.File(tmp_path / "f.h5", "w") as f:
+        field.write(f.create_group("fields/000"))
+    with h5py.File(tmp_path / "f.h5") as f:
+        back = VMField.read(f["fields/000"])
+    coords = torch.rand(50, 3) * 2 - 1
+    dirs = torch.nn.functional.normalize(torch.randn(50, 3), dim=-1)
+    assert torch.allclose(back.density(coords), field.density(coords))
+    assert torch.allclose(back.radiance(coords, dirs), field.radiance(coords, dirs))
+    assert torch.equal(back.occupancy, field.occupancy)
+
+
+def test_resolution_schedule_is_log_spaced_in_voxels():
+    steps = resolution_schedule(64**3, 128, 3)
+    assert steps[-1] == 128 and steps == sorted(steps)
+    voxels = np.array([64] + steps, float) ** 3
+    assert np.allclose(np.diff(np.log(voxels)), np.log(voxels[1] / voxels[0]), rtol=0.05)
