@@ -280,9 +280,23 @@ def track(
 def fit(
     frames: Path = typer.Argument(..., help="Folder of frames or a video."),
     out: Path = typer.Option(..., "--out", "-o", help="Fit artifact to write (.h5)."),
-    poses: str = typer.Option(..., help="Fixed poses: a track artifact (track.h5, colmap.h5), ground truth (folder / file), or gt (beside the frames)."),
+    track: Optional[Path] = typer.Option(None, help="Incremental joint learning from this track artifact's relative motion (poses refined)."),
+    poses: Optional[str] = typer.Option(None, help="Or fixed poses: a track artifact (track.h5, colmap.h5), ground truth (folder / file), or gt (beside the frames)."),
     depth: Optional[Path] = typer.Option(None, help="Depth artifact of the same frames: guides samples and the depth loss."),
-    iters: int = typer.Option(3000, help="Optimiser steps."),
+    resume: bool = typer.Option(False, help="Incremental: continue an interrupted run (OUT.tmp) from its last closed field."),
+    iters: int = typer.Option(1000, help="Fixed poses: optimiser steps."),
+    init_iters: int = typer.Option(200, help="Incremental: steps on a new field's first frames."),
+    iters_per_frame: int = typer.Option(60, help="Incremental: joint steps after each appended frame."),
+    refine_iters: int = typer.Option(150, help="Incremental: steps refining a window before its field freezes."),
+    max_drift: float = typer.Option(1.0, help="Incremental: open a new field when the camera is this far from the centre (field units)."),
+    max_window: int = typer.Option(30, help="Incremental: ... or when the window holds this many frames."),
+    overlap: int = typer.Option(5, help="Incremental: frames a new field keeps from the previous one."),
+    single_field: bool = typer.Option(False, "--single-field", help="Incremental: one field for everything (the paper's w/o ISR)."),
+    no_depth_loss: bool = typer.Option(False, "--no-depth-loss", help="Drop L_d (lambda_2 = 0)."),
+    no_flow: bool = typer.Option(False, "--no-flow", help="Incremental: drop L_fa and L_fb."),
+    no_fba_loss: bool = typer.Option(False, "--no-fba-loss", help="Incremental: drop L_FBA."),
+    flow_weight: float = typer.Option(1.0, help="Incremental: lambda_4 = lambda_5 (flow losses)."),
+    fba_weight: float = typer.Option(1.0, help="Incremental: lambda_3 (FBA consistency)."),
     rays: int = typer.Option(2048, help="Rays per step."),
     samples: int = typer.Option(48, help="Stratified samples per ray."),
     surface_samples: int = typer.Option(16, help="Samples per ray drawn around the aligned depth prior (0 = no depth-guided sampling)."),
@@ -296,15 +310,20 @@ def fit(
     intrinsics: Optional[str] = typer.Option(None, help=INTRINSICS_HELP),
     fov: Optional[float] = typer.Option(None, help=FOV_HELP),
 ) -> None:
-    """Fit a radiance field (TensoRF VM, contracted, depth-guided) to the frames."""
+    """Fit radiance fields (TensoRF VM, contracted, depth-guided): incremental with --track, or on fixed --poses."""
     from stages.common.radiance.volume import SamplingSpec
+    from stages.fit.incremental import IncrementalSpec
     from stages.fit.run import FitConfig, run
     from stages.fit.trainer import TrainSpec
 
+    incremental = IncrementalSpec(init_iters=init_iters, iters_per_frame=iters_per_frame, refine_iters=refine_iters, max_drift=max_drift,
+                                  max_window=max_window, overlap=overlap, single_field=single_field,
+                                  flow_weight=0.0 if no_flow else flow_weight, fba_weight=0.0 if no_fba_loss else fba_weight)
     config = FitConfig(frames=_frame_options(size, max_side, intrinsics, fov),
-                       train=TrainSpec(iters=iters, rays=rays, final_res=final_res, depth_weight=depth_weight),
-                       sampling=SamplingSpec(strat=samples, surface=surface_samples), holdout=holdout, device=device, seed=seed)
-    typer.echo(str(run(config, frames, out, poses=poses, depth=depth)))
+                       train=TrainSpec(iters=iters, rays=rays, final_res=final_res, depth_weight=0.0 if no_depth_loss else depth_weight),
+                       sampling=SamplingSpec(strat=samples, surface=surface_samples), incremental=incremental,
+                       holdout=holdout, device=device, seed=seed)
+    typer.echo(str(run(config, frames, out, poses=poses, depth=depth, track=track, resume=resume)))
 
 
 @app.command()

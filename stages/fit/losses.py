@@ -33,3 +33,54 @@ def normalised_depth_loss(rendered_inv: torch.Tensor, prior_inv: torch.Tensor, m
     r, p, m = rendered_inv[rows], prior_inv[rows], mask[rows]
     diff = (_normalise(r, m) - _normalise(p, m)).abs() * m
     return diff.sum() / m.sum()
+
+
+def project(K: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Camera points ``[B, 3]`` to pixels ``[B, 2]`` (``K = fx, fy, cx, cy``)."""
+    z = points[:, 2:3].clamp_min(1e-6)
+    return torch.cat([K[0] * points[:, :1] / z + K[2], K[1] * points[:, 1:2] / z + K[3]], -1)
+
+
+def backproject(K: torch.Tensor, uv: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
+    """Pixels ``[B, 2]`` at z-depth ``[B]`` to camera points ``[B, 3]``."""
+    return torch.stack([(uv[:, 0] - K[2]) / K[0] * depth, (uv[:, 1] - K[3]) / K[1] * depth, depth], -1)
+
+
+def induced_flow_loss(K: torch.Tensor, uv: torch.Tensor, depth: torch.Tensor, a_to_b: torch.Tensor, flow: torch.Tensor,
+                      valid: torch.Tensor, scale: float, outlier: float = 0.05) -> torch.Tensor:
+    """``L_fa`` / ``L_fb``: L1 between the flow that depth and relative pose induce and the measured flow.
+
+    The induced flow of pixel ``p`` is ``pi(T_{a->b} pi^-1(p, D_hat)) - p``; the measured one is DIS flow.
+
+    Args:
+        K: intrinsics; uv: pixels ``[B, 2]`` of frame a; depth: rendered z-depth ``[B]``.
+        a_to_b: ``[B, 4, 4]`` maps camera-a points to camera b (differentiable: the poses being refined).
+        flow: measured flow ``[B, 2]``; valid: forward-backward consistent pixels ``[B]``.
+        scale: pixels per unit of loss (the image's longer side, so the loss does not depend on resolution).
+        outlier: residuals beyond this (in loss units) are dropped as outliers (occlusions, flow failures).
+    """
+    points = (a_to_b[:, :3, :3] @ backproject(K, uv, depth)[..., None])[..., 0] + a_to_b[:, :3, 3]
+    residual = (project(K, points) - (uv + flow)).abs().sum(-1) / scale
+    keep = valid & (points[:, 2] > 1e-6) & (residual.detach() < outlier)
+    if not keep.any():
+        return residual.sum() * 0.0
+    return residual[keep].mean()
+
+
+def fba_consistency_loss(K: torch.Tensor, points: torch.Tensor, refined: torch.Tensor, tracked: torch.Tensor, scale: float, delta: float = 0.01) -> torch.Tensor:
+    """``L_FBA``: Huber distance between the reprojections of a frame's points under two relative poses.
+
+    Args:
+        points: ``[F, P, 3]`` points of frame k-1 (its back-projected aligned prior), per pair.
+        refined: ``[F, 4, 4]`` the relative poses being optimised (camera k-1 to camera k).
+        tracked: ``[F, 4, 4]`` the FBA tracker's estimates of the same relative poses.
+        scale: pixels per unit (the image's longer side); delta: Huber threshold in those units.
+    """
+    a = torch.einsum("fij,fpj->fpi", refined[:, :3, :3], points) + refined[:, None, :3, 3]
+    b = torch.einsum("fij,fpj->fpi", tracked[:, :3, :3], points) + tracked[:, None, :3, 3]
+    front = (a[..., 2] > 1e-6) & (b[..., 2] > 1e-6)
+    pa, pb = project(K, a.reshape(-1, 3)), project(K, b.reshape(-1, 3))
+    distance = (pa - pb).norm(dim=-1) / scale
+    huber = torch.where(distance < delta, 0.5 * distance.square() / delta, distance - 0.5 * delta)
+    mask = front.reshape(-1)
+    return huber[mask].mean() if mask.any() else distance.sum() * 0.0

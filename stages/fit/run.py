@@ -1,8 +1,14 @@
 """``dpsr fit``: radiance fields of the scene, as a fit artifact.
 
-With ``--poses`` (a track artifact, or ground truth) the poses are held fixed and one local field is
-trained on all training frames: the paper's "w COLMAP" setting. Every ``holdout``-th frame (frame 0
-included) is held out of the training, as LocalRF does, and the split is recorded.
+Two modes:
+
+* ``--track track.h5``: incremental joint learning (:mod:`.incremental`): a chain of local fields, poses
+  refined with them, starting from the tracker's relative motion. Resumable with ``--resume``.
+* ``--poses`` (a track artifact, or ground truth): the poses are held fixed and one field is trained on all
+  training frames: the paper's "w COLMAP" setting.
+
+Every ``holdout``-th frame (frame 0 included) is held out of the training, as LocalRF does, and the split is
+recorded.
 """
 
 from __future__ import annotations
@@ -18,14 +24,15 @@ import numpy as np
 import torch
 
 from ..common import progress
-from ..common.artifacts import InputRef, create_artifact, open_artifact, read_array
+from ..common.artifacts import InputRef, create_artifact, open_artifact, read_array, resumable_artifact
 from ..common.datasets import load_ground_truth
 from ..common.device import resolve_device, seed_everything, trim_memory
 from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
-from ..common.geometry import Intrinsics
+from ..common.geometry import Intrinsics, invert_pose
 from ..common.radiance.field import FieldSpec, VMField
 from ..common.radiance.volume import SamplingSpec, render_image
+from .incremental import ClosedField, IncrementalFit, IncrementalSpec
 from .scale import prior_scales
 from .trainer import DepthAlignment, FieldTrainer, FrameStore, PoseSet, TrainSpec
 
@@ -44,6 +51,7 @@ class FitConfig:
         train: optimisation schedule of a field.
         sampling: ray sampling (``sampling.surface = 0`` turns depth-guided sampling off).
         field: ranks and shader of a field.
+        incremental: schedule and losses of the incremental mode (``--track``).
         holdout: every ``holdout``-th frame is a test view (0 = none).
         radius: world units per field unit; 0 = from the camera path and the scene depth.
         device: ``auto``, ``cpu`` or ``cuda``.
@@ -53,7 +61,8 @@ class FitConfig:
     frames: FrameOptions = field(default_factory=FrameOptions)
     train: TrainSpec = field(default_factory=TrainSpec)
     sampling: SamplingSpec = field(default_factory=SamplingSpec)
-    field: FieldSpec = field(default_factory=FieldSpec)
+    incremental: IncrementalSpec = field(default_factory=IncrementalSpec)
+    field: FieldSpec = field(default_factory=FieldSpec)  # last: the name shadows dataclasses.field below it
     holdout: int = 10
     radius: float = 0.0
     device: str = "auto"
@@ -82,8 +91,17 @@ def test_split(n: int, holdout: int) -> np.ndarray:
     return test
 
 
-def run(config: FitConfig, frames_path: Path, out: Path, poses: Path | str, depth: Path | None = None) -> Path:
-    """Fit the frames in ``frames_path`` with poses from ``poses`` held fixed; write ``out``; return it."""
+def run(config: FitConfig, frames_path: Path, out: Path, poses: Path | str | None = None, depth: Path | None = None,
+        track: Path | None = None, resume: bool = False) -> Path:
+    """Fit the frames in ``frames_path``; write ``out``; return it.
+
+    With ``track``: incremental joint learning from the track's relative motion (``resume`` continues an
+    interrupted run from its last closed field). With ``poses``: one field on poses held fixed.
+    """
+    if (poses is None) == (track is None):
+        raise DpsrInputError("give either --track track.h5 (incremental, poses refined) or --poses (fixed poses), not both or neither")
+    if track is not None:
+        return _run_incremental(config, Path(frames_path), Path(out), Path(track), depth, resume)
     _check(config)
     device = resolve_device(config.device)
     frames = config.frames.load(frames_path)
@@ -104,8 +122,7 @@ def run(config: FitConfig, frames_path: Path, out: Path, poses: Path | str, dept
 
     generator = torch.Generator().manual_seed(config.seed)
     vm = VMField(config.field, min(config.train.start_res, config.train.final_res), centre, radius, generator).to(device)
-    pose_set = PoseSet(inputs.c2w).to(device)
-    pose_set.delta.requires_grad_(False)
+    pose_set = PoseSet(inputs.c2w).to(device).freeze()
     train_spec = config.train
     trainer = FieldTrainer(vm, pose_set, inputs.intrinsics.as_array(), store, alignment, train_spec, config.sampling, rng)
     train_ids = [int(i) for i in np.nonzero(~test)[0]]
@@ -227,4 +244,141 @@ def _test_psnr(vm: VMField, poses: PoseSet, K: Intrinsics, store: FrameStore, id
         target = store.rgb[i].float().reshape(store.height, store.width, 3) / 255.0
         mse = float((rgb - target).square().mean())
         psnrs.append(-10 * math.log10(max(mse, 1e-10)))
+    return psnrs
+
+
+def _read_track(frames: FrameSet, track: Path, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, str]:
+    """Relative motions ``T_{k-1 -> k}`` (from the poses where the track has none), FBA's depth scale, method."""
+    with open_artifact(track, "track", frames=frames) as (f, _):
+        relative = read_array(f, "poses/relative") if "poses/relative" in f else None
+        scale = read_array(f, "track/depth_scale") if "track/depth_scale" in f else None
+        method = str(f["track"].attrs.get("method", "?"))
+    if relative is None:
+        relative = np.stack([np.eye(4)] + [invert_pose(c2w[k]) @ c2w[k - 1] for k in range(1, len(c2w))])
+    return relative, scale, method
+
+
+def _run_incremental(config: FitConfig, frames_path: Path, out: Path, track: Path, depth: Path | None, resume: bool) -> Path:
+    _check(config)
+    device = resolve_device(config.device)
+    frames = config.frames.load(frames_path)
+    inputs = _read_inputs(frames, frames_path, track, depth)
+    relative, depth_scale, method = _read_track(frames, track, inputs.c2w)
+    track_c2w, K = inputs.c2w, inputs.intrinsics
+    n = len(frames)
+    test = test_split(n, config.holdout)
+    seed_everything(config.seed)
+    alignment = DepthAlignment(n, shift=inputs.prior_model != "geometric")
+    scene_depth = _seed_alignment(inputs, track_c2w, depth_scale, alignment)
+    log.info("incremental fit of %d frames from the %s track; scene depth %.3g (track units)", n, method, scene_depth)
+    spec = config.incremental
+    prior, conf = inputs.prior, inputs.confidence
+    loop = IncrementalFit(n, frames.width, frames.height, K, frames.read, None if prior is None else prior.__getitem__,
+                          None if conf is None else conf.__getitem__, relative, alignment, test, scene_depth, spec,
+                          config.train, config.sampling, config.field, device, config.seed)
+    tmp = out.with_name(out.name + ".tmp")
+    if not resume:
+        tmp.unlink(missing_ok=True)
+    start = time.perf_counter()
+    with resumable_artifact(out, STAGE, config, frames=frames, inputs=inputs.refs, schema_version=SCHEMA_VERSION) as (f, resumed):
+        start_field, start_window = 0, None
+        if resumed and "fields" in f and len(f["fields"]):
+            start_field, start_window = _restore(f, loop)
+            log.info("resuming at field %d (window %s)", start_field, start_window)
+        elif "poses" not in f:
+            _create_incremental_layout(f, n, frames, K, test, config.holdout)
+        elapsed = float(f["fit"].attrs.get("wall_s", 0.0))
+
+        def on_close(closed: ClosedField, loop: IncrementalFit, trainer: FieldTrainer) -> None:
+            g = f.create_group(f"fields/{closed.index:03d}")
+            closed.field.write(g)
+            g.attrs["frames"] = np.asarray(closed.frames, np.int64)
+            g.attrs["frame_range"] = np.asarray([closed.frames[0], closed.frames[-1] + 1], np.int64)
+            g.attrs["next_window"] = np.asarray(closed.next_window, np.int64)
+            for name, values in closed.log.items():
+                g.create_dataset(f"log/{name}", data=np.asarray(values, np.float64))
+            f["poses/c2w"][...] = np.where(loop.posed[:, None, None], loop.poses.matrices(), np.eye(4))
+            f["fit/posed"][...] = loop.posed
+            f["fit/depth_alignment"][...] = np.nan_to_num(alignment.scale_shift, nan=0.0)
+            for k, d in loop.refined_depth(trainer, closed.frames).items():
+                f["fit/refined_depth"][k] = d.astype(np.float16)
+            f["fit"].attrs["wall_s"] = elapsed + time.perf_counter() - start
+            f.flush()
+            log.info("field %d closed: frames %d-%d, centre %s", closed.index, closed.frames[0], closed.frames[-1], np.round(closed.field.centre.cpu().numpy(), 2).tolist())
+
+        loop.run(start_field, start_window, on_close)
+        n_fields = len(f["fields"])
+        f["poses/registered"][...] = loop.posed
+        f["fit"].attrs.update({"mode": "incremental", "pose_source": f"track:{method}", "prior_model": inputs.prior_model,
+                               "n_fields": n_fields, "device": device, "wall_s": elapsed + time.perf_counter() - start,
+                               "peak_window": loop.peak_window})
+        psnrs = _incremental_test_psnr(f, loop, frames, test, config.sampling)
+        f["fit"].create_dataset("test_psnr", data=np.asarray(psnrs, np.float64)).attrs["frames"] = np.nonzero(test)[0].astype(np.int64)
+        log.info("%d fields; held-out PSNR %.2f dB", n_fields, float(np.mean(psnrs)) if psnrs else float("nan"))
+    return out
+
+
+def _seed_alignment(inputs: Inputs, track_c2w: np.ndarray, depth_scale: np.ndarray | None, alignment: DepthAlignment) -> float:
+    """Start each frame's prior alignment from the track (FBA's depth scale, else triangulation); return the
+    scene's median depth in track units."""
+    n = len(track_c2w)
+    if inputs.prior is None:
+        positions = track_c2w[:, :3, 3]
+        return max(float(np.linalg.norm(positions[-1] - positions[0])) / 4, 1e-3)
+    if depth_scale is not None:
+        for k in range(n):
+            alignment.set(k, float(depth_scale[k, 0]), float(depth_scale[k, 1]))
+    else:
+        images = {i: inputs.frames.read(i) for i in range(n)}
+        scales = prior_scales(images, track_c2w, dict(enumerate(inputs.prior)), dict(enumerate(inputs.confidence)), inputs.intrinsics)
+        fallback = float(np.median(list(scales.values()))) if scales else 1.0
+        for k in range(n):
+            alignment.set(k, 1.0 / scales.get(k, fallback))
+    ab = alignment.scale_shift
+    inv = ab[:, 0] * np.median(inputs.prior.reshape(n, -1), axis=1) + ab[:, 1]
+    return float(np.median(1.0 / np.maximum(inv, 1e-9)))
+
+
+def _create_incremental_layout(f, n: int, frames: FrameSet, K: Intrinsics, test: np.ndarray, holdout: int) -> None:
+    poses = f.create_group("poses")
+    ds = poses.create_dataset("c2w", data=np.repeat(np.eye(4)[None], n, 0))
+    ds.attrs["convention"] = "camera-to-world, OpenCV camera axes (x right, y down, z forward)"
+    ds.attrs["units"] = "the track's units (refined jointly with the fields)"
+    poses.create_dataset("registered", data=np.zeros(n, bool))
+    g = f.create_group("fit")
+    g.create_dataset("posed", data=np.zeros(n, bool)).attrs["meaning"] = "frames whose pose is final (their field closed)"
+    g.create_dataset("intrinsics", data=K.as_array()).attrs["order"] = "fx fy cx cy"
+    g.create_dataset("test", data=test).attrs["meaning"] = f"held out of photometric supervision: every {holdout}-th frame, frame 0 included"
+    g.create_dataset("depth_alignment", data=np.zeros((n, 2))).attrs["meaning"] = "a, b: inverse depth in world units = a * prior + b"
+    rd = g.create_dataset("refined_depth", shape=(n, frames.height, frames.width), dtype=np.float16, chunks=(1, frames.height, frames.width), compression="gzip")
+    rd.attrs["units"] = "z-depth, world (track) units, rendered by the frame's field"
+
+
+def _restore(f, loop: IncrementalFit) -> tuple[int, list[int]]:
+    """Load a partial run's poses and alignment; return the next field's index and window."""
+    last = sorted(f["fields"])[-1]
+    posed = f["fit/posed"][()].astype(bool)
+    c2w = f["poses/c2w"][()]
+    for k in np.nonzero(posed)[0]:
+        loop.poses.set(int(k), c2w[k])
+    loop.posed[:] = posed
+    loop.frozen[:] = posed
+    loop.alignment.scale_shift[:] = np.where(f["fit/depth_alignment"][()] == 0, np.nan, f["fit/depth_alignment"][()])
+    return int(last) + 1, [int(k) for k in f["fields"][last].attrs["next_window"]]
+
+
+def _incremental_test_psnr(f, loop: IncrementalFit, frames: FrameSet, test: np.ndarray, sampling: SamplingSpec) -> list[float]:
+    """PSNR of each held-out frame rendered by the field that covers it."""
+    psnrs = []
+    for key in sorted(f["fields"]):
+        g = f["fields"][key]
+        covered = [int(k) for k in g.attrs["frames"] if test[int(k)]]
+        if not covered:
+            continue
+        vm = VMField.read(g, loop.device)
+        for k in covered:
+            c2w = loop.poses(torch.tensor([k], device=loop.device))[0]
+            rgb = render_image(vm, loop.Kt, c2w, frames.width, frames.height, sampling)["rgb"].clamp(0, 1).cpu().numpy()
+            mse = float(((rgb - frames.read_float(k)) ** 2).mean())
+            psnrs.append(-10 * math.log10(max(mse, 1e-10)))
     return psnrs

@@ -30,7 +30,7 @@ class TrainSpec:
         rays: rays per step.
         frames_per_batch: frames each step draws its rays from (the depth loss normalises per frame).
         lr_factors, lr_network: Adam learning rates of the VM factors and of the basis + shader.
-        lr_decay: learning rates fall exponentially to this fraction of their start over ``iters``.
+        lr_decay: learning rates fall exponentially to this fraction of their start over ``iters`` (then stay).
         start_res: voxels per axis at the start (64 means 64^3 voxels' worth; at most ``final_res``).
         final_res: voxels per axis after the last upsampling.
         upsample_at: fractions of ``iters`` at which the factors are upsampled (log-spaced voxel counts).
@@ -44,7 +44,7 @@ class TrainSpec:
         align_shift: fit a shift as well as a scale of the prior's inverse depth (affine-invariant priors).
     """
 
-    iters: int = 3000
+    iters: int = 1000
     rays: int = 2048
     frames_per_batch: int = 8
     lr_factors: float = 0.02
@@ -94,15 +94,37 @@ class FrameStore:
 
 
 class PoseSet(torch.nn.Module):
-    """Camera-to-world poses as a fixed base times a learnable twist: ``c2w_k = base_k exp(xi_k)``."""
+    """Camera-to-world poses as a fixed base times a learnable twist: ``c2w_k = base_k exp([rho_k, omega_k])``.
+
+    Translation (``rho``) and rotation (``omega``) are separate parameters, so they can have their own
+    learning rates; both start at zero and are frozen (``requires_grad = False``) for fixed poses.
+    """
 
     def __init__(self, c2w: np.ndarray) -> None:
         super().__init__()
         self.register_buffer("base", torch.as_tensor(np.asarray(c2w), dtype=torch.float32).clone())
-        self.delta = torch.nn.Parameter(torch.zeros(len(c2w), 6))
+        self.rho = torch.nn.Parameter(torch.zeros(len(c2w), 3))
+        self.omega = torch.nn.Parameter(torch.zeros(len(c2w), 3))
 
     def forward(self, index: torch.Tensor) -> torch.Tensor:
-        return self.base[index] @ se3_exp(self.delta[index])
+        return self.base[index] @ se3_exp(torch.cat([self.rho[index], self.omega[index]], -1))
+
+    def freeze(self) -> "PoseSet":
+        self.rho.requires_grad_(False)
+        self.omega.requires_grad_(False)
+        return self
+
+    @torch.no_grad()
+    def set(self, index: int, c2w: np.ndarray) -> None:
+        """Make frame ``index``'s pose exactly ``c2w`` (twist reset to zero)."""
+        self.base[index] = torch.as_tensor(c2w, dtype=torch.float32)
+        self.rho[index] = 0
+        self.omega[index] = 0
+
+    def matrices_of(self, index: list[int]) -> np.ndarray:
+        """Current poses of frames ``index`` as float64 ``[len, 4, 4]``."""
+        with torch.no_grad():
+            return self(torch.as_tensor(index, device=self.base.device)).double().cpu().numpy()
 
     def matrices(self) -> np.ndarray:
         """All current poses as float64 ``[N, 4, 4]``."""
@@ -214,17 +236,20 @@ class FieldTrainer:
             betas=(0.9, 0.999),
         )
 
-    def _batch(self, frames: list[int]) -> dict[str, torch.Tensor]:
+    def sample_batch(self, frames: list[int], recent: list[int]) -> dict[str, torch.Tensor]:
+        """Random rays of ``frames`` (every frame of ``recent`` among them), with their targets and priors."""
         spec, store = self.spec, self.store
         per_frame = max(1, spec.rays // spec.frames_per_batch)
-        chosen = self.rng.choice(frames, size=spec.frames_per_batch, replace=len(frames) < spec.frames_per_batch)
+        recent = recent[: spec.frames_per_batch]
+        others = self.rng.choice(frames, size=spec.frames_per_batch - len(recent), replace=len(frames) < spec.frames_per_batch)
+        chosen = np.concatenate([np.asarray(recent, dtype=np.int64), others.astype(np.int64)])
         pixels = self.rng.integers(0, store.width * store.height, size=(len(chosen), per_frame))
         device = store.device
         index = torch.from_numpy(np.repeat(chosen, per_frame)).to(device)
         pix = torch.from_numpy(pixels.reshape(-1)).to(device)
         rgb = torch.cat([store.rgb[int(k)][torch.from_numpy(p).to(device)] for k, p in zip(chosen, pixels)]).float() / 255.0
         uv = torch.stack([pix % store.width, pix // store.width], -1).float() + 0.5
-        batch = {"index": index, "uv": uv, "rgb": rgb, "shape": torch.tensor([len(chosen), per_frame])}
+        batch = {"index": index, "pixel": pix, "uv": uv, "rgb": rgb, "shape": torch.tensor([len(chosen), per_frame])}
         if all(int(k) in store.prior for k in chosen):
             batch["prior"] = torch.cat([store.prior[int(k)][torch.from_numpy(p).to(device)] for k, p in zip(chosen, pixels)])
             batch["confidence"] = torch.cat([store.confidence[int(k)][torch.from_numpy(p).to(device)] for k, p in zip(chosen, pixels)])
@@ -245,18 +270,26 @@ class FieldTrainer:
         if self.step_count in self.occupancy_steps:
             self.field.update_occupancy()
 
-    def step(self, frames: list[int], extra_loss=None) -> dict[str, float]:
-        """One optimiser step on rays from ``frames``; ``extra_loss(batch, out)`` adds terms (the incremental loop's)."""
+    def render_batch(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Render a batch from :meth:`sample_batch` with the current poses and field."""
+        c2w = self.poses(batch["index"])
+        origins, dirs = camera_rays(self.K, c2w, batch["uv"])
+        return render_rays(self.field, origins, dirs, self.sampling, guide=self._guide(batch), training=True)
+
+    def step(self, frames: list[int], extra_loss=None, recent: list[int] = ()) -> dict[str, float]:
+        """One optimiser step on rays from ``frames``, always including the frames in ``recent``.
+
+        ``extra_loss(batch, out, losses)`` adds terms (the incremental loop's flow and FBA losses); the
+        caller steps the optimiser of whatever else it lets the loss reach (poses).
+        """
         spec = self.spec
         self.step_count += 1
         self._schedule()
-        scale = spec.lr_decay ** (self.step_count / max(spec.iters, 1))
+        scale = spec.lr_decay ** min(self.step_count / max(spec.iters, 1), 1.0)
         for group in self.optimizer.param_groups:
             group["lr"] = group["base"] * scale
-        batch = self._batch(frames)
-        c2w = self.poses(batch["index"])
-        origins, dirs = camera_rays(self.K, c2w, batch["uv"])
-        out = render_rays(self.field, origins, dirs, self.sampling, guide=self._guide(batch), training=True)
+        batch = self.sample_batch(frames, list(recent))
+        out = self.render_batch(batch)
         photo = photometric_loss(out["rgb"], batch["rgb"])
         loss = spec.photometric_weight * photo
         losses = {"photometric": float(photo.detach()), "psnr": -10 * math.log10(max(float(photo.detach()), 1e-10))}

@@ -1,0 +1,93 @@
+"""One local field on known poses: held-out view quality, with and without depth guidance.
+
+A 40-frame synthetic corridor (128x96, 6 m walk), ground-truth poses, the weight-free geometric depth prior.
+Rows: the default fit (depth-guided sampling + normalised depth loss); without depth-guided sampling (its 16
+surface samples become stratified ones, so every row shades 64 samples per ray); without the depth loss.
+Columns: held-out PSNR / SSIM / LPIPS (every 10th frame, via `dpsr render` + `dpsr evaluate --render`),
+training rays/s and wall time of the fit. A second table times the factor layouts: stacked `[3, R, n, n]`
+planes (one `grid_sample` for all three) against one call per plane (TensoRF's), forward + backward.
+Run: `make bench` or `.venv/bin/python benchmarks/fit.py [--iters N]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import h5py
+import torch
+
+from stages.common import progress
+from stages.common.frames import FrameOptions
+from stages.common.radiance.field import FieldSpec, VMField, vm_features, vm_features_separate
+from stages.common.radiance.volume import SamplingSpec
+from stages.depth.run import DepthConfig
+from stages.depth.run import run as depth_run
+from stages.evaluate.run import EvaluateConfig
+from stages.evaluate.run import run as evaluate
+from stages.fit.run import FitConfig
+from stages.fit.run import run as fit
+from stages.fit.trainer import TrainSpec
+from stages.render.run import RenderConfig
+from stages.render.run import run as render
+from stages.synth.run import SynthConfig
+from stages.synth.run import run as synth
+
+
+def layout_timing(resolution: int = 128, points: int = 1024 * 64, repeats: int = 5) -> list[tuple[str, float]]:
+    field = VMField(FieldSpec(), resolution, torch.zeros(3).numpy(), 1.0)
+    coords = torch.rand(points, 3) * 2 - 1
+    rows = []
+    for name, fn in (("stacked [3,R,n,n], channels_last", vm_features), ("one grid_sample per plane (TensoRF)", vm_features_separate)):
+        for _ in range(2):
+            fn(field.app_planes, field.app_lines, coords).sum().backward()
+        start = time.perf_counter()
+        for _ in range(repeats):
+            fn(field.app_planes, field.app_lines, coords).sum().backward()
+        rows.append((name, (time.perf_counter() - start) / repeats))
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--iters", type=int, default=TrainSpec.iters)
+    args = parser.parse_args()
+    progress.set_enabled(False)
+    torch.set_num_threads(os.cpu_count() or 1)
+    print(f"cores: {os.cpu_count()}, date: {time.strftime('%Y-%m-%d')}, iters: {args.iters}, rays/step: {TrainSpec.rays}\n")
+    variants = {
+        "depth-guided + depth loss (default)": FitConfig(),
+        "no depth-guided sampling": FitConfig(sampling=SamplingSpec(strat=64, surface=0)),
+        "no depth loss": FitConfig(train=TrainSpec(depth_weight=0.0)),
+    }
+    print("| variant | PSNR | SSIM | LPIPS | train rays/s | fit wall s |")
+    print("|---|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        scene = synth(SynthConfig(frames=40, width=128, height=96, distance=6.0, seed=1), tmp / "scene")
+        depth = depth_run(DepthConfig(frames=FrameOptions()), scene, tmp / "depth.h5")
+        for k, (name, config) in enumerate(variants.items()):
+            config.train.iters = args.iters
+            config.device = "cpu"
+            start = time.perf_counter()
+            out = fit(config, scene, tmp / f"fit{k}.h5", poses="gt", depth=depth)
+            wall = time.perf_counter() - start
+            with h5py.File(out) as f:
+                rays_per_s = float(f["fit"].attrs["rays_per_s"])
+            rendered = render(RenderConfig(device="cpu"), out, tmp / f"render{k}")
+            report = evaluate(EvaluateConfig(), scene, tmp / f"report{k}", render=rendered)
+            r = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]
+            lpips = "n/a" if r["lpips"] is None else f"{r['lpips']:.3f}"
+            print(f"| {name} | {r['psnr']:.2f} | {r['ssim']:.3f} | {lpips} | {rays_per_s:.0f} | {wall:.0f} |", flush=True)
+    print("\n| factor layout (res 128, 65k points, appearance rank 24) | forward + backward s |")
+    print("|---|---|")
+    for name, seconds in layout_timing():
+        print(f"| {name} | {seconds:.3f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,337 @@
+"""Incremental joint learning (the paper's Algorithm 1): a chain of local fields over a sliding window.
+
+1. A field is centred at the first camera and trained on the first ``init_frames`` frames.
+2. Frames are appended one at a time. A new frame's pose starts as the refined previous pose composed with
+   the tracker's relative motion; then ``iters_per_frame`` steps refine the field and every open pose of
+   the window together. Each step's rays always include the newest frames.
+3. When the newest camera is farther than ``max_drift`` field units from the field's centre, or the window
+   holds ``max_window`` frames, the window is refined for ``refine_iters``, the field and its poses freeze,
+   the field is written to the artifact, and a new field starts at the last pose, keeping the last
+   ``overlap`` frames (frozen poses, as anchors). Frames no open window needs are released.
+
+The loss is ``l1 L_p + l2 L_d + l3 L_FBA + l4 L_fa + l5 L_fb``: photometric, normalised depth (both from
+:mod:`.trainer`), the FBA consistency term and forward / backward induced-flow terms (:mod:`.losses`).
+
+Held-out frames (every ``holdout``-th) never give photometric supervision to a field. Their poses come from
+the same chain and, once their field is frozen, are optimised against it with the photometric loss alone
+(LocalRF's protocol), so held-out PSNR measures the representation rather than the pose error.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..common import progress
+from ..common.device import trim_memory
+from ..common.flow import DenseFlow, forward_backward_error
+from ..common.geometry import Intrinsics, invert_pose, pixel_centres
+from ..common.radiance.field import FieldSpec, VMField
+from ..common.radiance.volume import SamplingSpec, render_image
+from .losses import backproject, fba_consistency_loss, induced_flow_loss, photometric_loss
+from .trainer import DepthAlignment, FieldTrainer, FrameStore, PoseSet, TrainSpec
+
+log = logging.getLogger("dpsr")
+
+
+@dataclass
+class IncrementalSpec:
+    """Schedule and losses of the incremental loop.
+
+    Attributes:
+        init_frames: frames the first window starts with.
+        init_iters: steps on the first window (and on each new field's overlap frames) before appending.
+        iters_per_frame: steps after each appended frame (K).
+        refine_iters: steps refining a window before its field freezes.
+        max_drift: a new field starts when the newest camera is this far from the centre (field units).
+        max_window: ... or when the window holds this many frames.
+        overlap: frames a new field keeps from the previous one.
+        radius_scale: a field's radius is this times the scene's median depth (world units per field unit).
+        lr_rotation, lr_translation: Adam learning rates of the pose twists (the paper's 5e-3, 5e-4).
+        pose_lr_decay: pose learning rates fall to this fraction over a field's expected life.
+        fba_weight, flow_weight: lambda_3 and lambda_4 = lambda_5.
+        flow_pixels: rays per step that enter the flow losses (a subset of the batch).
+        fba_points: points per frame pair in L_FBA.
+        single_field: never open a second field (the paper's "w/o ISR").
+        test_pose_iters: steps optimising each held-out pose against its frozen field.
+    """
+
+    init_frames: int = 5
+    init_iters: int = 200
+    iters_per_frame: int = 60
+    refine_iters: int = 150
+    max_drift: float = 1.0
+    max_window: int = 30
+    overlap: int = 5
+    radius_scale: float = 1.0
+    lr_rotation: float = 5e-3
+    lr_translation: float = 5e-4
+    pose_lr_decay: float = 0.1
+    fba_weight: float = 1.0
+    flow_weight: float = 1.0
+    flow_pixels: int = 512
+    fba_points: int = 64
+    single_field: bool = False
+    test_pose_iters: int = 40
+
+
+@dataclass
+class ClosedField:
+    """What the loop reports when a field freezes (the caller writes it)."""
+
+    index: int
+    field: VMField
+    frames: list[int]  # every frame the field covers (train and held out), in order
+    next_window: list[int]
+    log: dict[str, list[float]]
+
+
+class IncrementalFit:
+    """Runs the loop over frames ``0..N-1``; the caller supplies frames and persists closed fields.
+
+    Args:
+        read_frame: ``index -> uint8 RGB [H, W, 3]``; frames are read when they enter a window.
+        prior, confidence: ``index -> [H, W]`` arrays, or None without a depth prior.
+        track_relative: the tracker's relative motions ``T_{k-1 -> k}`` (camera k-1 to camera k, world units).
+        alignment: per-frame prior alignment, seeded from the track's depth scale.
+        test: held-out frames.
+    """
+
+    def __init__(self, n_frames: int, width: int, height: int, K: Intrinsics, read_frame, prior, confidence,
+                 track_relative: np.ndarray, alignment: DepthAlignment, test: np.ndarray, scene_depth: float,
+                 spec: IncrementalSpec, train: TrainSpec, sampling: SamplingSpec, field_spec: FieldSpec,
+                 device: str, seed: int) -> None:
+        self.n, self.width, self.height, self.K = n_frames, width, height, K
+        self.read_frame, self.prior, self.confidence = read_frame, prior, confidence
+        self.relative = track_relative
+        self.alignment, self.test, self.scene_depth = alignment, test, scene_depth
+        self.spec, self.train, self.sampling, self.field_spec = spec, train, sampling, field_spec
+        self.device, self.seed = device, seed
+        self.poses = PoseSet(np.repeat(np.eye(4)[None], n_frames, 0)).to(device)
+        self.frozen = np.zeros(n_frames, bool)
+        self.posed = np.zeros(n_frames, bool)
+        self.store = FrameStore(width, height, device)
+        self.flow = DenseFlow(width, height)
+        self._grey: dict[int, np.ndarray] = {}
+        self.flows: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
+        self.Kt = torch.as_tensor(K.as_array(), dtype=torch.float32, device=device)
+        self.uv = pixel_centres(width, height).astype(np.float32)
+        self.peak_window = 0
+        self._pose_opt: torch.optim.Optimizer | None = None
+        self._life = 1
+
+    # ------------------------------------------------------------------------------------------ frames
+    def _hold(self, k: int) -> None:
+        if k in self.store:
+            return
+        rgb = self.read_frame(k)
+        self.store.add(k, rgb, None if self.prior is None else self.prior(k), None if self.confidence is None else self.confidence(k))
+        self._grey[k] = self.flow.prepare(rgb)
+        if k - 1 in self.store:
+            self._add_flow(k - 1, k)
+
+    def _add_flow(self, a: int, b: int) -> None:
+        fwd, bwd = self.flow(self._grey[a], self._grey[b]), self.flow(self._grey[b], self._grey[a])
+        for src, dst, f, g in ((a, b, fwd, bwd), (b, a, bwd, fwd)):
+            err, inside = forward_backward_error(self.uv, f, g)
+            valid = torch.from_numpy((inside & (err < 1.0)).reshape(-1)).to(self.device)
+            self.flows[(src, dst)] = (torch.from_numpy(f.reshape(-1, 2)).to(self.device), valid)
+
+    def _release(self, keep: set[int]) -> None:
+        for k in self.store.indices:
+            if k not in keep:
+                self.store.release(k)
+                self._grey.pop(k, None)
+        for key in [key for key in self.flows if key[0] not in keep or key[1] not in keep]:
+            del self.flows[key]
+
+    # ------------------------------------------------------------------------------------------- poses
+    def _init_pose(self, k: int) -> None:
+        """Refined previous pose composed with the tracker's relative motion (identity for frame 0)."""
+        if k == 0:
+            self.poses.set(0, np.eye(4))
+        else:
+            previous = self.poses.matrices_of([k - 1])[0]
+            self.poses.set(k, previous @ invert_pose(self.relative[k]))
+        self.posed[k] = True
+
+    def _pose_optimizer(self) -> torch.optim.Optimizer:
+        return torch.optim.Adam([{"params": [self.poses.rho], "lr": self.spec.lr_translation},
+                                 {"params": [self.poses.omega], "lr": self.spec.lr_rotation}], betas=(0.9, 0.999))
+
+    # ------------------------------------------------------------------------------------------- losses
+    def _joint_loss(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], losses: dict[str, float], window: list[int]) -> torch.Tensor:
+        spec = self.spec
+        total = out["depth"].sum() * 0.0
+        scale = float(max(self.width, self.height))
+        if spec.flow_weight > 0:
+            sub = torch.arange(min(spec.flow_pixels, len(batch["index"])), device=self.device)
+            index, uv, pixel, depth = batch["index"][sub], batch["uv"][sub], batch["pixel"][sub], out["depth"][sub]
+            for name, offset in (("flow_fwd", 1), ("flow_bwd", -1)):
+                rows, flows, valids, targets = [], [], [], []
+                for k in torch.unique(index).tolist():
+                    if (k, k + offset) not in self.flows:
+                        continue
+                    f, v = self.flows[(k, k + offset)]
+                    sel = torch.nonzero(index == k)[:, 0]
+                    rows.append(sel)
+                    flows.append(f[pixel[sel]])
+                    valids.append(v[pixel[sel]])
+                    targets.append(torch.full_like(sel, k + offset))
+                if not rows:
+                    continue
+                rows_t, target_t = torch.cat(rows), torch.cat(targets)
+                a_to_b = torch.linalg.inv(self.poses(target_t)) @ self.poses(index[rows_t])
+                term = induced_flow_loss(self.Kt, uv[rows_t], depth[rows_t], a_to_b, torch.cat(flows), torch.cat(valids), scale)
+                total = total + spec.flow_weight * term
+                losses[name] = float(term.detach())
+        if spec.fba_weight > 0 and self.prior is not None:
+            pairs = [k for k in window if k - 1 in window and not self.frozen[k]]
+            if pairs:
+                total = total + spec.fba_weight * self._fba_term(pairs, losses, scale)
+        return total
+
+    def _fba_term(self, pairs: list[int], losses: dict[str, float], scale: float) -> torch.Tensor:
+        """Reprojection consistency of each open pair ``(k-1, k)`` with the tracker's relative pose."""
+        gen = torch.Generator().manual_seed(len(pairs))
+        pix = torch.randint(0, self.width * self.height, (self.spec.fba_points,), generator=gen).to(self.device)
+        uv = torch.stack([pix % self.width, pix // self.width], -1).float() + 0.5
+        points = []
+        for k in pairs:
+            depth = torch.full((len(pix),), self.scene_depth, device=self.device)
+            if k - 1 in self.store.prior:
+                inv = self.alignment.aligned_inverse(torch.full((len(pix),), k - 1, device=self.device), self.store.prior[k - 1][pix])
+                depth = torch.where(inv > 0, 1 / inv.clamp_min(1e-9), depth)
+            points.append(backproject(self.Kt, uv, depth))
+        index = torch.tensor(pairs, device=self.device)
+        refined = torch.linalg.inv(self.poses(index)) @ self.poses(index - 1)
+        tracked = torch.as_tensor(self.relative[pairs], dtype=torch.float32, device=self.device)
+        term = fba_consistency_loss(self.Kt, torch.stack(points), refined, tracked, scale)
+        losses["fba"] = float(term.detach())
+        return term
+
+    # --------------------------------------------------------------------------------------------- loop
+    def _new_field(self, index: int, centre_frame: int) -> FieldTrainer:
+        torch.manual_seed(self.seed * 1000 + index)
+        rng = np.random.default_rng(self.seed * 1000 + index)
+        centre = self.poses.matrices_of([centre_frame])[0][:3, 3]
+        radius = self.spec.radius_scale * self.scene_depth
+        generator = torch.Generator().manual_seed(self.seed * 1000 + index)
+        field = VMField(self.field_spec, min(self.train.start_res, self.train.final_res), centre, radius, generator).to(self.device)
+        life = self.spec.init_iters + self.spec.iters_per_frame * self.spec.max_window + self.spec.refine_iters
+        train = TrainSpec(**{**self.train.__dict__, "iters": life})
+        return FieldTrainer(field, self.poses, self.K.as_array(), self.store, self.alignment, train, self.sampling, rng)
+
+    def _steps(self, trainer: FieldTrainer, window: list[int], count: int, recent: list[int]) -> None:
+        """``count`` joint steps: the field, and the open poses of the window (not frozen, not held out)."""
+        train_frames = [k for k in window if not self.test[k]]
+        fixed = torch.from_numpy(self.frozen | self.test).to(self.device)
+        pose_opt = self._pose_opt
+        for _ in range(count):
+            scale = self.spec.pose_lr_decay ** min(trainer.step_count / max(self._life, 1), 1.0)
+            pose_opt.param_groups[0]["lr"] = self.spec.lr_translation * scale
+            pose_opt.param_groups[1]["lr"] = self.spec.lr_rotation * scale
+            pose_opt.zero_grad(set_to_none=True)
+            trainer.step(train_frames, extra_loss=lambda b, o, l: self._joint_loss(b, o, l, window), recent=[k for k in recent if not self.test[k]])
+            for p in (self.poses.rho, self.poses.omega):
+                if p.grad is not None:
+                    p.grad[fixed] = 0
+            pose_opt.step()
+
+    def _bound_reached(self, trainer: FieldTrainer, window: list[int], newest: int) -> bool:
+        if self.spec.single_field:
+            return False
+        position = self.poses.matrices_of([newest])[0][:3, 3]
+        drift = float(np.abs(position - trainer.field.centre.cpu().numpy()).max()) / trainer.field.radius
+        return drift > self.spec.max_drift or len(window) >= self.spec.max_window
+
+    def _optimise_test_poses(self, trainer: FieldTrainer, frames: list[int]) -> None:
+        """Held-out poses against the frozen field, photometric loss only (field untouched)."""
+        tests = [k for k in frames if self.test[k] and not self.frozen[k]]
+        if not tests or self.spec.test_pose_iters <= 0:
+            return
+        optimizer = torch.optim.Adam([{"params": [self.poses.rho], "lr": self.spec.lr_translation},
+                                      {"params": [self.poses.omega], "lr": self.spec.lr_rotation}])
+        for p in trainer.field.parameters():
+            p.requires_grad_(False)
+        others = torch.ones(self.n, dtype=torch.bool, device=self.device)
+        others[tests] = False
+        for _ in range(self.spec.test_pose_iters):
+            optimizer.zero_grad(set_to_none=True)
+            batch = trainer.sample_batch(tests, tests)
+            out = trainer.render_batch(batch)
+            photometric_loss(out["rgb"], batch["rgb"]).backward()
+            for p in (self.poses.rho, self.poses.omega):
+                p.grad[others] = 0
+            optimizer.step()
+
+    def _bake(self) -> None:
+        """Fold every twist into its base pose, so that what is saved is exactly what continues."""
+        c2w = self.poses.matrices()
+        for k in np.nonzero(self.posed)[0]:
+            self.poses.set(int(k), c2w[k].astype(np.float32).astype(np.float64))
+
+    @torch.no_grad()
+    def refined_depth(self, trainer: FieldTrainer, frames: list[int]) -> dict[int, np.ndarray]:
+        """Rendered z-depth of ``frames`` from the field (the jointly refined depth)."""
+        out = {}
+        for k in frames:
+            c2w = self.poses(torch.tensor([k], device=self.device))[0]
+            out[k] = render_image(trainer.field, self.Kt, c2w, self.width, self.height, self.sampling)["depth"].cpu().numpy()
+        return out
+
+    def _close(self, trainer: FieldTrainer, field_index: int, window: list[int], field_frames: list[int], last: bool, on_close) -> list[int]:
+        """Refine the window, freeze the field and its poses, report it; return the next window."""
+        self._steps(trainer, window, self.spec.refine_iters, window[-2:])
+        self._optimise_test_poses(trainer, field_frames)
+        self.frozen[field_frames] = True
+        self._bake()
+        self.alignment.forget()
+        next_window = [] if last else window[-self.spec.overlap :]
+        names = ("step", "total", "photometric", "depth", "psnr")
+        closed = ClosedField(field_index, trainer.field, list(field_frames), next_window, {n: list(getattr(trainer.log, n)) for n in names})
+        if on_close is not None:
+            on_close(closed, self, trainer)
+        self._release(set(next_window))
+        trim_memory()
+        return next_window
+
+    def _open(self, field_index: int, window: list[int], centre_frame: int) -> FieldTrainer:
+        for k in window:
+            self._hold(k)
+        trainer = self._new_field(field_index, centre_frame)
+        self._pose_opt = self._pose_optimizer()
+        self._life = trainer.spec.iters
+        self._steps(trainer, window, self.spec.init_iters, window[-2:])
+        return trainer
+
+    def run(self, start_field: int = 0, start_window: list[int] | None = None, on_close=None) -> None:
+        """Run from field ``start_field``, whose window ``start_window`` is posed and frozen (a resumed
+        run), or from the start; ``on_close(closed, loop, trainer)`` is called as each field freezes."""
+        field_index = start_field
+        if start_window is None:
+            window = list(range(min(self.spec.init_frames, self.n)))
+            for k in window:
+                self._init_pose(k)
+            self.frozen[0] = True  # the first camera fixes the gauge
+            trainer = self._open(field_index, window, window[0])
+        else:
+            window = list(start_window)
+            trainer = self._open(field_index, window, window[-1])
+        field_frames = list(window)
+        for k in progress.track(range(window[-1] + 1, self.n), "fit frames"):
+            if self._bound_reached(trainer, window, window[-1]):
+                window = self._close(trainer, field_index, window, field_frames, False, on_close)
+                field_index += 1
+                trainer = self._open(field_index, window, window[-1])
+                field_frames = list(window)
+            self._init_pose(k)
+            self._hold(k)
+            window.append(k)
+            field_frames.append(k)
+            self.peak_window = max(self.peak_window, len(window))
+            self._steps(trainer, window, self.spec.iters_per_frame, [k, k - 1])
+        self._close(trainer, field_index, window, field_frames, True, on_close)
