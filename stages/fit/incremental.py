@@ -292,7 +292,7 @@ class IncrementalFit:
         self.alignment.forget()
         next_window = [] if last else window[-self.spec.overlap :]
         names = ("step", "total", "photometric", "depth", "psnr")
-        closed = ClosedField(field_index, trainer.field, list(field_frames), next_window, {n: list(getattr(trainer.log, n)) for n in names})
+        closed = ClosedField(field_index, trainer.field, list(field_frames), list(next_window), {n: list(getattr(trainer.log, n)) for n in names})
         if on_close is not None:
             on_close(closed, self, trainer)
         self._release(set(next_window))

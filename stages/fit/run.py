@@ -363,7 +363,8 @@ def _restore(f, loop: IncrementalFit) -> tuple[int, list[int]]:
         loop.poses.set(int(k), c2w[k])
     loop.posed[:] = posed
     loop.frozen[:] = posed
-    loop.alignment.scale_shift[:] = np.where(f["fit/depth_alignment"][()] == 0, np.nan, f["fit/depth_alignment"][()])
+    saved = f["fit/depth_alignment"][()]
+    loop.alignment.scale_shift[:] = np.where(saved[:, :1] == 0, np.nan, saved)  # a = 0 marks "never fitted"
     return int(last) + 1, [int(k) for k in f["fields"][last].attrs["next_window"]]
 
 

@@ -1,0 +1,166 @@
+"""Incremental joint learning: bound test, window overlap and release, flow / FBA losses, resume, end to end."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from dpsr_cli.main import app
+from stages.common.geometry import Intrinsics, invert_pose, se3_exp
+from stages.common.radiance.field import FieldSpec
+from stages.common.radiance.volume import SamplingSpec
+from stages.fit import incremental as incremental_module
+from stages.fit.incremental import IncrementalFit, IncrementalSpec
+from stages.fit.losses import backproject, fba_consistency_loss, induced_flow_loss, project
+from stages.fit.trainer import DepthAlignment, TrainSpec
+from stages.synth.run import SynthConfig
+from stages.synth.run import run as synth
+
+runner = CliRunner()
+TINY_FIT = ["--init-iters", "6", "--iters-per-frame", "3", "--refine-iters", "4", "--rays", "256", "--samples", "16",
+            "--surface-samples", "4", "--final-res", "24", "--max-window", "6", "--overlap", "2", "--holdout", "5", "--device", "cpu"]
+
+
+def _walk(n: int, step: float) -> np.ndarray:
+    """Relative motions of a camera walking forward ``step`` per frame."""
+    relative = np.repeat(np.eye(4)[None], n, 0)
+    relative[1:, 2, 3] = -step  # camera k-1 points seen from camera k, one step ahead
+    return relative
+
+
+def test_bound_test_opens_fields_with_overlapping_windows_and_releases_frames():
+    n, w, h = 20, 24, 18
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 255, (n, h, w, 3), dtype=np.uint8)
+    spec = IncrementalSpec(init_frames=3, init_iters=1, iters_per_frame=1, refine_iters=1, max_drift=0.5, max_window=50,
+                           overlap=2, test_pose_iters=0, flow_pixels=32)
+    loop = IncrementalFit(n, w, h, Intrinsics(20, 20, 12, 9), images.__getitem__, None, None, _walk(n, 0.1),
+                          DepthAlignment(n, shift=False), np.zeros(n, bool), 1.0, spec,
+                          TrainSpec(rays=64, frames_per_batch=2, final_res=16, upsample_at=(), occupancy_at=()),
+                          SamplingSpec(strat=8, surface=0, bf16=False), FieldSpec(density_rank=2, app_rank=2, hidden=8), "cpu", 0)
+    closed, held = [], []
+    loop.run(on_close=lambda c, lp, tr: (closed.append(c), held.append(list(lp.store.indices))))
+    assert len(closed) >= 3
+    for before, after in zip(closed, closed[1:]):
+        assert after.frames[:2] == before.frames[-2:]  # the new window keeps the last `overlap` frames
+        assert after.next_window == [] or len(after.next_window) == 2
+    # Each field closed when its newest camera was beyond max_drift (0.5 field units = 0.5 m here) of its centre.
+    for c in closed[:-1]:
+        centre_z = c.field.centre[2].item()
+        assert abs(loop.poses.matrices_of([c.frames[-1]])[0][2, 3] - centre_z) > 0.5 - 1e-6
+    # Memory: only the open window is held; released frames are gone, the last window stays.
+    for c, frames_held in zip(closed, held):
+        assert set(frames_held) <= set(c.frames)
+    assert set(loop.store.indices) <= set(closed[-1].frames[-2:]) | set()
+    assert loop.frozen.all() and loop.posed.all()
+
+
+def test_flow_loss_is_zero_for_true_depth_and_pose_and_grows_with_pose_error():
+    K = torch.tensor([60.0, 60.0, 32.0, 24.0])
+    gen = torch.Generator().manual_seed(0)
+    uv = torch.rand(400, 2, generator=gen) * torch.tensor([64.0, 48.0])
+    depth = 2 + torch.rand(400, generator=gen) * 3
+    a_to_b = torch.from_numpy(se3_exp(np.array([0.1, -0.05, 0.2, 0.01, 0.02, -0.01]))).float()
+    points = (a_to_b[:3, :3] @ backproject(K, uv, depth).T).T + a_to_b[:3, 3]
+    flow = project(K, points) - uv
+    valid = torch.ones(400, dtype=torch.bool)
+    exact = induced_flow_loss(K, uv, depth, a_to_b.expand(400, 4, 4), flow, valid, 64.0)
+    assert float(exact) < 1e-5
+    losses = []
+    for error in (0.002, 0.005, 0.01):
+        wrong = torch.from_numpy(se3_exp(np.array([error, 0, 0, 0, error, 0]))).float() @ a_to_b
+        losses.append(float(induced_flow_loss(K, uv, depth, wrong.expand(400, 4, 4), flow, valid, 64.0)))
+    assert losses[0] > 1e-4 and losses == sorted(losses)
+
+
+def test_fba_consistency_is_zero_for_agreeing_poses_and_grows_apart():
+    K = torch.tensor([60.0, 60.0, 32.0, 24.0])
+    points = torch.rand(2, 50, 3) + torch.tensor([0.0, 0.0, 2.0])
+    tracked = torch.from_numpy(np.stack([se3_exp(np.array([0.1, 0, 0, 0, 0.01, 0]))] * 2)).float()
+    assert float(fba_consistency_loss(K, points, tracked, tracked, 64.0)) < 1e-8
+    apart = [float(fba_consistency_loss(K, points, torch.from_numpy(se3_exp(np.array([e, 0, 0, 0, 0, 0]))).float().expand(2, 4, 4) @ tracked, tracked, 64.0)) for e in (0.01, 0.05)]
+    assert 0 < apart[0] < apart[1]
+
+
+@pytest.fixture(scope="module")
+def pipeline(tmp_path_factory):
+    """depth -> track through the CLI on a 16-frame, 48x36 walk of 3 m."""
+    root = tmp_path_factory.mktemp("incremental")
+    scene = synth(SynthConfig(frames=16, width=48, height=36, distance=3.0, exposure_drift=0.0, workers=1, seed=4), root / "scene")
+    for args in (["depth", str(scene), "-o", str(root / "depth.h5")],
+                 ["track", str(scene), "--depth", str(root / "depth.h5"), "--features", "image", "-o", str(root / "track.h5")]):
+        result = runner.invoke(app, ["-q", *args])
+        assert result.exit_code == 0, result.output
+    return scene, root
+
+
+def test_end_to_end_depth_track_fit_render_evaluate(pipeline, tmp_path):
+    scene, root = pipeline
+    out = tmp_path / "fit.h5"
+    result = runner.invoke(app, ["-q", "fit", str(scene), "--track", str(root / "track.h5"), "--depth", str(root / "depth.h5"), "-o", str(out), *TINY_FIT])
+    assert result.exit_code == 0, result.output
+    with h5py.File(out) as f:
+        assert f.attrs["dpsr_stage"] == "fit" and f["fit"].attrs["mode"] == "incremental"
+        n_fields = len(f["fields"])
+        ranges = [tuple(f["fields"][k].attrs["frame_range"]) for k in sorted(f["fields"])]
+        assert f["fit/refined_depth"].shape == (16, 36, 48) and (f["fit/refined_depth"][()] > 0).all()
+        assert f["poses/registered"][()].all()
+    assert n_fields >= 2 and ranges[0][0] == 0 and ranges[-1][1] == 16
+    renders = tmp_path / "renders"
+    result = runner.invoke(app, ["-q", "render", str(out), "-o", str(renders), "--frames", "all", "--device", "cpu"])
+    assert result.exit_code == 0, result.output
+    report = tmp_path / "report"
+    result = runner.invoke(app, ["-q", "evaluate", "--gt", str(scene), "--poses", str(out), "--render", str(renders / "render.h5"), "-o", str(report)])
+    assert result.exit_code == 0, result.output
+    methods = json.loads((report / "metrics.json").read_text())["methods"]
+    assert methods[0]["results"]["ate"] is not None and methods[1]["results"]["psnr"] > 10
+
+
+def test_resume_continues_from_the_last_closed_field_and_matches(pipeline, tmp_path, monkeypatch):
+    scene, root = pipeline
+    args = ["-q", "fit", str(scene), "--track", str(root / "track.h5"), "--depth", str(root / "depth.h5"), *TINY_FIT]
+    full = tmp_path / "full.h5"
+    assert runner.invoke(app, [*args, "-o", str(full)]).exit_code == 0
+    part = tmp_path / "part.h5"
+    opened = {"count": 0}
+    original = IncrementalFit._open
+
+    def interrupt_on_second_field(self, *a, **k):
+        opened["count"] += 1
+        if opened["count"] == 2:
+            raise KeyboardInterrupt
+        return original(self, *a, **k)
+
+    monkeypatch.setattr(incremental_module.IncrementalFit, "_open", interrupt_on_second_field)
+    result = runner.invoke(app, [*args, "-o", str(part)])
+    assert result.exit_code == 130 and not part.exists()
+    with h5py.File(part.with_name(part.name + ".tmp")) as f:
+        assert list(f["fields"]) == ["000"]
+    monkeypatch.setattr(incremental_module.IncrementalFit, "_open", original)
+    result = runner.invoke(app, [*args, "-o", str(part), "--resume"])
+    assert result.exit_code == 0, result.output
+    with h5py.File(full) as a, h5py.File(part) as b:
+        assert sorted(a["fields"]) == sorted(b["fields"])
+        # Same seed, same state at the field boundary: the runs agree to float32 noise.
+        assert np.abs(a["poses/c2w"][()] - b["poses/c2w"][()]).max() < 1e-4
+        last = sorted(a["fields"])[-1]
+        pa, pb = a[f"fields/{last}/params/density_planes"][()], b[f"fields/{last}/params/density_planes"][()]
+        assert np.abs(pa - pb).max() < 1e-3
+
+
+def test_bad_input_exits_2(pipeline, tmp_path):
+    scene, root = pipeline
+    other = synth(SynthConfig(frames=6, width=48, height=36, distance=1.0, workers=1, seed=8), tmp_path / "other")
+    cases = [
+        ["fit", str(scene), "-o", str(tmp_path / "a.h5")],  # neither --track nor --poses
+        ["fit", str(scene), "--track", str(root / "track.h5"), "--poses", "gt", "-o", str(tmp_path / "b.h5")],
+        ["fit", str(other), "--track", str(root / "track.h5"), "-o", str(tmp_path / "c.h5")],  # a track of other frames
+        ["fit", str(scene), "--track", str(root / "depth.h5"), "-o", str(tmp_path / "d.h5")],  # not a track
+    ]
+    for args in cases:
+        result = runner.invoke(app, ["-q", *args, *TINY_FIT])
+        assert result.exit_code == 2, (args, result.output)
+        assert result.output.strip().startswith("error:") and len(result.output.strip().splitlines()) == 1
