@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO   ?= demo
 
-.PHONY: install test demo bench clean
+.PHONY: install test demo bench bench-incremental clean
 
 install: $(STAMP)
 
@@ -39,6 +39,10 @@ bench: install
 	$(BIN)/python benchmarks/colmap_baseline.py
 	$(BIN)/python benchmarks/depth.py
 	$(BIN)/python benchmarks/track.py
+	$(BIN)/python benchmarks/fit.py
+
+bench-incremental: install
+	$(BIN)/python benchmarks/incremental.py
 
 clean:
 	rm -rf $(DEMO) .pytest_cache

@@ -285,9 +285,9 @@ def fit(
     depth: Optional[Path] = typer.Option(None, help="Depth artifact of the same frames: guides samples and the depth loss."),
     resume: bool = typer.Option(False, help="Incremental: continue an interrupted run (OUT.tmp) from its last closed field."),
     iters: int = typer.Option(1000, help="Fixed poses: optimiser steps."),
-    init_iters: int = typer.Option(200, help="Incremental: steps on a new field's first frames."),
-    iters_per_frame: int = typer.Option(60, help="Incremental: joint steps after each appended frame."),
-    refine_iters: int = typer.Option(150, help="Incremental: steps refining a window before its field freezes."),
+    init_iters: int = typer.Option(100, help="Incremental: steps on a new field's first frames."),
+    iters_per_frame: int = typer.Option(30, help="Incremental: joint steps after each appended frame."),
+    refine_iters: int = typer.Option(100, help="Incremental: steps refining a window before its field freezes."),
     max_drift: float = typer.Option(1.0, help="Incremental: open a new field when the camera is this far from the centre (field units)."),
     max_window: int = typer.Option(30, help="Incremental: ... or when the window holds this many frames."),
     overlap: int = typer.Option(5, help="Incremental: frames a new field keeps from the previous one."),
@@ -337,13 +337,14 @@ def render(
     chunk: int = typer.Option(4096, help="Rays rendered at once."),
     video: Optional[Path] = typer.Option(None, help="Also write the views as a video (e.g. out.mp4)."),
     fps: float = typer.Option(10.0, help="Frame rate of --video."),
+    path: Optional[str] = typer.Option(None, help="smooth: a spline-like smoothed novel path through all cameras (pair with --video)."),
     device: str = typer.Option("auto", help="auto | cpu | cuda."),
 ) -> None:
-    """Render images, depth maps and a video from a fit artifact."""
+    """Render images, depth maps and a video from a fit artifact (each view by its nearest field, blended at switches)."""
     from stages.common.frames import parse_size
     from stages.render.run import RenderConfig, run
 
-    config = RenderConfig(frames=frames, size=parse_size(size), chunk=chunk, device=device, fps=fps)
+    config = RenderConfig(frames=frames, size=parse_size(size), chunk=chunk, device=device, fps=fps, path=path)
     typer.echo(str(run(config, fit, out, poses=poses, video=video)))
 
 

@@ -60,9 +60,9 @@ class IncrementalSpec:
     """
 
     init_frames: int = 5
-    init_iters: int = 200
-    iters_per_frame: int = 60
-    refine_iters: int = 150
+    init_iters: int = 100
+    iters_per_frame: int = 30
+    refine_iters: int = 100
     max_drift: float = 1.0
     max_window: int = 30
     overlap: int = 5
@@ -228,6 +228,8 @@ class IncrementalFit:
     def _steps(self, trainer: FieldTrainer, window: list[int], count: int, recent: list[int]) -> None:
         """``count`` joint steps: the field, and the open poses of the window (not frozen, not held out)."""
         train_frames = [k for k in window if not self.test[k]]
+        if not train_frames:  # a window of held-out frames only has nothing to learn from
+            return
         fixed = torch.from_numpy(self.frozen | self.test).to(self.device)
         pose_opt = self._pose_opt
         for _ in range(count):

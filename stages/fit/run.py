@@ -184,7 +184,10 @@ def _read_inputs(frames: FrameSet, frames_path: Path, poses: Path | str, depth: 
             c2w = read_array(f, "poses/c2w")
             registered = read_array(f, "poses/registered").astype(bool)
             if "track/intrinsics" in f:
-                K = Intrinsics(*read_array(f, "track/intrinsics").tolist())
+                # The track's intrinsics are at its working size; the fit may work at another.
+                sx = frames.width / int(f["frames/intrinsics"].attrs["width"])
+                sy = frames.height / int(f["frames/intrinsics"].attrs["height"])
+                K = Intrinsics(*read_array(f, "track/intrinsics").tolist()).scaled(sx, sy)
             source = f"track:{f['track'].attrs.get('method', '?')}"
         refs.append(InputRef.of(poses))
         if not registered.all():

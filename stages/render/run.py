@@ -47,6 +47,8 @@ class RenderConfig:
         chunk: rays rendered at once (memory against speed).
         device: ``auto``, ``cpu`` or ``cuda``.
         fps: frame rate of ``--video``.
+        path: ``smooth``: render a smoothed path through all the fit's cameras instead of its frames.
+        path_sigma: smoothing of that path, in frames (Gaussian).
     """
 
     frames: str = "test"
@@ -54,6 +56,8 @@ class RenderConfig:
     chunk: int = 4096
     device: str = "auto"
     fps: float = 10.0
+    path: str | None = None
+    path_sigma: float = 3.0
 
 
 @dataclass
@@ -113,7 +117,9 @@ def run(config: RenderConfig, fit: Path, out: Path, poses: Path | None = None, v
         raise DpsrInputError(f"--chunk must be at least 1, got {config.chunk}")
     device = resolve_device(config.device)
     scene = read_scene(fit, device)
-    views = _views(scene, config.frames, poses)
+    if config.path not in (None, "smooth"):
+        raise DpsrInputError(f"--path must be smooth, got {config.path!r}")
+    views = smooth_path(scene.c2w, config.path_sigma) if config.path == "smooth" else _views(scene, config.frames, poses)
     if not views.names:
         raise DpsrInputError(f"--frames {config.frames} selects no frame of {Path(fit).name} (it holds {len(scene.names)}, {int(scene.test.sum())} held out)")
     width, height = config.size or (scene.width, scene.height)
@@ -166,6 +172,25 @@ def _views(scene: Scene, selection: str, poses: Path | None) -> Views:
     keep = {"train": ~scene.test, "test": scene.test, "all": np.ones_like(scene.test)}[selection]
     idx = np.nonzero(keep)[0]
     return Views([scene.names[i] for i in idx], scene.c2w[idx], [scene.sha1[i] for i in idx])
+
+
+def smooth_path(c2w: np.ndarray, sigma: float) -> Views:
+    """A novel path through every camera: positions and rotations smoothed by a Gaussian over frames.
+
+    Rotations are averaged as matrices and projected back onto SO(3) (the chordal mean), which is exact
+    enough for the small angles between neighbouring frames.
+    """
+    n = len(c2w)
+    offsets = np.arange(-int(3 * sigma), int(3 * sigma) + 1)
+    weights = np.exp(-0.5 * (offsets / max(sigma, 1e-6)) ** 2)
+    out = np.repeat(np.eye(4)[None], n, 0)
+    for k in range(n):
+        idx = np.clip(k + offsets, 0, n - 1)
+        w = weights / weights.sum()
+        out[k, :3, 3] = (w[:, None] * c2w[idx, :3, 3]).sum(0)
+        u, _, vt = np.linalg.svd((w[:, None, None] * c2w[idx, :3, :3]).sum(0))
+        out[k, :3, :3] = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
+    return Views([f"path_{k:05d}" for k in range(n)], out, [""] * n)
 
 
 def colour_depth(depth: np.ndarray) -> np.ndarray:

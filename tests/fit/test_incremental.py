@@ -164,3 +164,32 @@ def test_bad_input_exits_2(pipeline, tmp_path):
         result = runner.invoke(app, ["-q", *args, *TINY_FIT])
         assert result.exit_code == 2, (args, result.output)
         assert result.output.strip().startswith("error:") and len(result.output.strip().splitlines()) == 1
+
+
+def test_field_blending_ramps_to_half_at_the_switch_and_the_smooth_path_is_smooth():
+    from stages.render.run import field_weights, smooth_path
+
+    centres = np.array([[0.0, 0, 0], [2.0, 0, 0]])
+    assert field_weights(centres, np.array([0.2, 0, 0])) == [(0, 1.0)]
+    mid = field_weights(centres, np.array([1.0, 0, 0]))
+    assert [k for k, _ in mid] == [0, 1] or [k for k, _ in mid] == [1, 0]
+    assert all(abs(w - 0.5) < 1e-9 for _, w in mid)
+    left, right = field_weights(centres, np.array([0.999, 0, 0])), field_weights(centres, np.array([1.001, 0, 0]))
+    assert abs(dict(left)[0] - dict(right)[0]) < 0.01  # continuous across the switch
+    rng = np.random.default_rng(0)
+    c2w = np.repeat(np.eye(4)[None], 40, 0)
+    c2w[:, 0, 3] = np.arange(40) * 0.1 + rng.normal(0, 0.02, 40)
+    views = smooth_path(c2w, 3.0)
+    R = views.c2w[:, :3, :3]
+    assert np.allclose(R @ R.transpose(0, 2, 1), np.eye(3), atol=1e-9)
+    assert np.abs(np.diff(views.c2w[:, 0, 3], 2)).max() < np.abs(np.diff(c2w[:, 0, 3], 2)).max() / 3
+
+
+def test_track_intrinsics_follow_the_fit_working_size(pipeline, tmp_path):
+    scene, root = pipeline
+    out = tmp_path / "small.h5"
+    result = runner.invoke(app, ["-q", "fit", str(scene), "--poses", str(root / "track.h5"), "--depth", str(root / "depth.h5"),
+                                 "--size", "24x18", "--iters", "2", "-o", str(out), *TINY_FIT])
+    assert result.exit_code == 0, result.output
+    with h5py.File(root / "track.h5") as t, h5py.File(out) as f:
+        assert np.allclose(f["fit/intrinsics"][()], t["track/intrinsics"][()] * 0.5)
