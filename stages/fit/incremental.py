@@ -242,6 +242,8 @@ class IncrementalFit:
                 if p.grad is not None:
                     p.grad[fixed] = 0
             pose_opt.step()
+            if trainer.step_count % 100 == 0:
+                trim_memory()  # see trim_memory: variable-size tensors fragment the heap
 
     def _bound_reached(self, trainer: FieldTrainer, window: list[int], newest: int) -> bool:
         if self.spec.single_field:
