@@ -257,8 +257,7 @@ class IncrementalFit:
         tests = [k for k in frames if self.test[k] and not self.frozen[k]]
         if not tests or self.spec.test_pose_iters <= 0:
             return
-        optimizer = torch.optim.Adam([{"params": [self.poses.rho], "lr": self.spec.lr_translation},
-                                      {"params": [self.poses.omega], "lr": self.spec.lr_rotation}])
+        optimizer = self._pose_optimizer()
         for p in trainer.field.parameters():
             p.requires_grad_(False)
         others = torch.ones(self.n, dtype=torch.bool, device=self.device)

@@ -2,7 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import torch
+
+
+def psnr_from_mse(mse: float) -> float:
+    """PSNR in dB of colours in [0, 1] with mean squared error ``mse``."""
+    return -10 * math.log10(max(mse, 1e-10))
 
 
 def photometric_loss(rendered: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

@@ -14,7 +14,6 @@ recorded.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +32,7 @@ from ..common.geometry import Intrinsics, invert_pose
 from ..common.radiance.field import FieldSpec, VMField
 from ..common.radiance.volume import SamplingSpec, render_image
 from .incremental import ClosedField, IncrementalFit, IncrementalSpec
+from .losses import psnr_from_mse
 from .scale import prior_scales
 from .trainer import DepthAlignment, FieldTrainer, FrameStore, PoseSet, TrainSpec
 
@@ -246,7 +246,7 @@ def _test_psnr(vm: VMField, poses: PoseSet, K: Intrinsics, store: FrameStore, id
         rgb = render_image(vm, intr, c2w, store.width, store.height, sampling)["rgb"].clamp(0, 1)
         target = store.rgb[i].float().reshape(store.height, store.width, 3) / 255.0
         mse = float((rgb - target).square().mean())
-        psnrs.append(-10 * math.log10(max(mse, 1e-10)))
+        psnrs.append(psnr_from_mse(mse))
     return psnrs
 
 
@@ -384,5 +384,5 @@ def _incremental_test_psnr(f, loop: IncrementalFit, frames: FrameSet, test: np.n
             c2w = loop.poses(torch.tensor([k], device=loop.device))[0]
             rgb = render_image(vm, loop.Kt, c2w, frames.width, frames.height, sampling)["rgb"].clamp(0, 1).cpu().numpy()
             mse = float(((rgb - frames.read_float(k)) ** 2).mean())
-            psnrs.append(-10 * math.log10(max(mse, 1e-10)))
+            psnrs.append(psnr_from_mse(mse))
     return psnrs

@@ -8,7 +8,6 @@ from the field's own rendered depth as it goes.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,7 +17,7 @@ from ..common.lie_torch import se3_exp
 from ..common.radiance.field import FieldSpec, VMField, resolution_schedule
 from ..common.radiance.rays import camera_rays
 from ..common.radiance.volume import SamplingSpec, render_rays
-from .losses import normalised_depth_loss, photometric_loss
+from .losses import normalised_depth_loss, photometric_loss, psnr_from_mse
 
 
 @dataclass
@@ -246,13 +245,18 @@ class FieldTrainer:
         pixels = self.rng.integers(0, store.width * store.height, size=(len(chosen), per_frame))
         device = store.device
         index = torch.from_numpy(np.repeat(chosen, per_frame)).to(device)
-        pix = torch.from_numpy(pixels.reshape(-1)).to(device)
-        rgb = torch.cat([store.rgb[int(k)][torch.from_numpy(p).to(device)] for k, p in zip(chosen, pixels)]).float() / 255.0
+        rows = torch.from_numpy(pixels).to(device)
+        pix = rows.reshape(-1)
+
+        def gather(per_frame_values: dict[int, torch.Tensor]) -> torch.Tensor:
+            return torch.cat([per_frame_values[int(k)][row] for k, row in zip(chosen, rows)])
+
+        rgb = gather(store.rgb).float() / 255.0
         uv = torch.stack([pix % store.width, pix // store.width], -1).float() + 0.5
         batch = {"index": index, "pixel": pix, "uv": uv, "rgb": rgb, "shape": torch.tensor([len(chosen), per_frame])}
         if all(int(k) in store.prior for k in chosen):
-            batch["prior"] = torch.cat([store.prior[int(k)][torch.from_numpy(p).to(device)] for k, p in zip(chosen, pixels)])
-            batch["confidence"] = torch.cat([store.confidence[int(k)][torch.from_numpy(p).to(device)] for k, p in zip(chosen, pixels)])
+            batch["prior"] = gather(store.prior)
+            batch["confidence"] = gather(store.confidence)
         return batch
 
     def _guide(self, batch: dict[str, torch.Tensor]) -> torch.Tensor | None:
@@ -292,7 +296,7 @@ class FieldTrainer:
         out = self.render_batch(batch)
         photo = photometric_loss(out["rgb"], batch["rgb"])
         loss = spec.photometric_weight * photo
-        losses = {"photometric": float(photo.detach()), "psnr": -10 * math.log10(max(float(photo.detach()), 1e-10))}
+        losses = {"photometric": float(photo.detach()), "psnr": psnr_from_mse(float(photo.detach()))}
         rendered_inv = 1 / out["depth"].clamp_min(1e-6)
         if "prior" in batch:
             shape = tuple(batch["shape"].tolist())
