@@ -4,7 +4,9 @@ Views are the fit's own frames (``--frames train|test|all``) or arbitrary poses 
 TUM or transforms.json, in the fit's world frame). Each view is rendered by the field whose centre is
 nearest its camera; where two fields are nearly as close, their colours and depths are blended with a
 weight that ramps from 0 (the nearer field alone) to 1/2 (equidistant), so a video crossing the switch
-does not jump.
+does not jump. A fit frame chooses only among the fields that were trained with it (a held-out frame: the
+field its pose was optimised against, the first that covers it), as LocalRF evaluates: another field has
+seen that stretch of the scene from farther away, if at all.
 """
 
 from __future__ import annotations
@@ -65,6 +67,7 @@ class Views:
     names: list[str]
     c2w: np.ndarray
     sha1: list[str]  # content hash of the frame each view reproduces; empty for arbitrary poses
+    frames: list[int] | None = None  # the fit frame each view reproduces; None for arbitrary poses
 
 
 @dataclass
@@ -80,6 +83,16 @@ class Scene:
     c2w: np.ndarray
     test: np.ndarray
     sha1: list[str]
+    ranges: np.ndarray  # [F, 2] half-open frame range of each field
+
+    def candidates(self, frame: int | None) -> list[int]:
+        """Fields that may render fit frame ``frame`` (every field for an arbitrary pose)."""
+        if frame is None:
+            return list(range(len(self.fields)))
+        covering = [k for k, (lo, hi) in enumerate(self.ranges) if lo <= frame < hi]
+        if not covering:
+            return list(range(len(self.fields)))
+        return covering[:1] if self.test[frame] else covering
 
 
 def read_scene(path: Path, device: str = "cpu") -> Scene:
@@ -88,13 +101,14 @@ def read_scene(path: Path, device: str = "cpu") -> Scene:
         if "fields" not in f or not len(f["fields"]):
             raise DpsrInputError(f"{Path(path).name} holds no field")
         fields = [VMField.read(f["fields"][key], device) for key in sorted(f["fields"])]
+        ranges = np.array([f["fields"][key].attrs["frame_range"] for key in sorted(f["fields"])], np.int64).reshape(-1, 2)
         sampling = SamplingSpec(**json.loads(f.attrs["config"])["sampling"])
         K = Intrinsics(*read_array(f, "fit/intrinsics").tolist())
         width, height = int(f["frames/intrinsics"].attrs["width"]), int(f["frames/intrinsics"].attrs["height"])
         c2w = read_array(f, "poses/c2w")
         test = read_array(f, "fit/test").astype(bool)
         sha1 = [h.decode() if isinstance(h, bytes) else str(h) for h in f["frames/sha1"][()]]
-    return Scene(fields, sampling, K, width, height, header.frame_names, c2w, test, sha1)
+    return Scene(fields, sampling, K, width, height, header.frame_names, c2w, test, sha1, ranges)
 
 
 def field_weights(centres: np.ndarray, position: np.ndarray) -> list[tuple[int, float]]:
@@ -134,7 +148,9 @@ def run(config: RenderConfig, fit: Path, out: Path, poses: Path | None = None, v
     for i in progress.track(range(n), "render"):
         c2w = torch.as_tensor(views.c2w[i], dtype=torch.float32, device=device)
         colour = np.zeros((height, width, 3), np.float32)
-        for k, w in field_weights(centres, views.c2w[i][:3, 3]):
+        candidates = scene.candidates(None if views.frames is None else views.frames[i])
+        for j, w in field_weights(centres[candidates], views.c2w[i][:3, 3]):
+            k = candidates[j]
             out_k = render_image(scene.fields[k], intr, c2w, width, height, scene.sampling, config.chunk)
             colour += w * out_k["rgb"].clamp(0, 1).cpu().numpy()
             depth[i] += w * out_k["depth"].cpu().numpy()
@@ -171,7 +187,7 @@ def _views(scene: Scene, selection: str, poses: Path | None) -> Views:
         return Views(names, truth.c2w, [""] * len(names))
     keep = {"train": ~scene.test, "test": scene.test, "all": np.ones_like(scene.test)}[selection]
     idx = np.nonzero(keep)[0]
-    return Views([scene.names[i] for i in idx], scene.c2w[idx], [scene.sha1[i] for i in idx])
+    return Views([scene.names[i] for i in idx], scene.c2w[idx], [scene.sha1[i] for i in idx], idx.tolist())
 
 
 def smooth_path(c2w: np.ndarray, sigma: float) -> Views:

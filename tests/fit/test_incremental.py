@@ -193,3 +193,17 @@ def test_track_intrinsics_follow_the_fit_working_size(pipeline, tmp_path):
     assert result.exit_code == 0, result.output
     with h5py.File(root / "track.h5") as t, h5py.File(out) as f:
         assert np.allclose(f["fit/intrinsics"][()], t["track/intrinsics"][()] * 0.5)
+
+
+def test_a_fit_frame_is_rendered_only_by_the_fields_trained_with_it():
+    from stages.render.run import Scene
+
+    test = np.zeros(20, bool)
+    test[[0, 8, 10]] = True
+    scene = Scene(fields=[None, None, None], sampling=None, intrinsics=None, width=8, height=6, names=[], c2w=np.zeros((20, 4, 4)),
+                  test=test, sha1=[], ranges=np.array([[0, 10], [6, 15], [11, 20]]))
+    assert scene.candidates(3) == [0]
+    assert scene.candidates(7) == [0, 1]  # a train frame in the overlap: either field, by distance
+    assert scene.candidates(8) == [0]  # a held-out frame in the overlap: the field its pose was fitted to
+    assert scene.candidates(16) == [2]
+    assert scene.candidates(None) == [0, 1, 2]  # an arbitrary pose: every field
