@@ -84,11 +84,18 @@ def read_render(path: Path) -> RenderedViews:
 
 
 def read_depth(path: Path) -> DepthPrediction:
-    """Inverse depth from a depth artifact (``/depth/inv_depth``)."""
+    """Inverse depth from a depth artifact (``/depth/inv_depth``) or a fit artifact's ``/fit/refined_depth``."""
     path = Path(path)
-    with open_artifact(path, "depth") as (f, header):
-        inv = read_array(f, "depth/inv_depth").astype(np.float32)
-        method = str(f["depth"].attrs.get("model", "depth"))
+    with open_artifact(path, ("depth", "fit")) as (f, header):
+        if header.stage == "fit":
+            if "fit/refined_depth" not in f:
+                raise DpsrInputError(f"{path.name} holds no refined depth (only an incremental fit, --track, stores it)")
+            z = read_array(f, "fit/refined_depth").astype(np.float32)
+            inv = np.where(z > 0, 1.0 / np.maximum(z, 1e-9), 0.0).astype(np.float32)
+            method = "fit refined"
+        else:
+            inv = read_array(f, "depth/inv_depth").astype(np.float32)
+            method = str(f["depth"].attrs.get("model", "depth"))
     if inv.ndim != 3 or len(inv) != len(header.frame_names):
-        raise DpsrInputError(f"{path.name}: /depth/inv_depth has shape {inv.shape}, expected [{len(header.frame_names)}, H, W]")
+        raise DpsrInputError(f"{path.name}: depth has shape {inv.shape}, expected [{len(header.frame_names)}, H, W]")
     return DepthPrediction(method, path, header.frame_names, inv)

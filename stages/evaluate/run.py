@@ -8,6 +8,7 @@ report folder), and otherwise runs the track stage's public ``run`` with ``metho
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -55,7 +56,7 @@ def run(
     out: Path,
     *,
     poses: Path | None = None,
-    depth: Path | None = None,
+    depth: Path | Sequence[Path] | None = None,
     colmap: Path | None = None,
     frames: Path | None = None,
     render: Path | None = None,
@@ -63,8 +64,10 @@ def run(
     """Evaluate the given inputs and write a report folder; return its path.
 
     Views (``render``) are compared with the frames of the same names, read from ``frames`` or else ``gt``
-    at the rendering's size.
+    at the rendering's size. ``depth`` is one or more depth artifacts or incremental fit artifacts (their
+    refined depth), each scored as its own row.
     """
+    depths = [] if depth is None else [Path(depth)] if isinstance(depth, (str, Path)) else [Path(d) for d in depth]
     if gt is None:
         raise DpsrInputError("--gt is required: a TUM RGB-D folder, a dpsr synthetic scene, a transforms.json, a COLMAP model or a TUM trajectory")
     if config.align not in ALIGNMENTS:
@@ -72,7 +75,7 @@ def run(
     unknown = [a for a in config.against if a not in AGAINST]
     if unknown:
         raise DpsrInputError(f"--against must be one of {', '.join(AGAINST)}, got {unknown[0]!r}")
-    if poses is None and depth is None and render is None and not config.against:
+    if poses is None and not depths and render is None and not config.against:
         raise DpsrInputError("nothing to evaluate: give --poses, --depth, --render or --against colmap")
     truth = load_ground_truth(gt)
     out = Path(out)
@@ -87,8 +90,8 @@ def run(
             if estimate is not None and estimate.names and baseline.names != estimate.names:
                 raise ArtifactError(f"{Path(colmap_path).name} was computed from other frames than {Path(estimate.source).name}")
             reports.append(_pose_report(baseline, truth, config, method="COLMAP baseline"))
-    if depth is not None:
-        reports.append(_depth_report(depth, truth, config))
+    for path in depths:
+        reports.append(_depth_report(path, truth, config))
     if render is not None:
         reports.append(_views_report(render, Path(frames or gt), config))
     write_report(out, reports, str(gt))

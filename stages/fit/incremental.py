@@ -61,6 +61,8 @@ class IncrementalSpec:
         flow_pixels: rays per step that enter the flow losses (a subset of the batch).
         fba_points: points per frame pair in L_FBA.
         single_field: never open a second field (the paper's "w/o ISR").
+        refine_poses: refine the train poses jointly with the fields; off keeps the track's poses (held-out
+            poses are still fitted to their frozen field).
         test_pose_iters: steps optimising each held-out pose against its frozen field.
     """
 
@@ -80,6 +82,7 @@ class IncrementalSpec:
     flow_pixels: int = 512
     fba_points: int = 64
     single_field: bool = False
+    refine_poses: bool = True
     test_pose_iters: int = 40
 
 
@@ -155,12 +158,18 @@ class IncrementalFit:
 
     # ------------------------------------------------------------------------------------------- poses
     def _init_pose(self, k: int) -> None:
-        """Refined previous pose composed with the tracker's relative motion (identity for frame 0)."""
+        """The last train frame's refined pose composed with the tracker's relative motions since (identity
+        for frame 0). Held-out poses are skipped: they are fitted to a frozen field and must not steer training."""
         if k == 0:
             self.poses.set(0, np.eye(4))
         else:
-            previous = self.poses.matrices_of([k - 1])[0]
-            self.poses.set(k, previous @ invert_pose(self.relative[k]))
+            anchor = k - 1
+            while anchor > 0 and self.test[anchor]:
+                anchor -= 1
+            c2w = self.poses.matrices_of([anchor])[0]
+            for j in range(anchor + 1, k + 1):
+                c2w = c2w @ invert_pose(self.relative[j])
+            self.poses.set(k, c2w)
         self.posed[k] = True
 
     def _pose_optimizer(self) -> torch.optim.Optimizer:
@@ -235,7 +244,7 @@ class IncrementalFit:
         train_frames = [k for k in window if not self.test[k]]
         if not train_frames:  # a window of held-out frames only has nothing to learn from
             return
-        fixed = torch.from_numpy(self.frozen | self.test).to(self.device)
+        fixed = torch.from_numpy(self.frozen | self.test | (not self.spec.refine_poses)).to(self.device)
         pose_opt = self._pose_opt
         for _ in range(count):
             scale = self.spec.pose_lr_decay ** min(trainer.step_count / max(self._life, 1), 1.0)

@@ -56,6 +56,7 @@ class FitConfig:
         radius: world units per field unit; 0 = from the camera path and the scene depth.
         device: ``auto``, ``cpu`` or ``cuda``.
         seed: random seed (initialisation and ray selection).
+        preset: the named schedule (:mod:`.presets`) the options started from.
     """
 
     frames: FrameOptions = field(default_factory=FrameOptions)
@@ -67,6 +68,7 @@ class FitConfig:
     radius: float = 0.0
     device: str = "auto"
     seed: int = 0
+    preset: str = "default"
 
 
 @dataclass

@@ -113,10 +113,13 @@ def test_end_to_end_depth_track_fit_render_evaluate(pipeline, tmp_path):
     result = runner.invoke(app, ["-q", "render", str(out), "-o", str(renders), "--frames", "all", "--device", "cpu"])
     assert result.exit_code == 0, result.output
     report = tmp_path / "report"
-    result = runner.invoke(app, ["-q", "evaluate", "--gt", str(scene), "--poses", str(out), "--render", str(renders / "render.h5"), "-o", str(report)])
+    result = runner.invoke(app, ["-q", "evaluate", "--gt", str(scene), "--poses", str(out), "--render", str(renders / "render.h5"),
+                                 "--depth", str(root / "depth.h5"), "--depth", str(out), "-o", str(report)])
     assert result.exit_code == 0, result.output
     methods = json.loads((report / "metrics.json").read_text())["methods"]
-    assert methods[0]["results"]["ate"] is not None and methods[1]["results"]["psnr"] > 10
+    assert methods[0]["results"]["ate"] is not None and methods[-1]["results"]["psnr"] > 10
+    prior, refined = (m for m in methods if m["method_name"].startswith("depth:"))
+    assert refined["method_name"] == "depth: fit refined" and prior["inputs"]["depth"] != refined["inputs"]["depth"]
 
 
 def test_resume_continues_from_the_last_closed_field_and_matches(pipeline, tmp_path, monkeypatch):
@@ -207,3 +210,29 @@ def test_a_fit_frame_is_rendered_only_by_the_fields_trained_with_it():
     assert scene.candidates(8) == [0]  # a held-out frame in the overlap: the field its pose was fitted to
     assert scene.candidates(16) == [2]
     assert scene.candidates(None) == [0, 1, 2]  # an arbitrary pose: every field
+
+
+def test_presets_set_the_schedule_and_explicit_options_override_them(pipeline, tmp_path):
+    from stages.common.errors import DpsrInputError
+    from stages.fit.presets import fit_preset
+
+    fast, default, quality = fit_preset("fast"), fit_preset("default"), fit_preset("quality")
+    assert fast.incremental.iters_per_frame < default.incremental.iters_per_frame < quality.incremental.iters_per_frame == 600
+    assert fast.train.rays < default.train.rays and (quality.train.start_res, quality.train.final_res) == (64, 640)
+    with pytest.raises(DpsrInputError):
+        fit_preset("slow")
+    scene, root = pipeline
+    out = tmp_path / "fast.h5"
+    args = ["-q", "fit", str(scene), "--track", str(root / "track.h5"), "--depth", str(root / "depth.h5"), "--preset", "fast",
+            "--iters-per-frame", "2", "--final-res", "24", "--max-window", "8", "--holdout", "5", "--device", "cpu", "--freeze-poses", "-o", str(out)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    with h5py.File(out) as f, h5py.File(root / "track.h5") as t:
+        config = json.loads(f.attrs["config"])
+        assert config["preset"] == "fast" and config["incremental"]["iters_per_frame"] == 2  # the option wins
+        assert config["train"]["rays"] == fast.train.rays and config["incremental"]["refine_poses"] is False
+        # Frozen poses: every train frame keeps the track's pose; held-out poses are fitted to their field.
+        train = ~f["fit/test"][()].astype(bool)
+        assert np.abs(f["poses/c2w"][()][train] - t["poses/c2w"][()][train]).max() < 1e-4
+    result = runner.invoke(app, ["-q", "fit", str(scene), "--track", str(root / "track.h5"), "--preset", "slow", "-o", str(tmp_path / "x.h5")])
+    assert result.exit_code == 2 and "--preset must be one of" in result.output
