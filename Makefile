@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DEMO   ?= demo
 
-.PHONY: install test demo bench bench-incremental clean
+.PHONY: install test demo bench bench-ablation-default clean
 
 install: $(STAMP)
 
@@ -20,19 +20,21 @@ $(STAMP): pyproject.toml requirements/constraints.txt
 test: install
 	$(BIN)/python -m pytest -q
 
-# A 30 m walk down a synthetic corridor: the geometric depth prior, FBA tracking, the COLMAP baseline, the report.
-demo: install
-	$(BIN)/dpsr synth $(DEMO)/corridor --scene corridor --frames 150 --size 320x240 --distance 30 --overwrite
-	$(BIN)/dpsr info $(DEMO)/corridor --gt $(DEMO)/corridor
-	$(BIN)/dpsr depth $(DEMO)/corridor -o $(DEMO)/depth.h5 --overwrite
-	$(BIN)/dpsr track $(DEMO)/corridor --depth $(DEMO)/depth.h5 -o $(DEMO)/track.h5 --export-tum $(DEMO)/track.txt
-	$(BIN)/dpsr track $(DEMO)/corridor --method colmap -o $(DEMO)/colmap.h5
-	$(BIN)/dpsr evaluate --gt $(DEMO)/corridor --poses $(DEMO)/track.h5 --against colmap --colmap $(DEMO)/colmap.h5 --depth $(DEMO)/depth.h5 -o $(DEMO)/report
-	@echo "demo scene:  $(DEMO)/corridor (images/, depth/, groundtruth.txt, intrinsics.json, transforms.json)"
-	@echo "depth prior: $(DEMO)/depth.h5 (dpsr info $(DEMO)/depth.h5)"
-	@echo "FBA track:   $(DEMO)/track.h5, $(DEMO)/track.txt (TUM)"
-	@echo "COLMAP:      $(DEMO)/colmap.h5 (dpsr info $(DEMO)/colmap.h5)"
-	@echo "report:      $(DEMO)/report/report.md, metrics.json, trajectory.png"
+# The newcomer's first command: a synthetic corridor through the whole pipeline (examples/Makefile) with the
+# fast preset (depth prior, FBA track, COLMAP baseline, incremental fit, renders, video, report).
+DEMO_SCENE = --frames $(DEMO_FRAMES) --size 320x240 --distance $(DEMO_METRES) --seed 0
+DEMO_FRAMES ?= 100
+DEMO_METRES ?= 20
+
+$(DEMO)/corridor:
+	$(BIN)/dpsr synth $@ --scene corridor $(DEMO_SCENE)
+
+demo: install $(DEMO)/corridor
+	$(MAKE) --no-print-directory -C examples SCENE=$(CURDIR)/$(DEMO)/corridor OUT=$(CURDIR)/$(DEMO)/out DPSR=$(CURDIR)/$(BIN)/dpsr PRESET=fast DEVICE=cpu
+	@echo "scene:    $(DEMO)/corridor (images/, depth/, groundtruth.txt, intrinsics.json)"
+	@echo "stages:   $(DEMO)/out/depth.h5, track.h5 (+ track.txt, TUM), colmap.h5, fit.h5 (dpsr info FILE)"
+	@echo "renders:  $(DEMO)/out/render/rgb/*.png, depth/*.png (held-out views); video $(DEMO)/out/path.mp4 (smoothed path)"
+	@echo "report:   $(DEMO)/out/report/report.md, metrics.json, trajectory.png"
 
 bench: install
 	$(BIN)/python benchmarks/synth_speed.py
@@ -40,9 +42,11 @@ bench: install
 	$(BIN)/python benchmarks/depth.py
 	$(BIN)/python benchmarks/track.py
 	$(BIN)/python benchmarks/fit.py
+	$(BIN)/python benchmarks/ablation.py --preset fast
 
-bench-incremental: install
-	$(BIN)/python benchmarks/incremental.py
+# The ablation at the CPU default schedule: hours on 2 cores.
+bench-ablation-default: install
+	$(BIN)/python benchmarks/ablation.py --preset default
 
 clean:
 	rm -rf $(DEMO) .pytest_cache

@@ -305,7 +305,9 @@ def _run_incremental(config: FitConfig, frames_path: Path, out: Path, track: Pat
             f["poses/c2w"][...] = np.where(loop.posed[:, None, None], loop.poses.matrices(), np.eye(4))
             f["fit/posed"][...] = loop.posed
             f["fit/depth_alignment"][...] = np.nan_to_num(alignment.scale_shift, nan=0.0)
-            for k, d in loop.refined_depth(trainer, closed.frames).items():
+            # A frame in an overlap keeps the depth of its first field, the one its pose was refined with.
+            fresh = [k for k in closed.frames if not f["fit/refined_depth"][k].any()]
+            for k, d in loop.refined_depth(trainer, fresh).items():
                 f["fit/refined_depth"][k] = d.astype(np.float16)
             f["fit"].attrs["wall_s"] = elapsed + time.perf_counter() - start
             f.flush()
@@ -356,7 +358,7 @@ def _create_incremental_layout(f, n: int, frames: FrameSet, K: Intrinsics, test:
     g.create_dataset("test", data=test).attrs["meaning"] = f"held out of photometric supervision: every {holdout}-th frame, frame 0 included"
     g.create_dataset("depth_alignment", data=np.zeros((n, 2))).attrs["meaning"] = "a, b: inverse depth in world units = a * prior + b"
     rd = g.create_dataset("refined_depth", shape=(n, frames.height, frames.width), dtype=np.float16, chunks=(1, frames.height, frames.width), compression="gzip")
-    rd.attrs["units"] = "z-depth, world (track) units, rendered by the frame's field"
+    rd.attrs["units"] = "z-depth, world (track) units, rendered by the first field that covers the frame"
 
 
 def _restore(f, loop: IncrementalFit) -> tuple[int, list[int]]:

@@ -1,0 +1,76 @@
+# dpsr as a Makefile pipeline: frames -> depth.h5 -> track.h5 -> fit.h5 -> render/ -> report/, with the
+# COLMAP baseline beside it. Each target depends on its inputs, so `make` re-runs only what changed.
+#
+#   make -C examples                       a synthetic corridor (generated once), fast preset
+#   make -C examples SCENE=/data/rgbd_dataset_freiburg2_desk OUT=out/tum
+#   make -C examples colmap-fit            the paper's "w COLMAP" row: local fields on COLMAP's fixed poses
+#   make -C examples clean
+#
+# Variables, all overridable on the command line:
+#   SCENE     frames: a folder of images, a `dpsr synth` scene or a TUM RGB-D folder
+#   GT        ground truth for the report (TUM folder, dpsr scene, transforms.json, TUM file) [SCENE]
+#   OUT       where the artifacts go
+#   PRESET    fit schedule: fast | default | quality
+#   DEVICE    auto | cpu | cuda
+#   FIT_SIZE  working size of fit and render (depth and track work at --max-side 320)
+#   SYNTH     how the default corridor is generated
+SCENE    ?= corridor
+GT       ?= $(SCENE)
+OUT      ?= out/$(notdir $(abspath $(SCENE)))
+PRESET   ?= fast
+DEVICE   ?= auto
+SEED     ?= 0
+FIT_SIZE ?= 96x72
+SYNTH    ?= --frames 60 --size 320x240 --distance 12 --seed 0
+DPSR     ?= $(if $(wildcard ../.venv/bin/dpsr),../.venv/bin/dpsr,dpsr)
+
+# The frame files (ground-truth depth maps excluded) and their folders: editing or touching a frame, or adding
+# or removing one (which changes its folder's mtime), re-runs depth and everything after it.
+FRAMES := $(shell test -d $(SCENE) && find $(SCENE) -path '*/depth' -prune -o -type f \( -iname '*.png' -o -iname '*.jpg' -o -iname '*.jpeg' \) -print | sort)
+STAMP  := $(OUT)/.frames
+
+.PHONY: all report colmap-fit clean
+all: report
+report: $(OUT)/report/metrics.json
+colmap-fit: $(OUT)/report_colmap/metrics.json
+
+corridor:
+	$(DPSR) synth corridor --scene corridor $(SYNTH)
+
+$(STAMP): $(FRAMES) $(sort $(dir $(FRAMES))) | $(SCENE)
+	@mkdir -p $(OUT)
+	@touch $@
+
+$(OUT)/depth.h5: $(STAMP)
+	$(DPSR) depth $(SCENE) --device $(DEVICE) --overwrite -o $@
+
+$(OUT)/track.h5: $(OUT)/depth.h5
+	$(DPSR) track $(SCENE) --depth $< -o $@ --export-tum $(OUT)/track.txt
+
+$(OUT)/colmap.h5: $(STAMP)
+	$(DPSR) track $(SCENE) --method colmap -o $@
+
+$(OUT)/fit.h5: $(OUT)/track.h5 $(OUT)/depth.h5
+	$(DPSR) fit $(SCENE) --track $(OUT)/track.h5 --depth $(OUT)/depth.h5 --preset $(PRESET) --size $(FIT_SIZE) --device $(DEVICE) --seed $(SEED) -o $@
+
+$(OUT)/fit_colmap.h5: $(OUT)/colmap.h5 $(OUT)/depth.h5
+	$(DPSR) fit $(SCENE) --track $(OUT)/colmap.h5 --freeze-poses --depth $(OUT)/depth.h5 --preset $(PRESET) --size $(FIT_SIZE) --device $(DEVICE) --seed $(SEED) -o $@
+
+$(OUT)/render/render.h5: $(OUT)/fit.h5
+	$(DPSR) render $< --frames test --device $(DEVICE) -o $(OUT)/render
+	$(DPSR) render $< --path smooth --device $(DEVICE) -o $(OUT)/path --video $(OUT)/path.mp4
+
+$(OUT)/render_colmap/render.h5: $(OUT)/fit_colmap.h5
+	$(DPSR) render $< --frames test --device $(DEVICE) -o $(OUT)/render_colmap
+
+$(OUT)/report/metrics.json: $(OUT)/fit.h5 $(OUT)/render/render.h5 $(OUT)/colmap.h5 $(OUT)/depth.h5
+	$(DPSR) -q evaluate --gt $(GT) --frames $(SCENE) --poses $(OUT)/fit.h5 --against colmap --colmap $(OUT)/colmap.h5 \
+	  --render $(OUT)/render/render.h5 --depth $(OUT)/depth.h5 --depth $(OUT)/fit.h5 -o $(OUT)/report
+	@cat $(OUT)/report/report.md
+
+$(OUT)/report_colmap/metrics.json: $(OUT)/fit_colmap.h5 $(OUT)/render_colmap/render.h5
+	$(DPSR) -q evaluate --gt $(GT) --frames $(SCENE) --poses $(OUT)/fit_colmap.h5 --render $(OUT)/render_colmap/render.h5 -o $(OUT)/report_colmap
+	@cat $(OUT)/report_colmap/report.md
+
+clean:
+	rm -rf $(OUT)
