@@ -1,0 +1,44 @@
+"""examples/Makefile: a tiny scene through the whole pipeline with the fast preset, re-run only as needed."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from stages.synth.run import SynthConfig
+from stages.synth.run import run as synth
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="needs GNU make")
+def test_example_makefile_runs_a_tiny_scene_and_reruns_only_what_changed(tmp_path):
+    scene = synth(SynthConfig(frames=12, width=160, height=120, distance=2.4, workers=1, seed=3), tmp_path / "scene")
+    out = tmp_path / "out"
+    make = ["make", "--no-print-directory", "-C", str(EXAMPLES), f"SCENE={scene}", f"OUT={out}", f"DPSR={sys.executable} -m dpsr_cli.main",
+            "PRESET=fast", "FIT_SIZE=48x36", "DEVICE=cpu"]
+    result = subprocess.run(make, capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    methods = {m["method_name"]: m["results"] for m in json.loads((out / "report" / "metrics.json").read_text())["methods"]}
+    fit = next(r for name, r in methods.items() if name.startswith("fit:incremental"))
+    assert fit["ate"] is not None and "COLMAP baseline" in methods
+    assert methods["views (test)"]["psnr"] > 10
+    assert {"depth: geometric", "depth: fit refined"} <= set(methods)
+    assert (out / "path.mp4").stat().st_size > 0 and (out / "track.txt").exists()
+
+    # Nothing changed: nothing to do.
+    assert subprocess.run([*make, "-q", "report"]).returncode == 0
+    # A touched frame makes depth out of date, and everything after it.
+    frame = sorted((scene / "images").iterdir())[3]
+    os.utime(frame)
+    plan = subprocess.run([*make, "-n", "report"], capture_output=True, text=True).stdout
+    for stage in ("depth", "track", "fit", "render", "evaluate"):
+        assert f"dpsr_cli.main {stage} " in plan or f"dpsr_cli.main -q {stage} " in plan, (stage, plan)
+    # Depth alone brought up to date: track and the rest remain to do, depth does not.
+    assert subprocess.run([*make, str(out / "depth.h5")], capture_output=True).returncode == 0
+    plan = subprocess.run([*make, "-n", "report"], capture_output=True, text=True).stdout
+    assert "dpsr_cli.main depth " not in plan and f"dpsr_cli.main track {scene} --depth" in plan
