@@ -136,7 +136,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="fast", choices=("fast", "default", "quality"))
     parser.add_argument("--frames", type=int, default=150, help="corridor frames (0.2 m apart)")
-    parser.add_argument("--tum", type=Path, default=ROOT.parent / "shared" / "data" / "tum_fr2_desk", help="a TUM RGB-D folder ('' to skip)")
+    parser.add_argument("--tum", default=str(ROOT.parent / "shared" / "data" / "tum_fr2_desk"), help="a TUM RGB-D folder ('' to skip)")
     parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=ROWS)
     parser.add_argument("--no-memory", action="store_true", help="skip the 50-frame peak-RSS comparison")
     parser.add_argument("--out", type=Path, default=None, help="markdown file [benchmarks/results/ablation_<preset>.md]")
@@ -156,8 +156,9 @@ def main() -> None:
         scene = tmp / "corridor"
         run(["synth", scene, "--frames", args.frames, "--size", "320x240", "--distance", 0.2 * args.frames, "--seed", "0"])
         datasets.append(Dataset(f"Synthetic corridor: {args.frames} frames, {0.2 * args.frames:.0f} m, fit at 96x72", scene, tmp / "c", "96x72", args.preset))
-        if str(args.tum) and args.tum.is_dir():
-            datasets.append(Dataset(f"TUM {args.tum.name} (real, undistorted on load), fit at 128x96", args.tum, tmp / "t", "128x96", args.preset))
+        if args.tum and Path(args.tum).is_dir():
+            tum = Path(args.tum)
+            datasets.append(Dataset(f"TUM {tum.name} (real, undistorted on load), fit at 128x96", tum, tmp / "t", "128x96", args.preset))
         full_cost = None
         for data in datasets:
             data.work.mkdir()
