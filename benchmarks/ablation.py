@@ -42,10 +42,13 @@ ROWS = ("Full", "w/o Dep.", "w/o ISR", "w/o FBA", "w COLMAP")
 def run(args: list[str]) -> tuple[float, float]:
     """Run a dpsr command; return (wall s, peak RSS MiB) of its process."""
     start = time.perf_counter()
-    proc = subprocess.Popen(DPSR + [str(a) for a in args], stdout=subprocess.DEVNULL)
-    _, status, usage = os.wait4(proc.pid, 0)
-    if status != 0:
-        raise RuntimeError(f"failed ({status}): dpsr {' '.join(str(a) for a in args)}")
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(DPSR + [str(a) for a in args], stdout=subprocess.DEVNULL, stderr=err)
+        _, status, usage = os.wait4(proc.pid, 0)
+        if status != 0:
+            err.seek(0)
+            lines = [line.strip() for line in err.read().splitlines() if line.strip()]
+            raise RuntimeError(f"`dpsr {args[0]}` failed: {lines[-1] if lines else status}")
     return time.perf_counter() - start, usage.ru_maxrss / 1024
 
 
@@ -78,13 +81,17 @@ class Dataset:
     def prepare(self) -> dict[str, dict]:
         w, s = self.work, self.scene
         run(["depth", s, "-o", w / "depth.h5"])
+        try:  # ground-truth depth is optional (a TUM folder may come without depth/)
+            run(["evaluate", "--gt", s, "--depth", w / "depth.h5", "-o", w / "rep_depth"])
+            self.prior_abs_rel = methods(w / "rep_depth")[0]["depth_median_abs_rel"]
+        except RuntimeError as exc:
+            print(f"  no depth evaluation: {exc}", file=sys.stderr)
+            self.prior_abs_rel = None
         tracks = {}
         for key, extra in (("track", []), ("track_image", ["--features", "image"])):
             wall, _ = run(["track", s, "--depth", w / "depth.h5", *extra, "-o", w / f"{key}.h5"])
-            run(["evaluate", "--gt", s, "--poses", w / f"{key}.h5", "--depth", w / "depth.h5", "-o", w / f"rep_{key}"])
+            run(["evaluate", "--gt", s, "--poses", w / f"{key}.h5", "-o", w / f"rep_{key}"])
             tracks[key] = methods(w / f"rep_{key}")[0] | {"wall": wall}
-            if key == "track":
-                self.prior_abs_rel = methods(w / f"rep_{key}")[1]["depth_median_abs_rel"]
         try:
             wall, _ = run(["track", s, "--method", "colmap", "-o", w / "colmap.h5"])
             run(["evaluate", "--gt", s, "--poses", w / "colmap.h5", "-o", w / "rep_colmap"])
@@ -107,11 +114,14 @@ class Dataset:
         out = w / f"fit_{key}.h5"
         wall, rss = run(["fit", self.scene, *args, "-o", out])
         run(["render", out, "-o", w / f"render_{key}", "--device", "cpu"])
-        run(["evaluate", "--gt", self.scene, "--poses", out, "--render", w / f"render_{key}" / "render.h5", "--depth", out, "-o", w / f"rep_{key}"])
-        poses, depth, views = methods(w / f"rep_{key}")
+        depth = ["--depth", out] if self.prior_abs_rel is not None else []
+        run(["evaluate", "--gt", self.scene, "--poses", out, "--render", w / f"render_{key}" / "render.h5", *depth, "-o", w / f"rep_{key}"])
+        found = {m["name"].split(" ")[0]: m for m in methods(w / f"rep_{key}")}
+        poses, views = found["fit:incremental"], found["views"]
+        refined = found.get("depth:", {}).get("depth_median_abs_rel")
         with h5py.File(out) as f:
             fields = int(f["fit"].attrs["n_fields"])
-        return {**poses, **views, "refined_abs_rel": depth["depth_median_abs_rel"], "wall": wall, "rss": rss, "fields": fields}
+        return {**poses, **views, "refined_abs_rel": refined, "wall": wall, "rss": rss, "fields": fields}
 
 
 def table(name: str, tracks: dict, rows: dict[str, dict | str], prior_abs_rel: float) -> list[str]:

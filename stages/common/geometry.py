@@ -133,6 +133,17 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     return np.concatenate([rho, w], -1)
 
 
+def orthonormalize(T: np.ndarray) -> np.ndarray:
+    """Poses ``[..., 4, 4]`` with each rotation projected onto SO(3) (the nearest rotation, by SVD), so that
+    long chains of products and float32 round trips stay rigid."""
+    out = np.array(T, dtype=np.float64)
+    u, _, vt = np.linalg.svd(out[..., :3, :3])
+    d = np.sign(np.linalg.det(u @ vt))
+    u[..., :, 2] *= d[..., None]
+    out[..., :3, :3] = u @ vt
+    return out
+
+
 def invert_pose(T: np.ndarray) -> np.ndarray:
     """Inverse of rigid transforms ``[..., 4, 4]`` without a general matrix inverse."""
     T = np.asarray(T, dtype=np.float64)

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..common.geometry import orthonormalize
 from ..common.lie_torch import se3_exp
 from ..common.radiance.field import FieldSpec, VMField, resolution_schedule
 from ..common.radiance.rays import camera_rays
@@ -121,14 +122,17 @@ class PoseSet(torch.nn.Module):
         self.omega[index] = 0
 
     def matrices_of(self, index: list[int]) -> np.ndarray:
-        """Current poses of frames ``index`` as float64 ``[len, 4, 4]``."""
+        """Current poses of frames ``index`` as rigid float64 ``[len, 4, 4]`` (float32 products re-orthonormalised)."""
         with torch.no_grad():
-            return self(torch.as_tensor(index, device=self.base.device)).double().cpu().numpy()
+            c2w = self(torch.as_tensor(index, device=self.base.device)).double().cpu().numpy()
+        if not np.isfinite(c2w).all():
+            bad = [index[i] for i in np.nonzero(~np.isfinite(c2w).all(axis=(1, 2)))[0][:3]]
+            raise FloatingPointError(f"pose optimisation diverged: non-finite pose for frame(s) {bad}")
+        return orthonormalize(c2w)
 
     def matrices(self) -> np.ndarray:
-        """All current poses as float64 ``[N, 4, 4]``."""
-        with torch.no_grad():
-            return self(torch.arange(len(self.base), device=self.base.device)).double().cpu().numpy()
+        """All current poses as rigid float64 ``[N, 4, 4]``."""
+        return self.matrices_of(list(range(len(self.base))))
 
 
 class DepthAlignment:

@@ -27,7 +27,7 @@ from ..common.artifacts import InputRef, create_artifact, open_artifact, read_ar
 from ..common.datasets import load_ground_truth
 from ..common.device import resolve_device
 from ..common.errors import DpsrInputError
-from ..common.geometry import Intrinsics
+from ..common.geometry import Intrinsics, orthonormalize
 from ..common.radiance.field import VMField
 from ..common.radiance.volume import SamplingSpec, render_image
 
@@ -203,10 +203,8 @@ def smooth_path(c2w: np.ndarray, sigma: float) -> Views:
     for k in range(n):
         idx = np.clip(k + offsets, 0, n - 1)
         w = weights / weights.sum()
-        out[k, :3, 3] = (w[:, None] * c2w[idx, :3, 3]).sum(0)
-        u, _, vt = np.linalg.svd((w[:, None, None] * c2w[idx, :3, :3]).sum(0))
-        out[k, :3, :3] = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
-    return Views([f"path_{k:05d}" for k in range(n)], out, [""] * n)
+        out[k, :3, :] = (w[:, None, None] * c2w[idx, :3, :]).sum(0)
+    return Views([f"path_{k:05d}" for k in range(n)], orthonormalize(out), [""] * n)
 
 
 def colour_depth(depth: np.ndarray) -> np.ndarray:

@@ -29,7 +29,7 @@ import torch
 
 from ..common import progress
 from ..common.frames import FrameSet
-from ..common.geometry import backproject, invert_pose, pixel_centres, project, so3_log, transform_points
+from ..common.geometry import backproject, invert_pose, orthonormalize, pixel_centres, project, so3_log, transform_points
 from .fba import AlignResult, LMConfig, Prepared, align, prepare, sample, select_points
 from .features import Level
 
@@ -64,17 +64,9 @@ class TrackResult:
     keyframe: np.ndarray
 
 
-def _orthonormal(T: np.ndarray) -> np.ndarray:
-    """``T`` with its rotation projected onto SO(3), so that long chains of products stay rigid."""
-    out = np.array(T, dtype=np.float64)
-    u, _, vt = np.linalg.svd(out[:3, :3])
-    out[:3, :3] = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
-    return out
-
-
 def _as_pose(T: torch.Tensor) -> np.ndarray:
     """A float32 solver pose as a rigid float64 transform."""
-    return _orthonormal(T.double().numpy())
+    return orthonormalize(T.double().numpy())
 
 
 @dataclass
@@ -165,7 +157,7 @@ class Tracker:
             velocity = relative[a]
             if prev is None:  # no usable points in a: keep moving as before
                 relative[b], converged[b] = velocity, False
-                c2w[b] = _orthonormal(c2w[a] @ invert_pose(relative[b]))
+                c2w[b] = orthonormalize(c2w[a] @ invert_pose(relative[b]))
                 prev = self.anchor(b, *scale[a])
                 continue
             best = self._align(prev, b, velocity, cfg.lm)
@@ -188,8 +180,8 @@ class Tracker:
                 refined = self._align(key, b, T_kb0, fine_only)
                 if self._good(refined) and refined.inlier_ratio >= 0.8 * best.inlier_ratio:
                     c2w_b = c2w[key.index] @ invert_pose(_as_pose(refined.T))
-            c2w[b] = _orthonormal(c2w_b)
-            relative[b] = _orthonormal(invert_pose(c2w[b]) @ c2w[a])
+            c2w[b] = orthonormalize(c2w_b)
+            relative[b] = orthonormalize(invert_pose(c2w[b]) @ c2w[a])
             converged[b], cost[b], iters[b], inliers[b] = ok, best.cost, best.iterations, best.inlier_ratio
             if ok:
                 steps.append(float(np.linalg.norm(relative[b][:3, 3])))
