@@ -311,7 +311,7 @@ def _run_incremental(config: FitConfig, frames_path: Path, out: Path, track: Pat
                 f["fit/refined_depth"][k] = d.astype(np.float16)
             f["fit"].attrs["wall_s"] = elapsed + time.perf_counter() - start
             f.flush()
-            log.info("field %d closed: frames %d-%d, centre %s", closed.index, closed.frames[0], closed.frames[-1], np.round(closed.field.centre.cpu().numpy(), 2).tolist())
+            log.info("field %d closed: frames %d-%d, centre %s", closed.index, closed.frames[0], closed.frames[-1], np.round(closed.field.centre.cpu().double().numpy(), 2).tolist())
 
         loop.run(start_field, start_window, on_close)
         n_fields = len(f["fields"])
