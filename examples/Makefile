@@ -28,6 +28,8 @@ DPSR     ?= $(if $(wildcard ../.venv/bin/dpsr),../.venv/bin/dpsr,dpsr)
 # or removing one (which changes its folder's mtime), re-runs depth and everything after it.
 FRAMES := $(shell test -d $(SCENE) && find $(SCENE) -path '*/depth' -prune -o -type f \( -iname '*.png' -o -iname '*.jpg' -o -iname '*.jpeg' \) -print | sort)
 STAMP  := $(OUT)/.frames
+# Depth is scored only where the ground truth has depth (a dpsr scene's depth/, a TUM folder's depth.txt).
+DEPTH_EVAL = $(if $(wildcard $(GT)/depth $(GT)/depth.txt),--depth $(OUT)/depth.h5 --depth $(OUT)/fit.h5)
 
 .PHONY: all report colmap-fit clean
 all: report
@@ -65,7 +67,7 @@ $(OUT)/render_colmap/render.h5: $(OUT)/fit_colmap.h5
 
 $(OUT)/report/metrics.json: $(OUT)/fit.h5 $(OUT)/render/render.h5 $(OUT)/colmap.h5 $(OUT)/depth.h5
 	$(DPSR) -q evaluate --gt $(GT) --frames $(SCENE) --poses $(OUT)/fit.h5 --against colmap --colmap $(OUT)/colmap.h5 \
-	  --render $(OUT)/render/render.h5 --depth $(OUT)/depth.h5 --depth $(OUT)/fit.h5 -o $(OUT)/report
+	  --render $(OUT)/render/render.h5 $(DEPTH_EVAL) -o $(OUT)/report
 	@cat $(OUT)/report/report.md
 
 $(OUT)/report_colmap/metrics.json: $(OUT)/fit_colmap.h5 $(OUT)/render_colmap/render.h5
