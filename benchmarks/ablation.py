@@ -76,7 +76,7 @@ class Dataset:
 
     def __init__(self, name: str, scene: Path, work: Path, size: str, preset: str) -> None:
         self.name, self.scene, self.work, self.size, self.preset = name, scene, work, size, preset
-        self.lines: list[str] = []
+        self.prior_abs_rel: float | None = None  # set by prepare() where the ground truth has depth
 
     def prepare(self) -> dict[str, dict]:
         w, s = self.work, self.scene
@@ -86,7 +86,6 @@ class Dataset:
             self.prior_abs_rel = methods(w / "rep_depth")[0]["depth_median_abs_rel"]
         except RuntimeError as exc:
             print(f"  no depth evaluation: {exc}", file=sys.stderr)
-            self.prior_abs_rel = None
         tracks = {}
         for key, extra in (("track", []), ("track_image", ["--features", "image"])):
             wall, _ = run(["track", s, "--depth", w / "depth.h5", *extra, "-o", w / f"{key}.h5"])

@@ -244,7 +244,10 @@ class IncrementalFit:
         train_frames = [k for k in window if not self.test[k]]
         if not train_frames:  # a window of held-out frames only has nothing to learn from
             return
-        fixed = torch.from_numpy(self.frozen | self.test | (not self.spec.refine_poses)).to(self.device)
+        # Without pose refinement the rays need no gradient at all, which spares the step its pose backward.
+        for p in (self.poses.rho, self.poses.omega):
+            p.requires_grad_(self.spec.refine_poses)
+        fixed = torch.from_numpy(self.frozen | self.test).to(self.device)
         pose_opt = self._pose_opt
         for _ in range(count):
             scale = self.spec.pose_lr_decay ** min(trainer.step_count / max(self._life, 1), 1.0)
@@ -274,6 +277,8 @@ class IncrementalFit:
         optimizer = self._pose_optimizer()
         for p in trainer.field.parameters():
             p.requires_grad_(False)
+        for p in (self.poses.rho, self.poses.omega):
+            p.requires_grad_(True)
         others = torch.ones(self.n, dtype=torch.bool, device=self.device)
         others[tests] = False
         for _ in range(self.spec.test_pose_iters):

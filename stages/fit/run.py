@@ -376,17 +376,17 @@ def _restore(f, loop: IncrementalFit) -> tuple[int, list[int]]:
 
 
 def _incremental_test_psnr(f, loop: IncrementalFit, frames: FrameSet, test: np.ndarray, sampling: SamplingSpec) -> list[float]:
-    """PSNR of each held-out frame rendered by the field that covers it."""
-    psnrs = []
+    """PSNR of each held-out frame (in frame order) rendered by the first field that covers it: the one its
+    pose was fitted to, as ``dpsr render`` picks it."""
+    psnrs: dict[int, float] = {}
     for key in sorted(f["fields"]):
         g = f["fields"][key]
-        covered = [int(k) for k in g.attrs["frames"] if test[int(k)]]
+        covered = [int(k) for k in g.attrs["frames"] if test[int(k)] and int(k) not in psnrs]
         if not covered:
             continue
         vm = VMField.read(g, loop.device)
         for k in covered:
             c2w = loop.poses(torch.tensor([k], device=loop.device))[0]
             rgb = render_image(vm, loop.Kt, c2w, frames.width, frames.height, sampling)["rgb"].clamp(0, 1).cpu().numpy()
-            mse = float(((rgb - frames.read_float(k)) ** 2).mean())
-            psnrs.append(psnr_from_mse(mse))
-    return psnrs
+            psnrs[k] = psnr_from_mse(float(((rgb - frames.read_float(k)) ** 2).mean()))
+    return [psnrs[k] for k in sorted(psnrs)]
