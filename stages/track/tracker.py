@@ -1,20 +1,25 @@
-"""Sequential FBA tracking: frame-to-frame and frame-to-keyframe alignment with depth-scale consistency.
+"""Sequential FBA tracking: frame-to-frame alignment refined against a local map, with depth-scale consistency.
 
-For each new frame b (previous frame a, current keyframe k):
+For each new frame b (previous frame a, last keyframe k):
 
 1. Points of a (gradient-rich, with a confident aligned depth) are aligned into b coarse to fine, from the
-   constant-velocity guess and, unless that converged cleanly, also from the identity; the lower cost wins.
-2. The result is refined against the keyframe (its own points, the two finer levels), which cuts drift; it is
-   kept when it converges at least as well.
+   constant-velocity guess. Unless that converged cleanly, two more starts are tried: the identity, and the
+   velocity guess at the two finer levels only (the coarse level can pull a good start into a wrong basin).
+   The lowest cost wins.
+2. The pose is refined at the two finer levels against a local map: a's points and the last
+   ``map_keyframes`` keyframes' points, moved into a's camera by their tracked poses, in one solve. The
+   keyframes add longer baselines and other frames' depth priors, which cuts drift; the refinement is kept
+   when it converges with at least 80 % of the pair's inlier share.
 3. b's depth prior is brought to the trajectory's scale: a robust fit ``inv = alpha * prior + beta`` against
    the inverse depths that a's points predict in b (the shift only for affine-invariant network priors,
-   ``fit_shift``). On a steady walk this keeps the scale from drifting as far as the prior's depths are right;
-   a prior that compresses far depths still drifts slowly (see the benchmark).
+   ``fit_shift``). Only a's points: the keyframes' points, seen from farther, carry the prior's depth-dependent
+   error into the fit and made the scale drift faster in the benchmark. This link-by-link fit is what limits
+   the trajectory's accuracy (benchmarks/results/track.md).
 4. Failure detection: a pair whose cost did not drop, whose inlier share is below ``min_inliers``, or whose
-   motion jumps beyond ``jump_factor`` times the recent median is flagged ``converged = False``; its pose then
-   falls back to constant velocity.
+   translation or rotation jumps beyond ``jump_factor`` times the recent median (plus a margin) is flagged
+   ``converged = False``; its pose then falls back to constant velocity.
 
-Keyframe rule: b becomes the keyframe when fewer than ``keyframe_overlap`` of the keyframe's points still
+Keyframe rule: b becomes a keyframe when fewer than ``keyframe_overlap`` of the last keyframe's points still
 project into b, or the baseline exceeds ``keyframe_baseline`` x the keyframe's median depth, or the rotation
 exceeds ``keyframe_rotation_deg``.
 """
@@ -38,7 +43,20 @@ log = logging.getLogger("dpsr")
 
 @dataclass
 class FBAConfig:
-    """Options of the FBA tracker (see the module docstring)."""
+    """Options of the FBA tracker (see the module docstring).
+
+    Attributes:
+        points: alignment points per frame.
+        lm: the solver's options.
+        min_confidence: prior confidence a point needs.
+        fit_shift: fit an inverse-depth shift as well as a scale (set for affine-invariant network priors).
+        scale_confidence: prior confidence in b that a point needs to enter the scale fit.
+        min_inliers: inlier share below which a pair is flagged.
+        jump_factor: a motion beyond this many times the recent median is flagged.
+        jump_rotation_deg: margin added to the rotation jump test, degrees.
+        map_keyframes: keyframes whose points join a's in the local-map refinement (0: a's points only).
+        keyframe_overlap, keyframe_baseline, keyframe_rotation_deg: the keyframe rule.
+    """
 
     points: int = 400
     lm: LMConfig = field(default_factory=LMConfig)
@@ -47,6 +65,8 @@ class FBAConfig:
     scale_confidence: float = 0.6
     min_inliers: float = 0.3
     jump_factor: float = 3.0
+    jump_rotation_deg: float = 3.0
+    map_keyframes: int = 1
     keyframe_overlap: float = 0.6
     keyframe_baseline: float = 0.15
     keyframe_rotation_deg: float = 10.0
@@ -67,6 +87,17 @@ class TrackResult:
 def _as_pose(T: torch.Tensor) -> np.ndarray:
     """A float32 solver pose as a rigid float64 transform."""
     return orthonormalize(T.double().numpy())
+
+
+def motion_jumps(T_ab: np.ndarray, recent: list[tuple[float, float]], median_depth: float, config: FBAConfig) -> bool:
+    """Whether a pair's motion (translation, or rotation in degrees) jumps far beyond the median of the
+    ``recent`` good pairs' motions; the margins keep a start from rest from being flagged."""
+    if not recent:
+        return False
+    step, turn = np.median(np.array(recent[-5:]), axis=0)
+    moved = float(np.linalg.norm(T_ab[:3, 3]))
+    turned = float(np.degrees(np.linalg.norm(so3_log(T_ab[:3, :3]))))
+    return moved > config.jump_factor * step + 0.02 * median_depth or turned > config.jump_factor * turn + config.jump_rotation_deg
 
 
 @dataclass
@@ -139,6 +170,18 @@ class Tracker:
     def _good(self, r: AlignResult) -> bool:
         return r.cost <= r.initial_cost and r.inlier_ratio >= self.config.min_inliers
 
+    def _local_map(self, anchors: list[_Anchor], c2w: np.ndarray, a: int) -> _Anchor:
+        """The anchors' points, expressed in frame a's camera, as one anchor: aligning it into b constrains
+        b's pose by several baselines and several depth priors at once."""
+        to_a = invert_pose(c2w[a])
+        points = [torch.tensor(transform_points(to_a @ c2w[x.index], x.points.double().numpy()), dtype=torch.float32) for x in anchors]
+        return _Anchor(
+            a, torch.cat(points), torch.cat([x.uv for x in anchors]),
+            [torch.cat(level) for level in zip(*(x.refs for x in anchors))],
+            [torch.cat(level) for level in zip(*(x.confs for x in anchors))],
+            float(np.median(torch.cat(points)[:, 2].numpy())),
+        )
+
     def run(self) -> TrackResult:
         n, cfg = len(self.frames), self.config
         c2w = np.tile(np.eye(4), (n, 1, 1))
@@ -149,9 +192,10 @@ class Tracker:
         keyframe = np.zeros(n, bool)
         keyframe[0] = True
         prev = self.anchor(0, *scale[0])
-        key = prev
-        steps: list[float] = []
-        fine_only = LMConfig(iterations=(0,) + tuple(cfg.lm.iterations[1:]), cauchy=cfg.lm.cauchy, lambda_init=cfg.lm.lambda_init, tolerance=cfg.lm.tolerance)
+        keys: list[_Anchor] = [prev] if prev is not None else []
+        steps: list[tuple[float, float]] = []  # recent good motions: translation, rotation (degrees)
+        lm = cfg.lm
+        fine_only = LMConfig(iterations=(0,) + tuple(lm.iterations[1:]), cauchy=lm.cauchy, lambda_init=lm.lambda_init, tolerance=lm.tolerance)
         for b in progress.track(range(1, n), "tracking (FBA)", total=n - 1):
             a = b - 1
             velocity = relative[a]
@@ -160,36 +204,38 @@ class Tracker:
                 c2w[b] = orthonormalize(c2w[a] @ invert_pose(relative[b]))
                 prev = self.anchor(b, *scale[a])
                 continue
-            best = self._align(prev, b, velocity, cfg.lm)
+            best = self._align(prev, b, velocity, lm)
             if not (self._good(best) and best.inlier_ratio > 0.5):
-                other = self._align(prev, b, np.eye(4), cfg.lm)
-                if other.cost < best.cost:
-                    best = other
+                # Other starts: the identity (a stop), and velocity at the fine levels only (the coarse level
+                # can pull a good start into a wrong basin).
+                for T0, config in ((np.eye(4), lm), (velocity, fine_only)):
+                    other = self._align(prev, b, T0, config)
+                    if other.cost < best.cost:
+                        best = other
             T_ab = _as_pose(best.T)
-            ok = self._good(best)
-            step = float(np.linalg.norm(T_ab[:3, 3]))
-            recent = float(np.median(steps[-5:])) if steps else None
-            if recent is not None and step > cfg.jump_factor * recent + 0.02 * prev.median_depth:
-                ok = False
+            ok = self._good(best) and not motion_jumps(T_ab, steps, prev.median_depth, cfg)
             if not ok:
                 T_ab = velocity  # a flagged pair falls back to constant velocity
-            c2w_b = c2w[a] @ invert_pose(T_ab)
-            # Refine against the keyframe when it is not the previous frame.
-            if ok and key is not None and key.index != a:
-                T_kb0 = invert_pose(c2w_b) @ c2w[key.index]
-                refined = self._align(key, b, T_kb0, fine_only)
-                if self._good(refined) and refined.inlier_ratio >= 0.8 * best.inlier_ratio:
-                    c2w_b = c2w[key.index] @ invert_pose(_as_pose(refined.T))
-            c2w[b] = orthonormalize(c2w_b)
+            # Refine against the local map: a's points and the recent keyframes', at the two finer levels.
+            others = [k for k in keys[-cfg.map_keyframes:] if k.index != a] if cfg.map_keyframes else []
+            local = self._local_map([prev] + others, c2w, a) if others else prev
+            if ok and others:
+                refined = self._align(local, b, T_ab, fine_only)
+                T_ref = _as_pose(refined.T)
+                if self._good(refined) and refined.inlier_ratio >= 0.8 * best.inlier_ratio and not motion_jumps(T_ref, steps, prev.median_depth, cfg):
+                    T_ab = T_ref
+            c2w[b] = orthonormalize(c2w[a] @ invert_pose(T_ab))
             relative[b] = orthonormalize(invert_pose(c2w[b]) @ c2w[a])
             converged[b], cost[b], iters[b], inliers[b] = ok, best.cost, best.iterations, best.inlier_ratio
             if ok:
-                steps.append(float(np.linalg.norm(relative[b][:3, 3])))
+                steps.append((float(np.linalg.norm(relative[b][:3, 3])), float(np.degrees(np.linalg.norm(so3_log(relative[b][:3, :3]))))))
             scale[b] = self._fit_scale(prev, relative[b], b, scale[a])
             prev = self.anchor(b, *scale[b])
-            if key is None or self._new_keyframe(key, c2w[key.index], c2w[b]):
-                key, keyframe[b] = prev, True
-            self._forget({b, key.index if key is not None else b})
+            if prev is not None and (not keys or self._new_keyframe(keys[-1], c2w[keys[-1].index], c2w[b])):
+                keys.append(prev)
+                keyframe[b] = True
+                keys = keys[-max(cfg.map_keyframes, 1):]
+            self._forget({b})  # anchors keep their own samples; only b's maps are needed next
         return TrackResult(c2w, relative, converged, cost, iters, inliers, scale, keyframe)
 
     def _project(self, anchor: _Anchor, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -9,12 +9,14 @@ from dpsr_cli.main import app
 from stages.common.artifacts import open_artifact
 from stages.common.datasets import read_tum_trajectory
 from stages.common.frames import FrameOptions
+from stages.common.geometry import so3_exp
 from stages.depth.run import DepthConfig
 from stages.depth.run import run as depth_run
 from stages.synth.run import SynthConfig
 from stages.synth.run import run as synth
 from stages.track.fba import LMConfig
 from stages.track.features import DEFAULT_WEIGHTS, ImagePyramid, UNetFeatures, load_unet
+from stages.track.tracker import FBAConfig, motion_jumps
 from stages.track.train import PairSource, TrainConfig, make_pair, success_rate
 from tests.conftest import write_images
 
@@ -45,6 +47,20 @@ def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features):
     report = tmp_path / "report"
     result = runner.invoke(app, ["-q", "evaluate", "--gt", str(tiny_scene), "--poses", str(out), "-o", str(report)])
     assert result.exit_code == 0, result.output
+
+
+def test_a_jump_in_translation_or_rotation_is_flagged():
+    config, recent = FBAConfig(), [(0.1, 1.0)] * 5
+    steady = np.eye(4)
+    steady[:3, :3], steady[:3, 3] = so3_exp(np.radians([0, 1.5, 0])), [0, 0, 0.12]
+    assert not motion_jumps(steady, recent, 3.0, config)
+    assert not motion_jumps(steady, [], 3.0, config)  # nothing to compare with yet
+    turned = steady.copy()
+    turned[:3, :3] = so3_exp(np.radians([0, 20, 0]))  # the translation is steady: only the rotation jumps
+    assert motion_jumps(turned, recent, 3.0, config)
+    leapt = steady.copy()
+    leapt[:3, 3] = [0, 0, 0.5]
+    assert motion_jumps(leapt, recent, 3.0, config)
 
 
 def test_shipped_weights_load_and_are_small():
