@@ -1,12 +1,13 @@
 """Tracking against ground truth: FBA (shipped weights), FBA with --features image, and COLMAP.
 
-Datasets: a 300-frame synthetic corridor walk at 160x120 (30 m, 0.1 m per frame), and a real TUM sequence
+Datasets: 300-frame synthetic corridor walks at 160x120 (30 m, 0.1 m per frame), one per ``--seeds`` value
+(different layouts, textures and walks; a single walk's ATE hinges on a few hard frames), and a real TUM sequence
 (default ../shared/data/tum_fr2_desk, 20 frames, at 320x240). FBA uses the weight-free geometric depth prior.
 Columns: ATE after Sim(3) alignment (m and % of the ground-truth path), RPE over consecutive frames
 (translation x100, rotation in degrees), frames/s of the tracking stage, and frames flagged as failed
 (FBA: converged = False; COLMAP: not registered). On the corridor, a last row runs FBA on the ground-truth
 depth (scaled to median 1 per frame, so the scale is still fitted): the tracker's accuracy without the prior's
-error.
+error. A summary gives each method's mean ATE % over the corridor seeds.
 Run: `make bench` or `.venv/bin/python benchmarks/track.py [--tum PATH]`.
 """
 
@@ -51,7 +52,8 @@ def oracle_depth(frames_path: Path, options: FrameOptions, out: Path) -> Path:
     return out
 
 
-def rows(name: str, frames: Path, work: Path, options: FrameOptions, oracle: bool = False) -> list[str]:
+def rows(name: str, frames: Path, work: Path, options: FrameOptions, oracle: bool = False) -> list[tuple[str, float, str]]:
+    """(method, ATE % of path, table row) for each method on one dataset."""
     prior = depth(DepthConfig(frames=options), frames, work / f"{name}_depth.h5")
     out = []
     runs = [
@@ -71,8 +73,8 @@ def rows(name: str, frames: Path, work: Path, options: FrameOptions, oracle: boo
             fps = n / float(t.attrs["wall_s"])
         report = evaluate(EvaluateConfig(), frames, work / f"{name}_{label[:12].replace(' ', '_')}_report", poses=artifact)
         r = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]
-        out.append(f"| {name} | {label} | {r['ate']:.4f} | {r['ate_percent_of_path']:.2f} | {r['gt_path_length_m']:.1f} | "
-                   f"{r['rpe_trans_x100']:.3f} | {r['rpe_rot_deg']:.3f} | {fps:.1f} | {failed} of {n} |")
+        out.append((label, r["ate_percent_of_path"], f"| {name} | {label} | {r['ate']:.4f} | {r['ate_percent_of_path']:.2f} | {r['gt_path_length_m']:.1f} | "
+                   f"{r['rpe_trans_x100']:.3f} | {r['rpe_rot_deg']:.3f} | {fps:.1f} | {failed} of {n} |"))
     return out
 
 
@@ -80,19 +82,29 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--tum", type=Path, default=DEFAULT_TUM)
     parser.add_argument("--frames", type=int, default=300)
+    parser.add_argument("--seeds", default="0,1,2", help="comma-separated corridor seeds")
     args = parser.parse_args()
     progress.set_enabled(False)
     print(f"cores: {os.cpu_count()}; Sim(3) alignment; ATE % of the evaluated frames' ground-truth path\n")
     print("| dataset | method | ATE (m) | ATE % path | path (m) | RPE_t x100 | RPE_r (deg) | frames/s | failed |")
     print("|---|---|---|---|---|---|---|---|---|")
+    per_method: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        scene = synth(SynthConfig(frames=args.frames, width=160, height=120, distance=args.frames * 0.1), work / "corridor")
-        for line in rows("corridor 160x120", scene, work, FrameOptions(max_side=0), oracle=True):
-            print(line, flush=True)
-        if args.tum.is_dir():
-            for line in rows("tum_fr2_desk 320x240", args.tum, work, FrameOptions(max_side=320)):
+        for seed in [int(x) for x in args.seeds.split(",")]:
+            scene = synth(SynthConfig(frames=args.frames, width=160, height=120, distance=args.frames * 0.1, seed=seed),
+                          work / f"corridor{seed}")
+            for label, ate_percent, line in rows(f"corridor seed {seed} 160x120", scene, work, FrameOptions(max_side=0), oracle=True):
+                per_method.setdefault(label, []).append(ate_percent)
                 print(line, flush=True)
+        if args.tum.is_dir():
+            for _, _, line in rows("tum_fr2_desk 320x240", args.tum, work, FrameOptions(max_side=320)):
+                print(line, flush=True)
+    print(f"\nMean ATE % of path over the corridor seeds ({args.seeds}):\n")
+    print("| method | mean ATE % | per seed |")
+    print("|---|---|---|")
+    for label, values in per_method.items():
+        print(f"| {label} | {np.mean(values):.2f} | {' / '.join(f'{v:.2f}' for v in values)} |")
 
 
 if __name__ == "__main__":
