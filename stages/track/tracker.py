@@ -106,7 +106,6 @@ class _Anchor:
 
     index: int
     points: torch.Tensor
-    uv: torch.Tensor
     refs: list[torch.Tensor]
     confs: list[torch.Tensor]
     median_depth: float
@@ -160,7 +159,7 @@ class Tracker:
         levels = self.levels(k)
         refs = [sample(l.features[0], uvt, *self.size) for l in levels]
         confs = [sample(l.confidence[0], uvt, *self.size)[:, 0] for l in levels]
-        return _Anchor(k, points, uvt, refs, confs, float(np.median(depth)))
+        return _Anchor(k, points, refs, confs, float(np.median(depth)))
 
     def _align(self, anchor: _Anchor, target: int, T0: np.ndarray, lm: LMConfig) -> AlignResult:
         with torch.no_grad():
@@ -174,12 +173,12 @@ class Tracker:
         """The anchors' points, expressed in frame a's camera, as one anchor: aligning it into b constrains
         b's pose by several baselines and several depth priors at once."""
         to_a = invert_pose(c2w[a])
-        points = [torch.tensor(transform_points(to_a @ c2w[x.index], x.points.double().numpy()), dtype=torch.float32) for x in anchors]
+        points = torch.cat([torch.tensor(transform_points(to_a @ c2w[x.index], x.points.double().numpy()), dtype=torch.float32) for x in anchors])
         return _Anchor(
-            a, torch.cat(points), torch.cat([x.uv for x in anchors]),
+            a, points,
             [torch.cat(level) for level in zip(*(x.refs for x in anchors))],
             [torch.cat(level) for level in zip(*(x.confs for x in anchors))],
-            float(np.median(torch.cat(points)[:, 2].numpy())),
+            float(points[:, 2].median()),
         )
 
     def run(self) -> TrackResult:
