@@ -27,7 +27,7 @@ exceeds ``keyframe_rotation_deg``.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -89,14 +89,18 @@ def _as_pose(T: torch.Tensor) -> np.ndarray:
     return orthonormalize(T.double().numpy())
 
 
+def motion(T: np.ndarray) -> tuple[float, float]:
+    """Size of a relative pose: translation (scene units) and rotation angle (degrees)."""
+    return float(np.linalg.norm(T[:3, 3])), float(np.degrees(np.linalg.norm(so3_log(T[:3, :3]))))
+
+
 def motion_jumps(T_ab: np.ndarray, recent: list[tuple[float, float]], median_depth: float, config: FBAConfig) -> bool:
     """Whether a pair's motion (translation, or rotation in degrees) jumps far beyond the median of the
     ``recent`` good pairs' motions; the margins keep a start from rest from being flagged."""
     if not recent:
         return False
     step, turn = np.median(np.array(recent[-5:]), axis=0)
-    moved = float(np.linalg.norm(T_ab[:3, 3]))
-    turned = float(np.degrees(np.linalg.norm(so3_log(T_ab[:3, :3]))))
+    moved, turned = motion(T_ab)
     return moved > config.jump_factor * step + 0.02 * median_depth or turned > config.jump_factor * turn + config.jump_rotation_deg
 
 
@@ -194,7 +198,7 @@ class Tracker:
         keys: list[_Anchor] = [prev] if prev is not None else []
         steps: list[tuple[float, float]] = []  # recent good motions: translation, rotation (degrees)
         lm = cfg.lm
-        fine_only = LMConfig(iterations=(0,) + tuple(lm.iterations[1:]), cauchy=lm.cauchy, lambda_init=lm.lambda_init, tolerance=lm.tolerance)
+        fine_only = replace(lm, iterations=(0,) + tuple(lm.iterations[1:]))
         for b in progress.track(range(1, n), "tracking (FBA)", total=n - 1):
             a = b - 1
             velocity = relative[a]
@@ -217,9 +221,8 @@ class Tracker:
                 T_ab = velocity  # a flagged pair falls back to constant velocity
             # Refine against the local map: a's points and the recent keyframes', at the two finer levels.
             others = [k for k in keys[-cfg.map_keyframes:] if k.index != a] if cfg.map_keyframes else []
-            local = self._local_map([prev] + others, c2w, a) if others else prev
             if ok and others:
-                refined = self._align(local, b, T_ab, fine_only)
+                refined = self._align(self._local_map([prev] + others, c2w, a), b, T_ab, fine_only)
                 T_ref = _as_pose(refined.T)
                 if self._good(refined) and refined.inlier_ratio >= 0.8 * best.inlier_ratio and not motion_jumps(T_ref, steps, prev.median_depth, cfg):
                     T_ab = T_ref
@@ -227,7 +230,7 @@ class Tracker:
             relative[b] = orthonormalize(invert_pose(c2w[b]) @ c2w[a])
             converged[b], cost[b], iters[b], inliers[b] = ok, best.cost, best.iterations, best.inlier_ratio
             if ok:
-                steps.append((float(np.linalg.norm(relative[b][:3, 3])), float(np.degrees(np.linalg.norm(so3_log(relative[b][:3, :3]))))))
+                steps.append(motion(relative[b]))
             scale[b] = self._fit_scale(prev, relative[b], b, scale[a])
             prev = self.anchor(b, *scale[b])
             if prev is not None and (not keys or self._new_keyframe(keys[-1], c2w[keys[-1].index], c2w[b])):
@@ -274,6 +277,6 @@ class Tracker:
         cfg = self.config
         T = invert_pose(c2w_b) @ c2w_key
         inside = self._project(key, T)[2].mean()
-        baseline = np.linalg.norm(T[:3, 3]) / max(key.median_depth, 1e-9)
-        rotation = np.degrees(np.linalg.norm(so3_log(T[:3, :3])))
+        moved, rotation = motion(T)
+        baseline = moved / max(key.median_depth, 1e-9)
         return inside < cfg.keyframe_overlap or baseline > cfg.keyframe_baseline or rotation > cfg.keyframe_rotation_deg
