@@ -234,6 +234,7 @@ def depth(
     batch_size: int = typer.Option(4, help="Frames per network forward pass."),
     bf16: bool = typer.Option(False, help="bfloat16 autocast for the network."),
     input_size: Optional[int] = typer.Option(None, help="Network input's shorter side [default: the model's own]."),
+    pose_rounds: int = typer.Option(0, help="geometric: rounds of multi-view pose refinement (sharper depth, slower)."),
     overwrite: bool = typer.Option(False, help="Recompute even if OUT is up to date."),
     size: Optional[str] = typer.Option(None, help=SIZE_HELP),
     max_side: int = typer.Option(320, help=MAX_SIDE_HELP),
@@ -241,10 +242,12 @@ def depth(
     fov: Optional[float] = typer.Option(None, help=FOV_HELP),
 ) -> None:
     """Compute a relative inverse-depth prior and its confidence for every frame."""
+    from stages.depth.geometric import GeometricConfig
     from stages.depth.run import DepthConfig, run
 
     config = DepthConfig(model=model, weights=weights, frames=_frame_options(size, max_side, intrinsics, fov),
-                         device=device, batch_size=batch_size, bf16=bf16, input_size=input_size)
+                         device=device, batch_size=batch_size, bf16=bf16, input_size=input_size,
+                         geometric=GeometricConfig(pose_rounds=pose_rounds))
     typer.echo(str(run(config, frames, out, overwrite=overwrite)))
 
 

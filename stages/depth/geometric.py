@@ -11,8 +11,11 @@ For each frame:
    epipolar line or behind either camera;
 4. let the views vote for a reference (a pair with a wrong pose disagrees with the others), bring every
    agreeing view's unit-baseline depths to the reference's scale, fuse them in inverse depth weighted by each
-   view's parallax, drop per-pixel outliers, fill holes by push-pull interpolation (at low confidence),
-   and normalise the frame so that its median inverse depth is 1.
+   view's parallax, drop per-pixel outliers;
+5. optionally (``pose_rounds``) refine: re-estimate each neighbour's pose by PnP against the fused depth,
+   re-triangulate and fuse again, a few rounds (multi-view consistent poses; benchmarks/depth.py);
+6. fill holes by push-pull interpolation (at low confidence), and normalise the frame so that its median
+   inverse depth is 1.
 
 The scale is arbitrary but consistent within a frame. A frame without any neighbour of enough parallax is
 flagged ``low_parallax`` and gets a flat inverse depth with zero confidence, never a triangulation of noise.
@@ -48,6 +51,8 @@ class GeometricConfig:
         flow_min_side: frames whose longer side is shorter are enlarged (by a whole factor) to reach it before
             computing flow, for sub-pixel precision on small frames.
         min_texture: structure-tensor eigenvalue (of [0, 1] intensities, Sobel 3x3) that earns full confidence.
+        pose_rounds: rounds of multi-view refinement (each neighbour's pose by PnP against the fused depth, then
+            re-triangulation and fusion); 0 keeps the two-view poses.
     """
 
     max_offset: int = 3
@@ -57,6 +62,7 @@ class GeometricConfig:
     flow_preset: str = "medium"
     flow_min_side: int = 320
     min_texture: float = 0.002
+    pose_rounds: int = 0
 
 
 @dataclass
@@ -66,6 +72,9 @@ class TwoView:
     depth: np.ndarray  # [H, W] z-depth, 0 where invalid
     confidence: np.ndarray  # [H, W] in [0, 1]
     parallax_px: float
+    R: np.ndarray  # [3, 3] with t [3] (unit length) maps frame i points to the neighbour's camera
+    t: np.ndarray
+    target: np.ndarray  # [H, W, 2] flow targets in the neighbour
 
 
 def _agreement(a: TwoView, b: TwoView, both: np.ndarray) -> float:
@@ -91,6 +100,16 @@ def _best_rotation(p1: np.ndarray, p2: np.ndarray, K: np.ndarray, rounds: int = 
         err = np.linalg.norm(b2 - b1 @ R.T, axis=1)
         keep = err <= np.quantile(err, 0.8)
     return R
+
+
+def _fuse(inv_views: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weighted mean of the views' inverse depths, after one round of outlier rejection against a first mean.
+
+    Returns the fused inverse depth, the kept views' total weight and which view pixels were kept."""
+    first = (inv_views * weights).sum(0) / np.maximum(weights.sum(0), 1e-12)
+    keep = np.abs(inv_views - first) < AGREEMENT * np.maximum(first, 1e-6)
+    total = (weights * keep).sum(0)
+    return (inv_views * weights * keep).sum(0) / np.maximum(total, 1e-12), total, keep
 
 
 def fill_holes(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -123,6 +142,7 @@ class GeometricDepth:
         self._texture: dict[int, np.ndarray] = {}
         self._flow: dict[tuple[int, int], np.ndarray] = {}
         self._uv = pixel_centres(frames.width, frames.height).astype(np.float32)
+        self._rays = normalised_rays(self._uv, self.K)
 
     def _image(self, i: int) -> np.ndarray:
         if i not in self._gray:
@@ -185,7 +205,7 @@ class GeometricDepth:
         t = t[:, 0]
         # A pair that a rotation alone explains (most pixels within ROTATION_EXPLAINS_PX) has no usable parallax:
         # it is skipped instead of triangulated. Otherwise parallax is the flow the pose's rotation leaves.
-        rays = normalised_rays(self._uv, K)
+        rays = self._rays
         R_only = _best_rotation(p1, p2, Kcv)
         if (self._residuals(rays, R_only, target)[consistent] < ROTATION_EXPLAINS_PX).mean() > 0.6:
             return False
@@ -196,7 +216,25 @@ class GeometricDepth:
         z, reproj = triangulate_along_rays(rays, target, K, R, t)
         valid = consistent & (z > 0) & (reproj < cfg.epipolar_threshold_px) & np.isfinite(z)
         confidence = np.where(valid, np.exp(-(fb_err / cfg.fb_threshold_px) ** 2) * textured, 0.0)
-        return TwoView(np.where(valid, z, 0.0).astype(np.float32), confidence.astype(np.float32), parallax)
+        return TwoView(np.where(valid, z, 0.0).astype(np.float32), confidence.astype(np.float32), parallax, R, t, target)
+
+    def _repose(self, view: TwoView, inv: np.ndarray, mask: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The neighbour's pose re-estimated from the fused depth (points of frame i) and the flow targets."""
+        ys, xs = np.nonzero(mask & (inv > 1e-6))
+        if len(ys) < 50:
+            return R, t
+        step = max(1, len(ys) // 3000)
+        ys, xs = ys[::step], xs[::step]
+        points = self._rays[ys, xs] / inv[ys, xs, None]
+        image = view.target[ys, xs].astype(np.float64) - 0.5
+        Kcv = self.K.matrix()
+        Kcv[:2, 2] -= 0.5
+        rvec = cv2.Rodrigues(R.astype(np.float64))[0]
+        ok, rvec, tvec = cv2.solvePnP(points.astype(np.float64), image, Kcv, None, rvec, t.astype(np.float64).reshape(3, 1),
+                                      useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok or not np.all(np.isfinite(tvec)):
+            return R, t
+        return cv2.Rodrigues(rvec)[0], tvec[:, 0]
 
     def _residuals(self, rays: np.ndarray, R: np.ndarray, target: np.ndarray) -> np.ndarray:
         """Per pixel, the distance between its flow target and where rotation ``R`` alone would move it."""
@@ -237,7 +275,7 @@ class GeometricDepth:
         # so views vote: each scores by the share of pixels on which the others agree with it.
         scored = [(v, self._support(v, views)) for v in views]
         ref, _ = max(scored, key=lambda vs: vs[1] * (vs[0].confidence > 0.5).mean() * min(vs[0].parallax_px / GOOD_PARALLAX_PX, 1.0))
-        inv_views, weights = [], []
+        kept, inv_views, weights = [], [], []
         for view in views:
             both = (ref.confidence > 0.5) & (view.confidence > 0.5)
             if view is not ref and (both.sum() < 50 or _agreement(ref, view, both) < MIN_SUPPORT):
@@ -245,22 +283,32 @@ class GeometricDepth:
             scale = 1.0 if view is ref else float(np.median(ref.depth[both] / view.depth[both]))
             with np.errstate(divide="ignore"):
                 inv_views.append(np.where(view.depth > 0, 1.0 / (view.depth * scale), 0.0))
+            kept.append((view, view.R, view.t * scale))
             # Inverse depth from a view is about as precise as its parallax is large. The weight is per view, not
             # per pixel: a pixel's own angle carries its flow noise, and weighting by it would favour pixels
             # whose noise happens to enlarge the parallax, biasing far depths towards the camera.
             weights.append(view.confidence * view.parallax_px**2)
-        inv_views, weights = np.stack(inv_views), np.stack(weights)
-        fused = (inv_views * weights).sum(0) / np.maximum(weights.sum(0), 1e-12)
-        # One round of outlier rejection against the first fused estimate.
-        keep = np.abs(inv_views - fused) < AGREEMENT * np.maximum(fused, 1e-6)
-        weights = weights * keep
-        total = weights.sum(0)
+        inv_views, view_weights = np.stack(inv_views), np.stack(weights)
+        fused, total, keep = _fuse(inv_views, view_weights)
+        # Multi-view refinement: every neighbour's pose is re-estimated (PnP, from its two-view pose) against the
+        # fused depth, its pixels are re-triangulated, and the views are fused again. The two-view poses of short
+        # baselines are poor and distort the depth they triangulate; against depth that all views share, the
+        # poses agree, and the per-view scale comes from the geometry instead of a median ratio.
+        for _ in range(self.config.pose_rounds):
+            good = 1.0 - np.exp(-total / GOOD_PARALLAX_PX**2) > 0.5
+            for k, (view, R, t) in enumerate(kept):
+                R, t = self._repose(view, fused, good & keep[k], R, t)
+                kept[k] = (view, R, t)
+                z, reproj = triangulate_along_rays(self._rays, view.target, self.K, R, t)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    inv_views[k] = np.where((view.depth > 0) & (z > 0) & (reproj < self.config.epipolar_threshold_px), 1.0 / z, 0.0)
+            fused, total, keep = _fuse(inv_views, np.where(inv_views > 0, view_weights, 0.0))
         # One fully confident view with GOOD_PARALLAX_PX of parallax gives confidence 0.63; agreeing views add.
         confidence = 1.0 - np.exp(-total / GOOD_PARALLAX_PX**2)
         good = confidence > 0.1
         if good.mean() < 0.01:
             return np.ones(shape, np.float32), np.zeros(shape, np.float32), True
-        inv = np.where(good, (inv_views * weights).sum(0) / np.maximum(total, 1e-12), 0.0).astype(np.float32)
+        inv = np.where(good, fused, 0.0).astype(np.float32)
         inv = np.maximum(fill_holes(inv, good.astype(np.float32)), 0.0)
         inv /= max(float(np.median(inv)), 1e-12)
         # Filled pixels are interpolations: they keep a little confidence.

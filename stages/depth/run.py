@@ -84,6 +84,8 @@ def _check(config: DepthConfig) -> None:
         raise DpsrInputError("--weights was given but --model is geometric; name the network with --model")
     if config.batch_size < 1:
         raise DpsrInputError(f"--batch-size must be at least 1, got {config.batch_size}")
+    if config.geometric.pose_rounds < 0:
+        raise DpsrInputError(f"--pose-rounds must be 0 or more, got {config.geometric.pose_rounds}")
 
 
 def run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool = False) -> Path:

@@ -11,7 +11,7 @@ from stages.common.datasets import load_ground_truth
 from stages.common.frames import FrameOptions, load_frames
 from stages.common.geometry import Intrinsics
 from stages.depth import vit
-from stages.depth.geometric import GeometricDepth, fill_holes
+from stages.depth.geometric import GeometricConfig, GeometricDepth, fill_holes
 from stages.depth.run import DepthConfig, run
 from stages.evaluate.depth import evaluate_depth, inverse_to_depth
 from stages.synth.raycast import Renderer
@@ -40,6 +40,18 @@ def test_geometric_prior_beats_constant_depth(tiny_scene):
     ours = abs_rel(frames, [o[0] for o in out], tiny_scene)
     constant = abs_rel(frames, [np.ones((72, 96), np.float32)] * len(frames), tiny_scene)
     assert ours < 0.6 * constant, (ours, constant)
+
+
+def test_multi_view_pose_refinement_sharpens_the_prior(tiny_scene):
+    frames = load_frames(tiny_scene)
+    scores = {}
+    for rounds in (0, 5):
+        prior = GeometricDepth(frames, GeometricConfig(pose_rounds=rounds))
+        out = [prior.predict(k) for k in range(len(frames))]
+        for inv, conf, _ in out:
+            assert np.isfinite(inv).all() and (inv >= 0).all() and np.median(inv) == pytest.approx(1.0, rel=0.05)
+        scores[rounds] = abs_rel(frames, [o[0] for o in out], tiny_scene)
+    assert scores[5] < 0.9 * scores[0], scores
 
 
 def test_pure_rotation_is_flagged_not_triangulated(tmp_path):
@@ -143,6 +155,7 @@ def test_bad_input(tiny_scene, tmp_path, monkeypatch):
     monkeypatch.setenv("DPSR_WEIGHTS_DIR", str(tmp_path))
     assert_input_error(runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--model", "dpt-hybrid"]), "first unexpected key some.weight")
     assert_input_error(runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--model", "midas-v9"]), "--model must be one of")
+    assert_input_error(runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--pose-rounds", "-1"]), "--pose-rounds must be 0 or more")
     bare = tmp_path / "bare"
     write_images(bare, 3)
     assert_input_error(runner.invoke(app, ["depth", str(bare), "-o", out]), "needs intrinsics")
