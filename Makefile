@@ -41,6 +41,7 @@ bench: install
 	$(BIN)/python benchmarks/colmap_baseline.py
 	$(BIN)/python benchmarks/depth.py
 	$(BIN)/python benchmarks/track.py
+	$(BIN)/python benchmarks/track_prior_errors.py
 	$(BIN)/python benchmarks/fit.py
 	$(BIN)/python benchmarks/ablation.py --preset fast
 

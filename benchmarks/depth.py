@@ -1,7 +1,8 @@
 """Depth priors against synthetic ground truth, and ViT forward time on CPU.
 
 Table 1: a 100-frame synthetic corridor walk (20 m, 0.2 m per frame) at 160x120: Abs Rel, Sq Rel, RMSE and
-the share of pixels scored, after per-frame median scaling, plus frames/s, for the geometric prior, a constant
+the share of pixels scored, after per-frame median scaling, plus frames/s, for the geometric prior (with and
+without the multi-view pose refinement, ``--pose-rounds``), a constant
 depth (the trivial baseline) and the ground truth itself (a check of the evaluation: errors must be 0).
 Table 2: forward time per frame at 384 px (shorter side; 384x512 input) for DPT-Hybrid and DA-V2-S with
 random weights (timing only: no checkpoint can be downloaded here).
@@ -22,6 +23,7 @@ from stages.common import progress
 from stages.common.artifacts import open_artifact
 from stages.common.datasets import load_ground_truth
 from stages.common.frames import FrameOptions
+from stages.depth.geometric import GeometricConfig
 from stages.depth.run import DepthConfig, run
 from stages.depth.vit import SPECS, build_model, preprocess
 from stages.evaluate.depth import evaluate_depth, inverse_to_depth
@@ -41,25 +43,29 @@ def main() -> None:
     print(f"cores: {os.cpu_count()}\n")
     print("| prior (median scaling) | Abs Rel | Sq Rel (m) | RMSE (m) | pixels scored | frames/s |")
     print("|---|---|---|---|---|---|")
+    lows: list[str] = []
     with tempfile.TemporaryDirectory() as tmp:
         scene = synth(SynthConfig(frames=100, width=160, height=120, distance=20.0), Path(tmp) / "corridor")
-        start = time.perf_counter()
-        artifact = run(DepthConfig(frames=FrameOptions()), scene, Path(tmp) / "depth.h5")
-        wall = time.perf_counter() - start
         gt = load_ground_truth(scene)
-        with open_artifact(artifact, "depth") as (f, header):
-            inv = f["depth/inv_depth"][()].astype(np.float32)
-            conf = f["depth/confidence"][()].astype(np.float32)
-            low = int(f["depth/low_parallax"][()].sum())
-        names = header.frame_names
-        gts = [gt.depth_m(k) for k in range(len(names))]
-        preds = [inverse_to_depth(x, (120, 160)) for x in inv]
-        print(score("geometric (all pixels)", names, preds, gts, f"{len(names) / wall:.1f}"))
-        measured = [np.where(c > 0.1, p, 0.0) for p, c in zip(preds, conf)]
-        print(score("geometric (confidence > 0.1)", names, measured, gts, "-"))
+        for label, rounds in (("geometric", 0), ("geometric --pose-rounds 10", 10)):
+            start = time.perf_counter()
+            artifact = run(DepthConfig(frames=FrameOptions(), geometric=GeometricConfig(pose_rounds=rounds)), scene,
+                           Path(tmp) / f"depth{rounds}.h5")
+            wall = time.perf_counter() - start
+            with open_artifact(artifact, "depth") as (f, header):
+                inv = f["depth/inv_depth"][()].astype(np.float32)
+                conf = f["depth/confidence"][()].astype(np.float32)
+                low = int(f["depth/low_parallax"][()].sum())
+            names = header.frame_names
+            gts = [gt.depth_m(k) for k in range(len(names))]
+            preds = [inverse_to_depth(x, (120, 160)) for x in inv]
+            print(score(f"{label} (all pixels)", names, preds, gts, f"{len(names) / wall:.1f}"))
+            measured = [np.where(c > 0.1, p, 0.0) for p, c in zip(preds, conf)]
+            print(score(f"{label} (confidence > 0.1)", names, measured, gts, "-"))
+            lows.append(f"{label}: {low} of {len(names)}")
         print(score("constant depth", names, [np.ones_like(g) for g in gts], gts, "-"))
         print(score("ground truth", names, gts, gts, "-"))
-        print(f"\nframes flagged low-parallax: {low} of {len(names)}")
+        print(f"\nframes flagged low-parallax: {'; '.join(lows)}")
     print("\n| network | input | forward s/frame fp32 | forward s/frame bf16 |")
     print("|---|---|---|---|")
     for name in ("dpt-hybrid", "da2-vits"):

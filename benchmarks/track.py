@@ -7,7 +7,7 @@ Columns: ATE after Sim(3) alignment (m and % of the ground-truth path), RPE over
 (translation x100, rotation in degrees), frames/s of the tracking stage, and frames flagged as failed
 (FBA: converged = False; COLMAP: not registered). On the corridor, a last row runs FBA on the ground-truth
 depth (scaled to median 1 per frame, so the scale is still fitted): the tracker's accuracy without the prior's
-error. A summary gives each method's mean ATE % over the corridor seeds.
+error; another runs FBA on the prior with the multi-view pose refinement (``dpsr depth --pose-rounds 10``). A summary gives each method's mean ATE % over the corridor seeds.
 Run: `make bench` or `.venv/bin/python benchmarks/track.py [--tum PATH]`.
 """
 
@@ -25,6 +25,7 @@ from stages.common import progress
 from stages.common.artifacts import create_artifact, open_artifact
 from stages.common.datasets import load_ground_truth
 from stages.common.frames import FrameOptions
+from stages.depth.geometric import GeometricConfig
 from stages.depth.run import DepthConfig
 from stages.depth.run import run as depth
 from stages.evaluate.run import EvaluateConfig
@@ -55,23 +56,26 @@ def oracle_depth(frames_path: Path, options: FrameOptions, out: Path) -> Path:
 def rows(name: str, frames: Path, work: Path, options: FrameOptions, oracle: bool = False) -> list[tuple[str, float, str]]:
     """(method, ATE % of path, table row) for each method on one dataset."""
     prior = depth(DepthConfig(frames=options), frames, work / f"{name}_depth.h5")
+    refined = depth(DepthConfig(frames=options, geometric=GeometricConfig(pose_rounds=10)), frames, work / f"{name}_depth_pr.h5")
     out = []
     runs = [
         ("FBA (learned)", TrackConfig(method="fba", features="learned", frames=options), prior),
         ("FBA (--features image)", TrackConfig(method="fba", features="image", frames=options), prior),
         ("COLMAP", TrackConfig(method="colmap", frames=options), prior),
+        ("FBA (learned), prior --pose-rounds 10", TrackConfig(method="fba", features="learned", frames=options), refined),
     ]
     if oracle:
         runs.append(("FBA (learned), ground-truth depth", TrackConfig(method="fba", features="learned", frames=options),
                      oracle_depth(frames, options, work / f"{name}_oracle.h5")))
     for label, config, depth_artifact in runs:
-        artifact = track(config, frames, work / f"{name}_{label[:12].replace(' ', '_')}.h5", depth=depth_artifact)
+        tag = "".join(ch if ch.isalnum() else "_" for ch in label)
+        artifact = track(config, frames, work / f"{name}_{tag}.h5", depth=depth_artifact)
         with open_artifact(artifact, "track") as (f, _):
             t = f["track"]
             n = len(f["poses/c2w"])
             failed = int((~t["converged"][()][1:]).sum()) if "converged" in t else n - int(t.attrs["n_registered"])
             fps = n / float(t.attrs["wall_s"])
-        report = evaluate(EvaluateConfig(), frames, work / f"{name}_{label[:12].replace(' ', '_')}_report", poses=artifact)
+        report = evaluate(EvaluateConfig(), frames, work / f"{name}_{tag}_report", poses=artifact)
         r = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]
         out.append((label, r["ate_percent_of_path"], f"| {name} | {label} | {r['ate']:.4f} | {r['ate_percent_of_path']:.2f} | {r['gt_path_length_m']:.1f} | "
                    f"{r['rpe_trans_x100']:.3f} | {r['rpe_rot_deg']:.3f} | {fps:.1f} | {failed} of {n} |"))
