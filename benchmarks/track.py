@@ -7,7 +7,8 @@ Columns: ATE after Sim(3) alignment (m and % of the ground-truth path), RPE over
 (translation x100, rotation in degrees), frames/s of the tracking stage, and frames flagged as failed
 (FBA: converged = False; COLMAP: not registered). On the corridor, a last row runs FBA on the ground-truth
 depth (scaled to median 1 per frame, so the scale is still fitted): the tracker's accuracy without the prior's
-error; another runs FBA on the prior with the multi-view pose refinement (``dpsr depth --pose-rounds 10``). A summary gives each method's mean ATE % over the corridor seeds.
+error; another runs FBA on the prior with the multi-view pose refinement (``dpsr depth --pose-rounds 10``).
+A summary gives each method's mean ATE % over the corridor seeds.
 Run: `make bench` or `.venv/bin/python benchmarks/track.py [--tum PATH]`.
 """
 
@@ -18,6 +19,7 @@ import json
 import os
 import tempfile
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -38,14 +40,18 @@ from stages.track.run import run as track
 DEFAULT_TUM = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum_fr2_desk"
 
 
-def oracle_depth(frames_path: Path, options: FrameOptions, out: Path) -> Path:
-    """A depth artifact holding the ground-truth inverse depth, scaled to median 1 per frame like a prior (so the
-    tracker still has to fit every frame's scale): the tracker's accuracy without the prior's error."""
+def oracle_depth(frames_path: Path, options: FrameOptions, out: Path,
+                 distort: Callable[[np.ndarray], np.ndarray] | None = None, label: str = "oracle") -> Path:
+    """A depth artifact holding the ground-truth inverse depth (optionally ``distort``-ed), scaled to median 1 per
+    frame like a prior (so the tracker still has to fit every frame's scale): the tracker's accuracy without the
+    prior's error, or with one kind of error only."""
     frames = options.load(frames_path)
     gt = load_ground_truth(frames_path)
     inv = np.stack([1.0 / np.maximum(gt.depth_m(k), 1e-3) for k in range(len(frames))])
+    if distort is not None:
+        inv = distort(inv)
     inv /= np.median(inv, axis=(1, 2), keepdims=True)
-    with create_artifact(out, "depth", {"model": "ground truth (oracle)"}, frames=frames) as f:
+    with create_artifact(out, "depth", {"model": f"ground truth ({label})"}, frames=frames) as f:
         g = f.create_group("depth")
         g.create_dataset("inv_depth", data=inv.astype(np.float16))
         g.create_dataset("confidence", data=np.ones_like(inv, dtype=np.float16))

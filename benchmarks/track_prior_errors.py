@@ -18,13 +18,12 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from stages.common import progress
-from stages.common.artifacts import create_artifact
-from stages.common.datasets import load_ground_truth
 from stages.common.frames import FrameOptions
 from stages.depth.run import DepthConfig
 from stages.depth.run import run as depth
@@ -34,6 +33,7 @@ from stages.synth.run import SynthConfig
 from stages.synth.run import run as synth
 from stages.track.run import TrackConfig
 from stages.track.run import run as track
+from track import oracle_depth  # benchmarks/track.py, beside this script
 
 
 def distort(inv: np.ndarray, kind: str, rng: np.random.Generator) -> np.ndarray:
@@ -47,20 +47,6 @@ def distort(inv: np.ndarray, kind: str, rng: np.random.Generator) -> np.ndarray:
     if kind == "outliers":
         return inv * np.where(rng.random(inv.shape) < 0.15, np.exp(rng.normal(0.0, 0.5, inv.shape)), 1.0)
     raise ValueError(kind)
-
-
-def distorted_prior(scene: Path, kind: str, out: Path, seed: int) -> Path:
-    frames = FrameOptions(max_side=0).load(scene)
-    gt = load_ground_truth(scene)
-    inv = np.stack([1.0 / np.maximum(gt.depth_m(k), 1e-3) for k in range(len(frames))])
-    inv = distort(inv, kind, np.random.default_rng(seed))
-    inv /= np.median(inv, axis=(1, 2), keepdims=True)
-    with create_artifact(out, "depth", {"model": f"ground truth, {kind}"}, frames=frames) as f:
-        g = f.create_group("depth")
-        g.create_dataset("inv_depth", data=inv.astype(np.float16))
-        g.create_dataset("confidence", data=np.ones_like(inv, dtype=np.float16))
-        g.attrs["model"] = "geometric"  # scale-only fit, as for the multi-view prior
-    return out
 
 
 def main() -> None:
@@ -82,7 +68,8 @@ def main() -> None:
                 if kind == "geometric prior":
                     prior = depth(DepthConfig(frames=FrameOptions(max_side=0)), scene, work / f"{seed}_{tag}.h5")
                 else:
-                    prior = distorted_prior(scene, kind, work / f"{seed}_{tag}.h5", seed)
+                    prior = oracle_depth(scene, FrameOptions(max_side=0), work / f"{seed}_{tag}.h5",
+                                         partial(distort, kind=kind, rng=np.random.default_rng(seed)), kind)
                 artifact = track(TrackConfig(frames=FrameOptions(max_side=0)), scene, work / f"{seed}_{tag}_track.h5", depth=prior)
                 report = evaluate(EvaluateConfig(), scene, work / f"{seed}_{tag}_report", poses=artifact)
                 r = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]

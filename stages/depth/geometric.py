@@ -112,6 +112,12 @@ def _fuse(inv_views: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.nd
     return (inv_views * weights * keep).sum(0) / np.maximum(total, 1e-12), total, keep
 
 
+def _confidence(total_weight: np.ndarray) -> np.ndarray:
+    """Per-pixel confidence from the fused views' total weight: one fully confident view with GOOD_PARALLAX_PX of
+    parallax gives 0.63; agreeing views add."""
+    return 1.0 - np.exp(-total_weight / GOOD_PARALLAX_PX**2)
+
+
 def fill_holes(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Push-pull interpolation: every pixel with zero weight takes the weighted mean of a coarser level."""
     levels = [(values * weights, weights)]
@@ -143,6 +149,8 @@ class GeometricDepth:
         self._flow: dict[tuple[int, int], np.ndarray] = {}
         self._uv = pixel_centres(frames.width, frames.height).astype(np.float32)
         self._rays = normalised_rays(self._uv, self.K)
+        self._Kcv = self.K.matrix()
+        self._Kcv[:2, 2] -= 0.5  # OpenCV: pixel centres at integers
 
     def _image(self, i: int) -> np.ndarray:
         if i not in self._gray:
@@ -196,8 +204,7 @@ class GeometricDepth:
         step = max(1, len(ys) // 2000)
         p1 = self._uv[ys[::step], xs[::step]].astype(np.float64) - 0.5  # OpenCV: pixel centres at integers
         p2 = target[ys[::step], xs[::step]].astype(np.float64) - 0.5
-        Kcv = K.matrix()
-        Kcv[:2, 2] -= 0.5
+        Kcv = self._Kcv
         E, mask = cv2.findEssentialMat(p1, p2, Kcv, method=cv2.RANSAC, prob=0.999, threshold=cfg.epipolar_threshold_px)
         if E is None or E.shape != (3, 3) or mask is None or mask.mean() < 0.3:
             return None
@@ -227,10 +234,8 @@ class GeometricDepth:
         ys, xs = ys[::step], xs[::step]
         points = self._rays[ys, xs] / inv[ys, xs, None]
         image = view.target[ys, xs].astype(np.float64) - 0.5
-        Kcv = self.K.matrix()
-        Kcv[:2, 2] -= 0.5
         rvec = cv2.Rodrigues(R.astype(np.float64))[0]
-        ok, rvec, tvec = cv2.solvePnP(points.astype(np.float64), image, Kcv, None, rvec, t.astype(np.float64).reshape(3, 1),
+        ok, rvec, tvec = cv2.solvePnP(points.astype(np.float64), image, self._Kcv, None, rvec, t.astype(np.float64).reshape(3, 1),
                                       useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
         if not ok or not np.all(np.isfinite(tvec)):
             return R, t
@@ -295,7 +300,7 @@ class GeometricDepth:
         # baselines are poor and distort the depth they triangulate; against depth that all views share, the
         # poses agree, and the per-view scale comes from the geometry instead of a median ratio.
         for _ in range(self.config.pose_rounds):
-            good = 1.0 - np.exp(-total / GOOD_PARALLAX_PX**2) > 0.5
+            good = _confidence(total) > 0.5
             for k, (view, R, t) in enumerate(kept):
                 R, t = self._repose(view, fused, good & keep[k], R, t)
                 kept[k] = (view, R, t)
@@ -303,8 +308,7 @@ class GeometricDepth:
                 with np.errstate(divide="ignore", invalid="ignore"):
                     inv_views[k] = np.where((view.depth > 0) & (z > 0) & (reproj < self.config.epipolar_threshold_px), 1.0 / z, 0.0)
             fused, total, keep = _fuse(inv_views, np.where(inv_views > 0, view_weights, 0.0))
-        # One fully confident view with GOOD_PARALLAX_PX of parallax gives confidence 0.63; agreeing views add.
-        confidence = 1.0 - np.exp(-total / GOOD_PARALLAX_PX**2)
+        confidence = _confidence(total)
         good = confidence > 0.1
         if good.mean() < 0.01:
             return np.ones(shape, np.float32), np.zeros(shape, np.float32), True
