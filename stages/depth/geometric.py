@@ -212,15 +212,14 @@ class GeometricDepth:
         t = t[:, 0]
         # A pair that a rotation alone explains (most pixels within ROTATION_EXPLAINS_PX) has no usable parallax:
         # it is skipped instead of triangulated. Otherwise parallax is the flow the pose's rotation leaves.
-        rays = self._rays
         R_only = _best_rotation(p1, p2, Kcv)
-        if (self._residuals(rays, R_only, target)[consistent] < ROTATION_EXPLAINS_PX).mean() > 0.6:
+        if (self._residuals(R_only, target)[consistent] < ROTATION_EXPLAINS_PX).mean() > 0.6:
             return False
-        parallax = float(np.median(self._residuals(rays, R, target)[consistent]))
+        parallax = float(np.median(self._residuals(R, target)[consistent]))
         if not np.isfinite(parallax) or parallax < cfg.min_parallax_px:
             return None
         # Epipolar check on every pixel: reprojection into j against the flow target (infinite behind j).
-        z, reproj = triangulate_along_rays(rays, target, K, R, t)
+        z, reproj = triangulate_along_rays(self._rays, target, K, R, t)
         valid = consistent & (z > 0) & (reproj < cfg.epipolar_threshold_px) & np.isfinite(z)
         confidence = np.where(valid, np.exp(-(fb_err / cfg.fb_threshold_px) ** 2) * textured, 0.0)
         return TwoView(np.where(valid, z, 0.0).astype(np.float32), confidence.astype(np.float32), parallax, R, t, target)
@@ -241,10 +240,10 @@ class GeometricDepth:
             return R, t
         return cv2.Rodrigues(rvec)[0], tvec[:, 0]
 
-    def _residuals(self, rays: np.ndarray, R: np.ndarray, target: np.ndarray) -> np.ndarray:
+    def _residuals(self, R: np.ndarray, target: np.ndarray) -> np.ndarray:
         """Per pixel, the distance between its flow target and where rotation ``R`` alone would move it."""
         K = self.K
-        rot = rays @ R.T.astype(np.float32)
+        rot = self._rays @ R.T.astype(np.float32)
         with np.errstate(divide="ignore", invalid="ignore"):
             uv = np.stack([K.fx * rot[..., 0] / rot[..., 2] + K.cx, K.fy * rot[..., 1] / rot[..., 2] + K.cy], -1)
         return np.linalg.norm(target - uv, axis=-1)
