@@ -36,6 +36,8 @@ from stages.synth.run import SynthConfig
 from stages.synth.run import run as synth
 from stages.track.run import TrackConfig
 from stages.track.run import run as track
+from stages.track.tracker import FBAConfig
+from stages.track.window import WindowConfig
 
 DEFAULT_TUM = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum_fr2_desk"
 
@@ -59,19 +61,19 @@ def oracle_depth(frames_path: Path, options: FrameOptions, out: Path,
     return out
 
 
-def rows(name: str, frames: Path, work: Path, options: FrameOptions, oracle: bool = False) -> list[tuple[str, float, str]]:
+def rows(name: str, frames: Path, work: Path, options: FrameOptions, fba: FBAConfig, oracle: bool = False) -> list[tuple[str, float, str]]:
     """(method, ATE % of path, table row) for each method on one dataset."""
     prior = depth(DepthConfig(frames=options), frames, work / f"{name}_depth.h5")
     refined = depth(DepthConfig(frames=options, geometric=GeometricConfig(pose_rounds=10)), frames, work / f"{name}_depth_pr.h5")
     out = []
     runs = [
-        ("FBA (learned)", TrackConfig(method="fba", features="learned", frames=options), prior),
-        ("FBA (--features image)", TrackConfig(method="fba", features="image", frames=options), prior),
+        ("FBA (learned)", TrackConfig(method="fba", features="learned", frames=options, fba=fba), prior),
+        ("FBA (--features image)", TrackConfig(method="fba", features="image", frames=options, fba=fba), prior),
         ("COLMAP", TrackConfig(method="colmap", frames=options), prior),
-        ("FBA (learned), prior --pose-rounds 10", TrackConfig(method="fba", features="learned", frames=options), refined),
+        ("FBA (learned), prior --pose-rounds 10", TrackConfig(method="fba", features="learned", frames=options, fba=fba), refined),
     ]
     if oracle:
-        runs.append(("FBA (learned), ground-truth depth", TrackConfig(method="fba", features="learned", frames=options),
+        runs.append(("FBA (learned), ground-truth depth", TrackConfig(method="fba", features="learned", frames=options, fba=fba),
                      oracle_depth(frames, options, work / f"{name}_oracle.h5")))
     for label, config, depth_artifact in runs:
         tag = "".join(ch if ch.isalnum() else "_" for ch in label)
@@ -93,9 +95,11 @@ def main() -> None:
     parser.add_argument("--tum", type=Path, default=DEFAULT_TUM)
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--seeds", default="0,1,2", help="comma-separated corridor seeds")
+    parser.add_argument("--window", type=int, default=WindowConfig().keyframes, help="FBA: dpsr track --window (0: no bundle adjustment)")
     args = parser.parse_args()
     progress.set_enabled(False)
-    print(f"cores: {os.cpu_count()}; Sim(3) alignment; ATE % of the evaluated frames' ground-truth path\n")
+    fba = FBAConfig(window=WindowConfig(keyframes=args.window))
+    print(f"cores: {os.cpu_count()}; Sim(3) alignment; ATE % of the evaluated frames' ground-truth path; FBA --window {args.window}\n")
     print("| dataset | method | ATE (m) | ATE % path | path (m) | RPE_t x100 | RPE_r (deg) | frames/s | failed |")
     print("|---|---|---|---|---|---|---|---|---|")
     per_method: dict[str, list[float]] = {}
@@ -104,11 +108,11 @@ def main() -> None:
         for seed in [int(x) for x in args.seeds.split(",")]:
             scene = synth(SynthConfig(frames=args.frames, width=160, height=120, distance=args.frames * 0.1, seed=seed),
                           work / f"corridor{seed}")
-            for label, ate_percent, line in rows(f"corridor seed {seed} 160x120", scene, work, FrameOptions(max_side=0), oracle=True):
+            for label, ate_percent, line in rows(f"corridor seed {seed} 160x120", scene, work, FrameOptions(max_side=0), fba, oracle=True):
                 per_method.setdefault(label, []).append(ate_percent)
                 print(line, flush=True)
         if args.tum.is_dir():
-            for _, _, line in rows("tum_fr2_desk 320x240", args.tum, work, FrameOptions(max_side=320)):
+            for _, _, line in rows("tum_fr2_desk 320x240", args.tum, work, FrameOptions(max_side=320), fba):
                 print(line, flush=True)
     print(f"\nMean ATE % of path over the corridor seeds ({args.seeds}):\n")
     print("| method | mean ATE % | per seed |")

@@ -261,6 +261,7 @@ def track(
     features: str = typer.Option("learned", help="fba: learned (UNet, shipped weights) | image (intensity pyramid)."),
     weights: Optional[Path] = typer.Option(None, help="fba: feature weights from dpsr train-fba [default: shipped]."),
     points: int = typer.Option(400, help="fba: points aligned per frame."),
+    window: int = typer.Option(0, help="fba: keyframes in the windowed bundle adjustment (0: off; 5 was measured)."),
     export_tum: Optional[Path] = typer.Option(None, help="Also write the trajectory as a TUM file (for evo)."),
     overlap: int = typer.Option(10, help="colmap: match each frame with this many following frames."),
     size: Optional[str] = typer.Option(None, help=SIZE_HELP),
@@ -272,9 +273,11 @@ def track(
     """Estimate a camera pose for every frame and write a track artifact."""
     from stages.track.run import TrackConfig, run
     from stages.track.tracker import FBAConfig
+    from stages.track.window import WindowConfig
 
+    fba = FBAConfig(points=points, window=WindowConfig(keyframes=window))
     config = TrackConfig(method=method, frames=_frame_options(size, max_side, intrinsics, fov), features=features,
-                         weights=weights, fba=FBAConfig(points=points), overlap=overlap, seed=seed)
+                         weights=weights, fba=fba, overlap=overlap, seed=seed)
     typer.echo(str(run(config, frames, out, depth=depth, export_tum=export_tum)))
 
 

@@ -44,6 +44,24 @@ class DenseFlow:
             flow = cv2.resize(flow, (self.width, self.height), interpolation=cv2.INTER_AREA) / self.upsample
         return flow
 
+    def warped(self, a: np.ndarray, b: np.ndarray, H: np.ndarray) -> np.ndarray:
+        """Flow from ``a`` to ``b`` found against ``b`` pre-warped by the homography ``H`` (a -> b, working-resolution
+        pixel coordinates with centres at +0.5): DIS then only has to find what ``H`` does not explain, which keeps
+        a fast turn within its reach. Returned as the plain flow ``H(p + f) - p`` to ``b`` itself."""
+        s = float(self.upsample)
+        enlarge = np.diag([s, s, 1.0])
+        centre = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])  # OpenCV indices to +0.5 coordinates
+        to_b = np.linalg.inv(centre) @ enlarge @ H @ np.linalg.inv(enlarge) @ centre
+        b_warped = cv2.warpPerspective(b, to_b, (b.shape[1], b.shape[0]), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+                                       borderMode=cv2.BORDER_REPLICATE)
+        flow = self(a, b_warped)
+        uv = np.stack(np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5), -1)
+        x = (uv + flow).reshape(-1, 2)
+        mapped = np.c_[x, np.ones(len(x))] @ H.T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            target = mapped[:, :2] / mapped[:, 2:]
+        return (target.reshape(uv.shape) - uv).astype(np.float32)
+
 
 def forward_backward_error(uv: np.ndarray, forward: np.ndarray, backward: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per pixel of the first frame: ``|F(p) + B(p + F(p))|`` and whether ``p + F(p)`` lands inside the image.

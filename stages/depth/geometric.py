@@ -3,15 +3,15 @@
 For each frame:
 
 1. try neighbours up to ``max_offset`` frames away on each side; for each, compute DIS optical flow both
-   ways, keep forward-backward consistent pixels, and estimate the relative pose from the essential matrix
-   (RANSAC, known intrinsics);
+   ways (pre-warped by the rotation's homography in a fast turn), keep forward-backward consistent pixels,
+   and estimate the relative pose from the essential matrix (USAC_ACCURATE, known intrinsics);
 2. skip a neighbour when a rotation alone (fitted to the flow's bearings) explains most of the flow, or when the
    flow left after removing the pose's rotation (the parallax) is too small;
 3. triangulate every consistent, textured pixel in closed form along its ray, rejecting pixels far from their
    epipolar line or behind either camera;
 4. let the views vote for a reference (a pair with a wrong pose disagrees with the others), bring every
-   agreeing view's unit-baseline depths to the reference's scale, fuse them in inverse depth weighted by each
-   view's parallax, drop per-pixel outliers;
+   agreeing view's unit-baseline depths to the reference's scale, drop per-pixel outliers against the views'
+   median, and fuse the rest in inverse depth weighted by each view's parallax;
 5. optionally (``pose_rounds``) refine: re-estimate each neighbour's pose by PnP against the fused depth,
    re-triangulate and fuse again, a few rounds (multi-view consistent poses; benchmarks/depth.py);
 6. fill holes by push-pull interpolation (at low confidence), and normalise the frame so that its median
@@ -23,6 +23,7 @@ flagged ``low_parallax`` and gets a flat inverse depth with zero confidence, nev
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import cv2
@@ -36,6 +37,7 @@ GOOD_PARALLAX_PX = 4.0  # parallax beyond which more does not help a neighbour's
 MIN_SUPPORT = 0.5  # a view must agree with the reference on this share of their common pixels
 ROTATION_EXPLAINS_PX = 1.5  # a pair is a pure rotation when a rotation alone moves most pixels this close
 AGREEMENT = 0.2  # relative inverse-depth difference beyond which a view's pixel is an outlier
+PREWARP_PX = 4.0  # a pair whose rotation alone moves pixels this far (median) gets its flow pre-warped
 
 
 @dataclass
@@ -47,6 +49,7 @@ class GeometricConfig:
         min_parallax_px: median rotation-free flow a neighbour needs, pixels.
         fb_threshold_px: forward-backward flow disagreement above which a pixel is dropped, pixels.
         epipolar_threshold_px: distance from the epipolar line above which a pixel is dropped, pixels.
+        pose_threshold_px: inlier threshold of the essential-matrix fit (OpenCV's USAC_ACCURATE), pixels.
         flow_preset: DIS preset, ``ultrafast``, ``fast`` or ``medium``.
         flow_min_side: frames whose longer side is shorter are enlarged (by a whole factor) to reach it before
             computing flow, for sub-pixel precision on small frames.
@@ -59,6 +62,7 @@ class GeometricConfig:
     min_parallax_px: float = 1.0
     fb_threshold_px: float = 1.0
     epipolar_threshold_px: float = 1.5
+    pose_threshold_px: float = 0.5
     flow_preset: str = "medium"
     flow_min_side: int = 320
     min_texture: float = 0.002
@@ -103,10 +107,15 @@ def _best_rotation(p1: np.ndarray, p2: np.ndarray, K: np.ndarray, rounds: int = 
 
 
 def _fuse(inv_views: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Weighted mean of the views' inverse depths, after one round of outlier rejection against a first mean.
+    """Weighted mean of the views' inverse depths, after one round of outlier rejection against their median.
+
+    The median, not a weighted mean, is the reference: a view with a wrong pose also overstates its parallax,
+    and so its weight, and would otherwise pull the reference to itself and reject the views that are right.
 
     Returns the fused inverse depth, the kept views' total weight and which view pixels were kept."""
-    first = (inv_views * weights).sum(0) / np.maximum(weights.sum(0), 1e-12)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # pixels no view sees: all-NaN slices
+        first = np.nan_to_num(np.nanmedian(np.where(weights > 0, inv_views, np.nan), axis=0))
     keep = np.abs(inv_views - first) < AGREEMENT * np.maximum(first, 1e-6)
     total = (weights * keep).sum(0)
     return (inv_views * weights * keep).sum(0) / np.maximum(total, 1e-12), total, keep
@@ -147,6 +156,9 @@ class GeometricDepth:
         self._gray: dict[int, np.ndarray] = {}
         self._texture: dict[int, np.ndarray] = {}
         self._flow: dict[tuple[int, int], np.ndarray] = {}
+        self._orb = cv2.ORB_create(nfeatures=1000)
+        self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
+        self._keypoints: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
         self._uv = pixel_centres(frames.width, frames.height).astype(np.float32)
         self._rays = normalised_rays(self._uv, self.K)
         self._Kcv = self.K.matrix()
@@ -171,15 +183,52 @@ class GeometricDepth:
         return self._texture[i]
 
     def flow(self, i: int, j: int) -> np.ndarray:
-        """DIS flow from frame ``i`` to frame ``j``, ``[H, W, 2]`` pixels of the working resolution."""
+        """DIS flow from frame ``i`` to frame ``j``, ``[H, W, 2]`` pixels of the working resolution.
+
+        DIS loses its way when a turn moves pixels by more than a few pixels per frame (its median error on a
+        synthetic turn was half the motion). Such a pair's flow is found against ``j`` pre-warped by the
+        rotation's homography ``K R K^-1``, so DIS only has to find the parallax (median error 0.17 px there).
+        """
         if (i, j) not in self._flow:
-            self._flow[(i, j)] = self._flow_of(self._image(i), self._image(j))
+            H = self._rotation_homography(i, j)
+            a, b = self._image(i), self._image(j)
+            self._flow[(i, j)] = self._flow_of(a, b) if H is None else self._flow_of.warped(a, b, H)
         return self._flow[(i, j)]
+
+    def _features(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """ORB keypoints (working-resolution pixel coordinates, centres at +0.5) and descriptors of frame ``i``."""
+        if i not in self._keypoints:
+            keypoints, descriptors = self._orb.detectAndCompute(self._image(i), None)
+            s = self._flow_of.upsample
+            points = np.array([k.pt for k in keypoints], np.float64).reshape(-1, 2)
+            self._keypoints[i] = ((points + 0.5) / s, descriptors)
+        return self._keypoints[i]
+
+    def _rotation_homography(self, i: int, j: int) -> np.ndarray | None:
+        """The homography of the rotation from ``i`` to ``j`` (fitted to ORB matches), where that rotation
+        moves pixels by more than :data:`PREWARP_PX`; ``None`` otherwise or without enough matches."""
+        (p_i, d_i), (p_j, d_j) = self._features(i), self._features(j)
+        if d_i is None or d_j is None or len(d_i) < 30 or len(d_j) < 30:
+            return None
+        matches = self._matcher.match(d_i, d_j)
+        if len(matches) < 30:
+            return None
+        p1 = p_i[[m.queryIdx for m in matches]]
+        p2 = p_j[[m.trainIdx for m in matches]]
+        _, inliers = cv2.findHomography(p1, p2, cv2.RANSAC, 3.0)
+        if inliers is None or inliers.sum() < 20:
+            return None
+        keep = inliers[:, 0].astype(bool)
+        K = self.K.matrix()
+        H = K @ _best_rotation(p1[keep], p2[keep], K) @ np.linalg.inv(K)
+        moved = np.c_[p1[keep], np.ones(int(keep.sum()))] @ H.T
+        shift = np.linalg.norm(moved[:, :2] / moved[:, 2:] - p1[keep], axis=1)
+        return H if float(np.median(shift)) > PREWARP_PX else None
 
     def _forget_before(self, i: int) -> None:
         """Drop cached images and flows no later frame will need (bounded memory on long videos)."""
         low = i - self.config.max_offset
-        for cache in (self._gray, self._texture):
+        for cache in (self._gray, self._texture, self._keypoints):
             for key in [k for k in cache if k < low]:
                 del cache[key]
         for key in [k for k in self._flow if min(k) < low]:
@@ -205,7 +254,9 @@ class GeometricDepth:
         p1 = self._uv[ys[::step], xs[::step]].astype(np.float64) - 0.5  # OpenCV: pixel centres at integers
         p2 = target[ys[::step], xs[::step]].astype(np.float64) - 0.5
         Kcv = self._Kcv
-        E, mask = cv2.findEssentialMat(p1, p2, Kcv, method=cv2.RANSAC, prob=0.999, threshold=cfg.epipolar_threshold_px)
+        # Plain RANSAC with a loose threshold gave a median translation-direction error of 10 degrees on a
+        # synthetic corridor, and those poses distort the depth; USAC_ACCURATE at 0.5 px, 1 degree.
+        E, mask = cv2.findEssentialMat(p1, p2, Kcv, method=cv2.USAC_ACCURATE, prob=0.999, threshold=cfg.pose_threshold_px)
         if E is None or E.shape != (3, 3) or mask is None or mask.mean() < 0.3:
             return None
         _, R, t, _ = cv2.recoverPose(E, p1, p2, Kcv, mask=mask.copy())

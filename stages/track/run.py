@@ -64,6 +64,9 @@ def run(config: TrackConfig, frames_path: Path, out: Path, depth: Path | None = 
         raise DpsrInputError(f"--method must be one of {', '.join(METHODS)}, got {config.method!r}")
     if config.overlap < 1:
         raise DpsrInputError(f"--overlap must be at least 1, got {config.overlap}")
+    window = config.fba.window
+    if window.keyframes < 0 or 0 < window.keyframes <= window.fixed:
+        raise DpsrInputError(f"--window must be 0 (off) or more than {window.fixed} keyframes, got {window.keyframes}")
     if config.features not in FEATURES:
         raise DpsrInputError(f"--features must be one of {', '.join(FEATURES)}, got {config.features!r}")
     if config.method == "fba" and depth is None:

@@ -13,9 +13,12 @@ For each new frame b (previous frame a, last keyframe k):
 3. b's depth prior is brought to the trajectory's scale: a robust fit ``inv = alpha * prior + beta`` against
    the inverse depths that a's points predict in b (the shift only for affine-invariant network priors,
    ``fit_shift``). Only a's points: the keyframes' points, seen from farther, carry the prior's depth-dependent
-   error into the fit and made the scale drift faster in the benchmark. This link-by-link fit is what limits
-   the trajectory's accuracy (benchmarks/results/track.md).
-4. Failure detection: a pair whose cost did not drop, whose inlier share is below ``min_inliers``, or whose
+   error into the fit and made the scale drift faster in the benchmark.
+4. At each new keyframe, a windowed bundle adjustment (:mod:`.window`) refines the last ``window.keyframes``
+   keyframes' poses and their points' depths jointly, the oldest ``window.fixed`` held fixed. The frames
+   tracked after an adjusted keyframe move rigidly with it, and its points keep the adjusted depths, so the
+   next frames' scale comes from depths triangulated across the window rather than from one prior.
+5. Failure detection: a pair whose cost did not drop, whose inlier share is below ``min_inliers``, or whose
    translation or rotation jumps beyond ``jump_factor`` times the recent median (plus a margin) is flagged
    ``converged = False``; its pose then falls back to constant velocity.
 
@@ -37,6 +40,7 @@ from ..common.frames import FrameSet
 from ..common.geometry import backproject, invert_pose, orthonormalize, pixel_centres, project, so3_log, transform_points
 from .fba import AlignResult, LMConfig, Prepared, align, prepare, sample, select_points
 from .features import Level
+from .window import WindowConfig, WindowFrame, bundle_adjust
 
 log = logging.getLogger("dpsr")
 
@@ -56,6 +60,7 @@ class FBAConfig:
         jump_rotation_deg: margin added to the rotation jump test, degrees.
         map_keyframes: keyframes whose points join a's in the local-map refinement (0: a's points only).
         keyframe_overlap, keyframe_baseline, keyframe_rotation_deg: the keyframe rule.
+        window: the windowed bundle adjustment run at each new keyframe.
     """
 
     points: int = 400
@@ -70,6 +75,7 @@ class FBAConfig:
     keyframe_overlap: float = 0.6
     keyframe_baseline: float = 0.15
     keyframe_rotation_deg: float = 10.0
+    window: WindowConfig = field(default_factory=WindowConfig)
 
 
 @dataclass
@@ -197,6 +203,9 @@ class Tracker:
         prev = self.anchor(0, *scale[0])
         keys: list[_Anchor] = [prev] if prev is not None else []
         steps: list[tuple[float, float]] = []  # recent good motions: translation, rotation (degrees)
+        window: list[tuple[_Anchor, WindowFrame]] = []
+        if prev is not None and cfg.window.keyframes:
+            window = self._adjust(window, prev, 0, c2w)
         lm = cfg.lm
         fine_only = replace(lm, iterations=(0,) + tuple(lm.iterations[1:]))
         for b in progress.track(range(1, n), "tracking (FBA)", total=n - 1):
@@ -237,8 +246,32 @@ class Tracker:
                 keys.append(prev)
                 keyframe[b] = True
                 keys = keys[-max(cfg.map_keyframes, 1):]
+                if cfg.window.keyframes:
+                    window = self._adjust(window, prev, b, c2w)
+                    first = max(window[0][1].index, 1)  # frames before the window did not move
+                    relative[first:b + 1] = np.linalg.inv(c2w[first:b + 1]) @ c2w[first - 1:b]
             self._forget({b})  # anchors keep their own samples; only b's maps are needed next
         return TrackResult(c2w, relative, converged, cost, iters, inliers, scale, keyframe)
+
+    def _adjust(self, window: list[tuple[_Anchor, WindowFrame]], anchor: _Anchor, b: int, c2w: np.ndarray) -> list[tuple[_Anchor, WindowFrame]]:
+        """Add keyframe b to the window and bundle-adjust it. Each adjusted keyframe's correction moves the
+        frames tracked after it (up to the next keyframe) rigidly with it, and its anchor takes the adjusted
+        depths."""
+        cfg = self.config.window
+        z = anchor.points[:, 2]
+        frame = WindowFrame(b, invert_pose(c2w[b]), anchor.points / z[:, None], -torch.log(z), anchor.refs, anchor.confs, self.prepared(b))
+        window = (window + [(anchor, frame)])[-cfg.keyframes:]
+        frames = [f for _, f in window]
+        before = [invert_pose(f.w2c) for f in frames]
+        if len(frames) <= cfg.fixed or not bundle_adjust(frames, self.K, self.size, cfg):
+            return window
+        ends = [f.index for f in frames[1:]] + [b + 1]
+        for (a, f), old, end in zip(window, before, ends):
+            correction = invert_pose(f.w2c) @ invert_pose(old)
+            c2w[f.index:end] = correction @ c2w[f.index:end]
+            a.points = f.rays * torch.exp(-f.eta)[:, None]
+            a.median_depth = float(a.points[:, 2].median())
+        return window
 
     def _project(self, anchor: _Anchor, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The anchor's points moved by ``T``: pixels, z-depth, and whether each lands in front, in the image."""

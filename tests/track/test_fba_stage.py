@@ -28,11 +28,11 @@ def depth_of_tiny(tiny_scene, tmp_path_factory):
     return depth_run(DepthConfig(frames=FrameOptions()), tiny_scene, tmp_path_factory.mktemp("fba") / "depth.h5")
 
 
-@pytest.mark.parametrize("features", ["image", "learned"])
-def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features):
+@pytest.mark.parametrize("features, window", [("image", 0), ("learned", 0), ("learned", 4)])
+def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features, window):
     out, tum = tmp_path / "track.h5", tmp_path / "traj.txt"
     result = runner.invoke(app, ["-q", "track", str(tiny_scene), "--depth", str(depth_of_tiny), "--features", features,
-                                 "-o", str(out), "--export-tum", str(tum)])
+                                 "--window", str(window), "-o", str(out), "--export-tum", str(tum)])
     assert result.exit_code == 0, result.output
     with open_artifact(out, "track") as (f, header):
         c2w = f["poses/c2w"][()]
@@ -109,6 +109,7 @@ def test_bad_input(tiny_scene, depth_of_tiny, tmp_path):
     write_images(single, 1)
     assert_input_error(runner.invoke(app, ["track", str(single), "--depth", str(depth_of_tiny), "-o", out]), "at least 2 frames")
     assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--features", "sift", "-o", out]), "--features")
+    assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--window", "2", "-o", out]), "--window")
     bad = tmp_path / "w.pt"
     bad.write_bytes(b"nope")
     assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--weights", str(bad), "-o", out]), "cannot read FBA feature weights")

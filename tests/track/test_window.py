@@ -1,0 +1,96 @@
+"""Windowed bundle adjustment: analytic Jacobians against finite differences, and perturbed keyframe poses
+brought closer to the truth on a synthetic walk."""
+
+import numpy as np
+import torch
+
+from stages.common.geometry import invert_pose, pixel_centres, so3_log
+from stages.common.lie_torch import se3_exp
+from stages.track.fba import prepare, sample, select_points
+from stages.track.features import load_unet
+from stages.track.window import WindowConfig, WindowFrame, _observe, bundle_adjust
+
+from .test_fba import linear_level
+
+
+def _linear_window(n=3):
+    """Keyframes that see the same linear feature field (exact central differences and bilinear lookups)."""
+    rng = np.random.default_rng(0)
+    maps = prepare([linear_level()])
+    frames = []
+    for k in range(n):
+        uv = rng.uniform(40, 120, (15, 2)) * [1.0, 0.75]
+        rays = torch.tensor(np.c_[(uv[:, 0] - 80) / 50, (uv[:, 1] - 60) / 50, np.ones(15)])
+        eta = torch.tensor(-np.log(rng.uniform(2, 4, 15)))
+        w2c = se3_exp(torch.tensor([0.02 * k, -0.01 * k, 0.02 * k, 0.004 * k, -0.006 * k, 0.003 * k], dtype=torch.float64)).numpy()
+        frames.append(WindowFrame(k, w2c, rays, eta, [torch.zeros(15, 4, dtype=torch.float64)], [torch.ones(15, dtype=torch.float64)], maps))
+    return frames
+
+
+def test_window_jacobians_match_finite_differences():
+    window = _linear_window()
+    K = torch.tensor([50.0, 50.0, 80.0, 60.0], dtype=torch.float64)
+    T = [torch.tensor(f.w2c) for f in window]
+    eps = 1e-6
+    for h, t in ((2, 0), (0, 2), (1, 2)):
+        o = _observe(window, h, t, T[h], T[t], window[h].eta, 0, K, (160, 120))
+        inside = o.w > 0  # points that land outside the image see border values, with no gradient
+        assert inside.float().mean() > 0.8
+        for k_moved, J in ((h, o.J_h), (t, o.J_t)):
+            numeric = torch.zeros_like(J)
+            for k in range(6):
+                step = torch.zeros(6, dtype=torch.float64)
+                step[k] = eps
+                moved = [list(T), list(T)]
+                moved[0][k_moved], moved[1][k_moved] = se3_exp(step) @ T[k_moved], se3_exp(-step) @ T[k_moved]
+                plus, minus = (_observe(window, h, t, m[h], m[t], window[h].eta, 0, K, (160, 120)).r for m in moved)
+                numeric[..., k] = (plus - minus) / (2 * eps)
+            assert ((numeric[inside] - J[inside]).norm() / numeric[inside].norm()) < 1e-5
+        plus, minus = (_observe(window, h, t, T[h], T[t], window[h].eta + d, 0, K, (160, 120)).r for d in (eps, -eps))
+        numeric = (plus - minus) / (2 * eps)
+        assert ((numeric[inside] - o.J_eta[inside]).norm() / numeric[inside].norm()) < 1e-5
+
+
+def test_bundle_adjustment_recovers_perturbed_poses_and_depths(tiny_scene):
+    """Four keyframes of a synthetic walk, the first two fixed at the truth: the other two start 0.6 degrees and
+    4 cm off (the walk is 3 m), and every point's depth starts 8 % off (log-normal). The adjustment must bring the
+    free poses closer to the truth. (It does not make these depths better: their median error went from about
+    0.05 to 0.07-0.10 in log inverse depth when this test was written; see README, dpsr track.)"""
+    from stages.common.datasets import load_ground_truth
+    from stages.common.frames import load_frames
+
+    frames = load_frames(tiny_scene)
+    gt = load_ground_truth(tiny_scene)
+    K = frames.intrinsics
+    features = load_unet().double()
+    rng = np.random.default_rng(0)
+    keys = [2, 4, 6, 8]
+    window, truth = [], []
+    for n, k in enumerate(keys):
+        with torch.no_grad():
+            levels = features(torch.from_numpy(frames.read_float(k)).permute(2, 0, 1)[None].double())
+        ys, xs = select_points(frames.read_float(k), np.ones((72, 96), bool), 300).T
+        uv = pixel_centres(96, 72)[ys, xs]
+        uvt = torch.tensor(uv)
+        rays = torch.tensor(np.c_[(uv[:, 0] - K.cx) / K.fx, (uv[:, 1] - K.cy) / K.fy, np.ones(len(ys))])
+        eta = -np.log(gt.depth_m(k)[ys, xs].astype(np.float64))
+        truth.append(eta)
+        w2c = invert_pose(gt.c2w[k])
+        if n >= 2:
+            w2c = se3_exp(torch.tensor([0.025, -0.015, 0.025, 0.006, -0.008, 0.004], dtype=torch.float64)).numpy() @ w2c
+        window.append(WindowFrame(k, w2c, rays, torch.tensor(eta + rng.normal(0, 0.08, len(ys))),
+                                  [sample(l.features[0], uvt, 96, 72) for l in levels],
+                                  [sample(l.confidence[0], uvt, 96, 72)[:, 0] for l in levels], prepare(levels)))
+
+    def pose_errors():
+        return [(np.degrees(np.linalg.norm(so3_log((f.w2c @ gt.c2w[k])[:3, :3]))), np.linalg.norm((f.w2c @ gt.c2w[k])[:3, 3]))
+                for f, k in zip(window[2:], keys[2:])]
+
+    before = pose_errors()
+    fixed = [f.w2c.copy() for f in window[:2]]
+    assert bundle_adjust(window, torch.tensor(K.as_array()), (96, 72), WindowConfig(keyframes=4, iterations=20, tolerance=1e-6))
+    after = pose_errors()
+    for (rot0, trans0), (rot1, trans1) in zip(before, after):
+        assert rot1 < 0.7 * rot0 and trans1 < 0.85 * trans0, (before, after)
+    assert all(np.array_equal(f.w2c, w) for f, w in zip(window[:2], fixed))
+    assert all(torch.isfinite(f.eta).all() for f in window)
