@@ -8,8 +8,9 @@ Columns: ATE after Sim(3) alignment (m and % of the ground-truth path), RPE over
 (FBA: converged = False; COLMAP: not registered). On the corridor, a last row runs FBA on the ground-truth
 depth (scaled to median 1 per frame, so the scale is still fitted): the tracker's accuracy without the prior's
 error; another runs FBA on the prior with the multi-view pose refinement (``dpsr depth --pose-rounds 10``).
-A summary gives each method's mean ATE % over the corridor seeds.
-Run: `make bench` or `.venv/bin/python benchmarks/track.py [--tum PATH]`.
+A summary gives each method's mean ATE % over the corridor seeds. ``--window N`` runs every FBA row with the
+windowed bundle adjustment over N keyframes (``dpsr track --window``; default: the tracker's default, off).
+Run: `make bench` or `.venv/bin/python benchmarks/track.py [--tum PATH] [--window N]`.
 """
 
 from __future__ import annotations

@@ -110,10 +110,11 @@ def _observe(window: list[WindowFrame], h: int, t: int, T_h: torch.Tensor, T_t: 
     return _Observation(h, t, r, J_h, J_t, J_eta, (r * r).sum(-1), w)
 
 
-def _cost(observations: list[_Observation], c2: float, masks: list[torch.Tensor] | None = None) -> float:
+def _cost(observations: list[_Observation], c2: float, masks: list[torch.Tensor]) -> float:
+    """Mean Cauchy cost over the observations' rows where ``masks`` hold, weighted by their confidences."""
     total = weight = 0.0
-    for k, o in enumerate(observations):
-        w = o.w if masks is None else o.w * masks[k]
+    for o, mask in zip(observations, masks):
+        w = o.w * mask
         total += float((w * c2 * torch.log1p(o.s / c2)).sum())
         weight += float(w.sum())
     return total / max(weight, 1e-9)
@@ -145,7 +146,7 @@ def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, i
                     obs.append(_observe(window, h, t, T_[h], T_[t], eta_[h], level, K, size))
         return obs
 
-    def total_cost(obs, eta_, masks=None):
+    def total_cost(obs, eta_, masks):
         prior = mu * float(((torch.cat(eta_).double() - eta0) ** 2).mean())
         return _cost(obs, c2, masks) + prior
 
