@@ -10,7 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .geometry import Intrinsics
+from .geometry import Intrinsics, pixel_centres
 
 DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST, "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
 
@@ -55,7 +55,7 @@ class DenseFlow:
         b_warped = cv2.warpPerspective(b, to_b, (b.shape[1], b.shape[0]), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
                                        borderMode=cv2.BORDER_REPLICATE)
         flow = self(a, b_warped)
-        uv = np.stack(np.meshgrid(np.arange(self.width) + 0.5, np.arange(self.height) + 0.5), -1)
+        uv = pixel_centres(self.width, self.height)
         x = (uv + flow).reshape(-1, 2)
         mapped = np.c_[x, np.ones(len(x))] @ H.T
         with np.errstate(divide="ignore", invalid="ignore"):

@@ -84,6 +84,24 @@ def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.
     return torch.stack([K[0] * points[:, 0] / z + K[2], K[1] * points[:, 1] / z + K[3]], -1), points[:, 2]
 
 
+def image_jacobians(sampled: torch.Tensor, moved: torch.Tensor, level: Prepared, K: torch.Tensor,
+                    size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The feature gradient ``dF/du [N, D, 2]`` (from a level's ``sampled`` maps) and the projection Jacobian
+    ``du/dP [N, 2, 3]`` of camera points ``moved``."""
+    width, height = size
+    d = level.dim
+    h_l, w_l = level.maps.shape[-2:]
+    # Feature gradients are per level pixel; one full-resolution pixel is w_l / width level pixels.
+    J_uv = torch.stack([sampled[:, d : 2 * d] * (w_l / width), sampled[:, 2 * d : 3 * d] * (h_l / height)], -1)
+    zc = moved[:, 2].clamp_min(1e-6)
+    x, y = moved[:, 0], moved[:, 1]
+    zero = torch.zeros_like(zc)
+    J_proj = torch.stack(
+        [torch.stack([K[0] / zc, zero, -K[0] * x / zc**2], -1), torch.stack([zero, K[1] / zc, -K[1] * y / zc**2], -1)], -2
+    )
+    return J_uv, J_proj
+
+
 def residuals_and_jacobian(
     T: torch.Tensor, points: torch.Tensor, ref: torch.Tensor, level: Prepared, K: torch.Tensor, size: tuple[int, int]
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -95,15 +113,7 @@ def residuals_and_jacobian(
     d = level.dim
     sampled = sample(level.maps, uv, width, height)
     r = sampled[:, :d] - ref
-    h_l, w_l = level.maps.shape[-2:]
-    # Feature gradients are per level pixel; one full-resolution pixel is w_l / width level pixels.
-    J_uv = torch.stack([sampled[:, d : 2 * d] * (w_l / width), sampled[:, 2 * d : 3 * d] * (h_l / height)], -1)
-    zc = z.clamp_min(1e-6)
-    x, y = moved[:, 0], moved[:, 1]
-    zero = torch.zeros_like(zc)
-    J_proj = torch.stack(
-        [torch.stack([K[0] / zc, zero, -K[0] * x / zc**2], -1), torch.stack([zero, K[1] / zc, -K[1] * y / zc**2], -1)], -2
-    )
+    J_uv, J_proj = image_jacobians(sampled, moved, level, K, size)
     eye = torch.eye(3, dtype=points.dtype).expand(len(points), 3, 3)
     J_pose = torch.cat([eye, -hat(moved)], -1)  # d(exp(delta) P') / d delta at 0, delta = (rho, omega)
     J = J_uv @ (J_proj @ J_pose)

@@ -27,7 +27,7 @@ import torch
 
 from ..common.geometry import orthonormalize
 from ..common.lie_torch import hat, se3_exp
-from .fba import Prepared, project, sample
+from .fba import Prepared, image_jacobians, project, sample
 
 
 @dataclass
@@ -94,12 +94,7 @@ def _observe(window: list[WindowFrame], h: int, t: int, T_h: torch.Tensor, T_t: 
     d = maps.dim
     sampled = sample(maps.maps, uv, width, height)
     r = sampled[:, :d] - host.refs[level]
-    h_l, w_l = maps.maps.shape[-2:]
-    J_uv = torch.stack([sampled[:, d:2 * d] * (w_l / width), sampled[:, 2 * d:3 * d] * (h_l / height)], -1)
-    zc = z.clamp_min(1e-6)
-    zero = torch.zeros_like(zc)
-    J_proj = torch.stack([torch.stack([K[0] / zc, zero, -K[0] * P_t[:, 0] / zc**2], -1),
-                          torch.stack([zero, K[1] / zc, -K[1] * P_t[:, 1] / zc**2], -1)], -2)
+    J_uv, J_proj = image_jacobians(sampled, P_t, maps, K, size)
     G = J_uv @ J_proj  # [N, D, 3]
     eye = torch.eye(3, dtype=P_t.dtype).expand(len(P_t), 3, 3)
     J_t = G @ torch.cat([eye, -hat(P_t)], -1)
