@@ -9,7 +9,7 @@ Columns: ATE after Sim(3) alignment (m and % of the ground-truth path), RPE over
 depth (scaled to median 1 per frame, so the scale is still fitted): the tracker's accuracy without the prior's
 error; another runs FBA on the prior with the multi-view pose refinement (``dpsr depth --pose-rounds 10``).
 A summary gives each method's mean ATE % over the corridor seeds. ``--window N`` runs every FBA row with the
-windowed bundle adjustment over N keyframes (``dpsr track --window``; default: the tracker's default, off).
+windowed bundle adjustment over N keyframes (``dpsr track --window``; default: the tracker's, 5; 0 turns it off).
 Run: `make bench` or `.venv/bin/python benchmarks/track.py [--tum PATH] [--window N]`.
 """
 

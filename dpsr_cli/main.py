@@ -261,7 +261,7 @@ def track(
     features: str = typer.Option("learned", help="fba: learned (UNet, shipped weights) | image (intensity pyramid)."),
     weights: Optional[Path] = typer.Option(None, help="fba: feature weights from dpsr train-fba [default: shipped]."),
     points: int = typer.Option(400, help="fba: points aligned per frame."),
-    window: int = typer.Option(0, help="fba: keyframes in the windowed bundle adjustment (0: off; 5 was measured)."),
+    window: int = typer.Option(5, help="fba: keyframes in the windowed bundle adjustment (0: off, frame-to-frame tracking only)."),
     export_tum: Optional[Path] = typer.Option(None, help="Also write the trajectory as a TUM file (for evo)."),
     overlap: int = typer.Option(10, help="colmap: match each frame with this many following frames."),
     size: Optional[str] = typer.Option(None, help=SIZE_HELP),

@@ -161,7 +161,9 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
         for name in ("converged", "cost", "iterations", "inlier_ratio", "keyframe"):
             track.create_dataset(name, data=getattr(result, name))
         ds = track.create_dataset("depth_scale", data=result.depth_scale)
-        ds.attrs["meaning"] = "alpha, beta of inv_depth_aligned = alpha * inv_depth_prior + beta (1 / scene unit)"
+        ds.attrs["meaning"] = "alpha, beta of inv_depth_aligned = alpha * inv_depth_prior ** depth_exponent + beta (1 / scene unit)"
+        ds = track.create_dataset("depth_exponent", data=result.depth_exponent)
+        ds.attrs["meaning"] = "exponent each frame's prior was raised to (1 unless --window calibrated it; unitless)"
         k = track.create_dataset("intrinsics", data=frames.intrinsics.as_array())
         k.attrs["order"] = "fx fy cx cy"
 

@@ -15,9 +15,11 @@ For each new frame b (previous frame a, last keyframe k):
    ``fit_shift``). Only a's points: the keyframes' points, seen from farther, carry the prior's depth-dependent
    error into the fit and made the scale drift faster in the benchmark.
 4. At each new keyframe, a windowed bundle adjustment (:mod:`.window`) refines the last ``window.keyframes``
-   keyframes' poses and their points' depths jointly, the oldest ``window.fixed`` held fixed. The frames
-   tracked after an adjusted keyframe move rigidly with it, and its points keep the adjusted depths, so the
-   next frames' scale comes from depths triangulated across the window rather than from one prior.
+   keyframes' poses, depth scales and the prior's shape jointly, the oldest ``window.fixed`` poses held
+   fixed. The frames tracked after an adjusted keyframe move rigidly with it, and its points keep the
+   adjusted depths. Each window's shape exponent, times the exponent the newest keyframe's prior was raised
+   to, estimates the prior's depth compression: every later frame's prior is raised to the median of those
+   estimates (``inv = alpha * prior ** exponent + beta``), so the scale fit no longer inherits the compression.
 5. Failure detection: a pair whose cost did not drop, whose inlier share is below ``min_inliers``, or whose
    translation or rotation jumps beyond ``jump_factor`` times the recent median (plus a margin) is flagged
    ``converged = False``; its pose then falls back to constant velocity.
@@ -60,7 +62,7 @@ class FBAConfig:
         jump_rotation_deg: margin added to the rotation jump test, degrees.
         map_keyframes: keyframes whose points join a's in the local-map refinement (0: a's points only).
         keyframe_overlap, keyframe_baseline, keyframe_rotation_deg: the keyframe rule.
-        window: the windowed bundle adjustment run at each new keyframe.
+        window: the windowed bundle adjustment run at each new keyframe (it also calibrates the prior's exponent).
     """
 
     points: int = 400
@@ -86,7 +88,8 @@ class TrackResult:
     cost: np.ndarray
     iterations: np.ndarray
     inlier_ratio: np.ndarray
-    depth_scale: np.ndarray  # [N, 2] alpha, beta of inv_depth = alpha * prior + beta
+    depth_scale: np.ndarray  # [N, 2] alpha, beta of inv_depth = alpha * prior ** exponent + beta
+    depth_exponent: np.ndarray  # [N] the exponent each frame's prior was raised to
     keyframe: np.ndarray
 
 
@@ -119,6 +122,7 @@ class _Anchor:
     refs: list[torch.Tensor]
     confs: list[torch.Tensor]
     median_depth: float
+    exponent: float = 1.0  # the exponent of the prior the points were back-projected with
 
 
 class Tracker:
@@ -133,6 +137,8 @@ class Tracker:
         self._levels: dict[int, list[Level]] = {}
         self._prepared: dict[int, list[Prepared]] = {}
         self._uv = pixel_centres(frames.width, frames.height)
+        self.exponent = 1.0  # applied to every prior; calibrated by the windowed adjustment
+        self._exponent_estimates: list[float] = []
 
     def image(self, k: int) -> np.ndarray:
         if k not in self._images:
@@ -156,8 +162,12 @@ class Tracker:
             for k in [k for k in cache if k not in keep]:
                 del cache[k]
 
+    def shaped_prior(self, k: int) -> np.ndarray:
+        """Frame k's prior raised to the current exponent (a median of 1 stays 1)."""
+        return self.prior[k] if self.exponent == 1.0 else np.power(np.maximum(self.prior[k], 0.0), self.exponent)
+
     def anchor(self, k: int, alpha: float, beta: float) -> _Anchor | None:
-        inv = alpha * self.prior[k] + beta
+        inv = alpha * self.shaped_prior(k) + beta
         valid = (self.conf[k] > self.config.min_confidence) & (inv > 1e-6)
         rc = select_points(self.image(k), valid, self.config.points)
         if len(rc) < 20:
@@ -169,7 +179,7 @@ class Tracker:
         levels = self.levels(k)
         refs = [sample(l.features[0], uvt, *self.size) for l in levels]
         confs = [sample(l.confidence[0], uvt, *self.size)[:, 0] for l in levels]
-        return _Anchor(k, points, refs, confs, float(np.median(depth)))
+        return _Anchor(k, points, refs, confs, float(np.median(depth)), self.exponent)
 
     def _align(self, anchor: _Anchor, target: int, T0: np.ndarray, lm: LMConfig) -> AlignResult:
         with torch.no_grad():
@@ -198,6 +208,7 @@ class Tracker:
         converged = np.ones(n, bool)
         cost, iters, inliers = np.zeros(n), np.zeros(n, np.int64), np.ones(n)
         scale = np.tile([1.0, 0.0], (n, 1))
+        exponent = np.ones(n)
         keyframe = np.zeros(n, bool)
         keyframe[0] = True
         prev = self.anchor(0, *scale[0])
@@ -240,7 +251,7 @@ class Tracker:
             converged[b], cost[b], iters[b], inliers[b] = ok, best.cost, best.iterations, best.inlier_ratio
             if ok:
                 steps.append(motion(relative[b]))
-            scale[b] = self._fit_scale(prev, relative[b], b, scale[a])
+            scale[b], exponent[b] = self._fit_scale(prev, relative[b], b, scale[a]), self.exponent
             prev = self.anchor(b, *scale[b])
             if prev is not None and (not keys or self._new_keyframe(keys[-1], c2w[keys[-1].index], c2w[b])):
                 keys.append(prev)
@@ -251,20 +262,31 @@ class Tracker:
                     first = max(window[0][1].index, 1)  # frames before the window did not move
                     relative[first:b + 1] = np.linalg.inv(c2w[first:b + 1]) @ c2w[first - 1:b]
             self._forget({b})  # anchors keep their own samples; only b's maps are needed next
-        return TrackResult(c2w, relative, converged, cost, iters, inliers, scale, keyframe)
+        return TrackResult(c2w, relative, converged, cost, iters, inliers, scale, exponent, keyframe)
 
     def _adjust(self, window: list[tuple[_Anchor, WindowFrame]], anchor: _Anchor, b: int, c2w: np.ndarray) -> list[tuple[_Anchor, WindowFrame]]:
         """Add keyframe b to the window and bundle-adjust it. Each adjusted keyframe's correction moves the
         frames tracked after it (up to the next keyframe) rigidly with it, and its anchor takes the adjusted
-        depths."""
+        depths. The window's shape exponent updates the prior's exponent (the median of all windows' estimates:
+        a fast turn's window can be far off)."""
         cfg = self.config.window
         z = anchor.points[:, 2]
         frame = WindowFrame(b, invert_pose(c2w[b]), anchor.points / z[:, None], -torch.log(z), anchor.refs, anchor.confs, self.prepared(b))
         window = (window + [(anchor, frame)])[-cfg.keyframes:]
         frames = [f for _, f in window]
         before = [invert_pose(f.w2c) for f in frames]
-        if len(frames) <= cfg.fixed or not bundle_adjust(frames, self.K, self.size, cfg):
+        if len(frames) <= cfg.fixed:
             return window
+        etas = [f.eta for f in frames]
+        stepped, gamma = bundle_adjust(frames, self.K, self.size, cfg)
+        if not stepped:
+            return window
+        if self._implausible(window, before):
+            for f, pose, eta in zip(frames, before, etas):
+                f.w2c, f.eta = invert_pose(pose), eta
+            return window
+        self._exponent_estimates.append(anchor.exponent * gamma)
+        self.exponent = float(np.clip(np.median(self._exponent_estimates), 0.5, 2.0))
         ends = [f.index for f in frames[1:]] + [b + 1]
         for (a, f), old, end in zip(window, before, ends):
             correction = invert_pose(f.w2c) @ invert_pose(old)
@@ -272,6 +294,17 @@ class Tracker:
             a.points = f.rays * torch.exp(-f.eta)[:, None]
             a.median_depth = float(a.points[:, 2].median())
         return window
+
+    def _implausible(self, window: list[tuple[_Anchor, WindowFrame]], before: list[np.ndarray]) -> bool:
+        """Whether the adjustment moved a keyframe farther than tracking can be off between two keyframes: by more
+        than ``max_correction_deg``, or by more than ``max_correction_depth`` x its points' median depth. A fast
+        turn's window, with short baselines, can slide into a wrong minimum of lower cost."""
+        cfg = self.config.window
+        for (a, f), old in zip(window, before):
+            moved, turned = motion(f.w2c @ old)
+            if turned > cfg.max_correction_deg or moved > cfg.max_correction_depth * a.median_depth:
+                return True
+        return False
 
     def _project(self, anchor: _Anchor, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The anchor's points moved by ``T``: pixels, z-depth, and whether each lands in front, in the image."""
@@ -281,12 +314,12 @@ class Tracker:
         return uv, z, inside
 
     def _fit_scale(self, anchor: _Anchor, T_ab: np.ndarray, b: int, fallback: np.ndarray) -> np.ndarray:
-        """Fit ``1 / z_predicted = alpha * prior_b + beta`` on a's confident points seen in b."""
+        """Fit ``1 / z_predicted = alpha * prior_b ** exponent + beta`` on a's confident points seen in b."""
         uv, z, inside = self._project(anchor, T_ab)
         if inside.sum() < 20:
             return fallback
         r, c = uv[inside, 1].astype(int), uv[inside, 0].astype(int)
-        x = self.prior[b][r, c].astype(np.float64)
+        x = self.shaped_prior(b)[r, c].astype(np.float64)
         y = 1.0 / z[inside]
         good = self.conf[b][r, c] > self.config.scale_confidence
         if good.sum() < 20:

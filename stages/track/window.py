@@ -1,21 +1,27 @@
-"""Windowed feature-metric bundle adjustment: keyframe poses and point depths, jointly, over a sliding window.
+"""Windowed feature-metric bundle adjustment: keyframe poses, depth scales and the prior's shape, jointly.
 
 Frame-to-frame tracking gives every new frame's points the depth of its own prior, brought to the
-trajectory's scale by one fitted factor. A prior whose shape is wrong (a multi-view prior compresses depth:
-far too near, near too far) then passes its error into the next frame's scale, link after link, and the
-trajectory's scale drifts. Here the depths become variables: each window keyframe's points, back-projected
-with log inverse depth ``eta`` (``P = ray * exp(-eta)``), are aligned into every other window keyframe, and
-the free keyframes' poses and all the points' depths minimise the summed feature residuals. The oldest
-``fixed`` keyframes hold the gauge (pose and scale), so the scale reaches new keyframes through
-triangulation across the window instead of through the prior's shape.
+trajectory's scale by one fitted factor. A multi-view prior compresses depth (its optical flow is smoothed:
+far too near, near too far; on the benchmark corridors the log parallax of DIS flow against the truth has a
+slope of 0.90). The one fitted factor then passes the compression into the next frame's scale, link after
+link, and the trajectory shrinks. Here each window keyframe's points, back-projected with log inverse depth
+``eta`` (``P = ray * exp(-eta)``), are aligned into every other window keyframe, and the free keyframes'
+poses, one log-scale offset ``a_k`` per keyframe and one exponent ``gamma`` shared by the window minimise the
+summed feature residuals, with
 
-Each step solves the damped normal equations by the Schur complement on the depths (each depth's block is
-1x1): ``S = H_pp - H_pd H_dd^-1 H_dp``. A weak prior ``mu (eta - eta_0)^2`` keeps depths that no baseline
-constrains (points near the direction of travel) where the depth prior put them.
+    ``eta_i = a_k + gamma (eta0_i - m_k)``   (``eta0``: the depths the adjustment starts from, ``m_k`` their median).
+
+The shape has two numbers per keyframe, not one per point: points that no baseline constrains (those near the
+direction of travel) cannot wander, and a fast turn's short baselines cannot overfit. The oldest ``fixed``
+keyframes' poses hold the gauge (pose and scale). Weak pulls keep ``a_k`` near its start and ``gamma`` near 1
+where the window says little. The tracker turns each window's ``gamma`` into an estimate of the prior's
+exponent and applies it to the frames that follow (:class:`~stages.track.tracker.Tracker`).
 
 Jacobians for a point hosted in keyframe h, seen in keyframe t (poses world-to-camera, left updates
 ``T <- exp(delta) T``; ``P_t = R_th P_h + t_th``; ``G = dF/du du/dP_t``):
-``J_t = G [I | -[P_t]x]``, ``J_h = -G R_th [I | -[P_h]x]``, ``J_eta = -G R_th P_h``.
+``J_t = G [I | -[P_t]x]``, ``J_h = -G R_th [I | -[P_h]x]``, ``J_eta = -G R_th P_h``, and by the chain rule
+``J_a = J_eta``, ``J_gamma = J_eta (eta0_i - m_h)``. The system is small (6 per free keyframe, 1 per keyframe,
+1), so each LM step solves it densely.
 """
 
 from __future__ import annotations
@@ -35,22 +41,28 @@ class WindowConfig:
     """Options of the windowed bundle adjustment.
 
     Attributes:
-        keyframes: keyframes in the window (0, the default, turns the adjustment off; see README, dpsr track).
-        fixed: oldest keyframes of the window held fixed (they hold the gauge: pose and scale).
+        keyframes: keyframes in the window (0 turns the adjustment off; see README, dpsr track).
+        fixed: oldest keyframes of the window whose poses are held fixed (they hold the gauge: pose and scale).
         iterations: LM iterations per feature level.
         levels: feature levels used, counted from the finest (2: the two finest).
         cauchy: scale of the Cauchy robust cost, in feature-residual units.
-        depth_prior: weight ``mu`` of the pull of each point's log inverse depth towards its start.
+        scale_prior: weight of the pull of each keyframe's log-scale offset towards its start.
+        exponent_prior: weight of the pull of the window's shape exponent towards 1.
         tolerance: a level stops when a step lowers the cost by less than this share.
+        max_correction_deg, max_correction_depth: the tracker rejects an adjustment that moves a keyframe by more
+            than this rotation (degrees) or this translation (x the keyframe's median depth).
     """
 
-    keyframes: int = 0
+    keyframes: int = 5
     fixed: int = 2
     iterations: int = 8
     levels: int = 2
     cauchy: float = 0.3
-    depth_prior: float = 1e-3
+    scale_prior: float = 1e-6
+    exponent_prior: float = 1e-3
     tolerance: float = 1e-3
+    max_correction_deg: float = 2.0
+    max_correction_depth: float = 0.05
 
 
 @dataclass
@@ -115,78 +127,76 @@ def _cost(observations: list[_Observation], c2: float, masks: list[torch.Tensor]
     return total / max(weight, 1e-9)
 
 
-def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, int], config: WindowConfig) -> bool:
-    """Adjust the free keyframes' poses and every point's depth in place; returns whether any step was taken."""
+def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, int], config: WindowConfig) -> tuple[bool, float]:
+    """Adjust the free keyframes' poses and every keyframe's depth scale and shape in place.
+
+    Returns whether any step was taken, and the window's shape exponent ``gamma`` (1: the shapes it started from).
+    """
     n_fixed = min(config.fixed, len(window))
     free = list(range(n_fixed, len(window)))
     if not free:
-        return False
+        return False, 1.0
     c2 = config.cauchy**2
-    counts = [len(f.eta) for f in window]
-    offsets = np.concatenate([[0], np.cumsum(counts)])
-    n_points, n_pose = int(offsets[-1]), 6 * len(free)
+    n_frames, n_pose = len(window), 6 * len(free)
+    n = n_pose + n_frames + 1  # poses, log-scale offsets, the exponent
     slot = {k: 6 * i for i, k in enumerate(free)}
     T = [torch.tensor(f.w2c, dtype=torch.float64) for f in window]
-    eta = [f.eta.clone() for f in window]
-    eta0 = torch.cat(eta).double()
-    mu = config.depth_prior
-    n_levels = len(window[0].maps)
+    start = torch.tensor([float(f.eta.median()) for f in window], dtype=torch.float64)
+    centred = [f.eta.double() - m for f, m in zip(window, start)]
+    offsets, gamma = start.clone(), torch.tensor(1.0, dtype=torch.float64)
     stepped = False
 
-    def evaluate(T_, eta_, level):
-        obs = []
-        for h in range(len(window)):
-            for t in range(len(window)):
-                if h != t and (h in slot or t in slot):
-                    obs.append(_observe(window, h, t, T_[h], T_[t], eta_[h], level, K, size))
-        return obs
+    def depths(a: torch.Tensor, g: torch.Tensor) -> list[torch.Tensor]:
+        return [(a[k] + g * centred[k]).to(f.eta.dtype) for k, f in enumerate(window)]
 
-    def total_cost(obs, eta_, masks):
-        prior = mu * float(((torch.cat(eta_).double() - eta0) ** 2).mean())
-        return _cost(obs, c2, masks) + prior
+    def evaluate(T_, a, g, level):
+        eta = depths(a, g)
+        return [_observe(window, h, t, T_[h], T_[t], eta[h], level, K, size)
+                for h in range(n_frames) for t in range(n_frames) if h != t and (h in slot or t in slot)]
 
+    def total_cost(obs, a, g, masks):
+        pulls = config.scale_prior * float(((a - start) ** 2).mean()) + config.exponent_prior * float((g - 1) ** 2)
+        return _cost(obs, c2, masks) + pulls
+
+    n_levels = len(window[0].maps)
     for level in range(n_levels - config.levels, n_levels):
         lam = 1e-3
-        obs = evaluate(T, eta, level)
+        obs = evaluate(T, offsets, gamma, level)
         for _ in range(config.iterations):
-            H_pp = torch.zeros(n_pose, n_pose, dtype=torch.float64)
-            H_pd = torch.zeros(n_pose, n_points, dtype=torch.float64)
-            H_dd = torch.zeros(n_points, dtype=torch.float64)
-            g_p = torch.zeros(n_pose, dtype=torch.float64)
-            g_d = torch.zeros(n_points, dtype=torch.float64)
-            norm = sum(float(o.w.sum()) for o in obs)
+            H = torch.zeros(n, n, dtype=torch.float64)
+            g_vec = torch.zeros(n, dtype=torch.float64)
+            norm = max(sum(float(o.w.sum()) for o in obs), 1e-9)
             for o in obs:
-                wr = (o.w / (1 + o.s / c2)).double() / max(norm, 1e-9)
-                r, Je = o.r.double(), o.J_eta.double()
-                wJe = Je * wr[:, None]
-                points = slice(int(offsets[o.host]), int(offsets[o.host + 1]))
-                H_dd[points] += (wJe * Je).sum(1)
-                g_d[points] += (wJe * r).sum(1)
-                blocks = [(slot[x], J.double()) for x, J in ((o.host, o.J_h), (o.target, o.J_t)) if x in slot]
-                for i, Ji in blocks:
-                    wJi = Ji * wr[:, None, None]
-                    g_p[i:i + 6] += wJi.reshape(-1, 6).T @ r.reshape(-1)
-                    H_pd[i:i + 6, points] += (wJi * Je[..., None]).sum(1).T
-                    for j, Jj in blocks:
-                        H_pp[i:i + 6, j:j + 6] += wJi.reshape(-1, 6).T @ Jj.reshape(-1, 6)
-            # The depth prior, per point (mean over points, as in the cost).
-            eta_all = torch.cat(eta).double()
-            H_dd += mu / n_points
-            g_d += mu / n_points * (eta_all - eta0)
-            D = H_dd * (1 + lam) + 1e-12
-            S = H_pp + lam * torch.diag(torch.diagonal(H_pp)) - (H_pd / D) @ H_pd.T + 1e-12 * torch.eye(n_pose, dtype=torch.float64)
-            delta_p = -torch.linalg.solve(S, g_p - H_pd @ (g_d / D))
-            delta_d = -(g_d + H_pd.T @ delta_p) / D
+                rows, dim = o.r.shape
+                J = torch.zeros(rows, dim, n, dtype=torch.float64)
+                for x, J_x in ((o.host, o.J_h), (o.target, o.J_t)):
+                    if x in slot:
+                        J[..., slot[x]:slot[x] + 6] = J_x.double()
+                J_eta = o.J_eta.double()
+                J[..., n_pose + o.host] = J_eta
+                J[..., n - 1] = J_eta * centred[o.host][:, None]
+                weight = ((o.w / (1 + o.s / c2)).double() / norm)[:, None].expand(rows, dim).reshape(-1)
+                J = J.reshape(rows * dim, n)
+                H += J.T @ (J * weight[:, None])
+                g_vec += J.T @ (weight * o.r.double().reshape(-1))
+            # The pulls (the scale pull is a mean over keyframes, as in the cost).
+            scales = slice(n_pose, n_pose + n_frames)
+            H[scales, scales] += config.scale_prior / n_frames * torch.eye(n_frames, dtype=torch.float64)
+            g_vec[scales] += config.scale_prior / n_frames * (offsets - start)
+            H[n - 1, n - 1] += config.exponent_prior
+            g_vec[n - 1] += config.exponent_prior * (gamma - 1)
+            damped = H + lam * torch.diag(torch.diagonal(H)) + 1e-12 * torch.eye(n, dtype=torch.float64)
+            delta = -torch.linalg.solve(damped, g_vec)
             T_new = list(T)
             for k, i in slot.items():
-                T_new[k] = se3_exp(delta_p[i:i + 6]) @ T[k]
-            eta_new = [e + delta_d[offsets[k]:offsets[k + 1]].to(e.dtype) for k, e in enumerate(eta)]
-            obs_new = evaluate(T_new, eta_new, level)
+                T_new[k] = se3_exp(delta[i:i + 6]) @ T[k]
+            offsets_new, gamma_new = offsets + delta[scales], gamma + delta[n - 1]
+            obs_new = evaluate(T_new, offsets_new, gamma_new, level)
             # Compare on the observations valid in both states, as the pair solver does.
             masks = [(a.w > 0) & (b.w > 0) for a, b in zip(obs, obs_new)]
-            old, new = total_cost(obs, eta, masks), total_cost(obs_new, eta_new, masks)
+            old, new = total_cost(obs, offsets, gamma, masks), total_cost(obs_new, offsets_new, gamma_new, masks)
             if new < old:
-                T, eta, obs = T_new, eta_new, obs_new
+                T, offsets, gamma, obs = T_new, offsets_new, gamma_new, obs_new
                 lam = max(lam * 0.1, 1e-6)
                 stepped = True
                 if old - new < config.tolerance * old:
@@ -195,7 +205,7 @@ def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, i
                 lam *= 10.0
                 if lam > 1e4:
                     break
-    for k, f in enumerate(window):
+    for k, (f, eta) in enumerate(zip(window, depths(offsets, gamma))):
         f.w2c = orthonormalize(T[k].numpy()) if k in slot else f.w2c
-        f.eta = eta[k]
-    return stepped
+        f.eta = eta
+    return stepped, float(gamma)

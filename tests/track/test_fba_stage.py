@@ -36,8 +36,10 @@ def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features, wi
     assert result.exit_code == 0, result.output
     with open_artifact(out, "track") as (f, header):
         c2w = f["poses/c2w"][()]
-        for name in ("converged", "cost", "iterations", "inlier_ratio", "keyframe", "depth_scale"):
+        for name in ("converged", "cost", "iterations", "inlier_ratio", "keyframe", "depth_scale", "depth_exponent"):
             assert len(f["track"][name]) == 12
+        exponent = f["track/depth_exponent"][()]
+        assert np.all(exponent == 1.0) if window == 0 else np.all((exponent >= 0.5) & (exponent <= 2.0))
         assert f["track"].attrs["features"] == features
         assert (f["track"].attrs["weights_sha256"] != "") == (features == "learned")
     assert header.inputs[0]["stage"] == "depth"

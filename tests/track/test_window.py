@@ -1,5 +1,5 @@
-"""Windowed bundle adjustment: analytic Jacobians against finite differences, and perturbed keyframe poses
-brought closer to the truth on a synthetic walk."""
+"""Windowed bundle adjustment: analytic Jacobians against finite differences, and perturbed keyframe poses and
+compressed depths brought closer to the truth on a synthetic walk."""
 
 import numpy as np
 import torch
@@ -51,11 +51,12 @@ def test_window_jacobians_match_finite_differences():
         assert ((numeric[inside] - o.J_eta[inside]).norm() / numeric[inside].norm()) < 1e-5
 
 
-def test_bundle_adjustment_recovers_perturbed_poses_and_depths(tiny_scene):
+def test_bundle_adjustment_recovers_poses_and_the_prior_compression(tiny_scene):
     """Four keyframes of a synthetic walk, the first two fixed at the truth: the other two start 0.6 degrees and
-    4 cm off (the walk is 3 m), and every point's depth starts 8 % off (log-normal). The adjustment must bring the
-    free poses closer to the truth. (It does not make these depths better: their median error went from about
-    0.05 to 0.07-0.10 in log inverse depth when this test was written; see README, dpsr track.)"""
+    4 cm off (the walk is 3 m). Every keyframe's depths are the truth compressed as a multi-view prior
+    compresses them (log inverse depth about its median times 0.8), one keyframe's also 10 % too near, plus 2 %
+    per-point noise. The adjustment must bring the free poses closer to the truth, find the compression
+    (``gamma`` near 1 / 0.8) and make the depths better."""
     from stages.common.datasets import load_ground_truth
     from stages.common.frames import load_frames
 
@@ -75,10 +76,11 @@ def test_bundle_adjustment_recovers_perturbed_poses_and_depths(tiny_scene):
         rays = torch.tensor(np.c_[(uv[:, 0] - K.cx) / K.fx, (uv[:, 1] - K.cy) / K.fy, np.ones(len(ys))])
         eta = -np.log(gt.depth_m(k)[ys, xs].astype(np.float64))
         truth.append(eta)
+        compressed = np.median(eta) + 0.8 * (eta - np.median(eta)) + (0.1 if n == 3 else 0.0) + rng.normal(0, 0.02, len(ys))
         w2c = invert_pose(gt.c2w[k])
         if n >= 2:
             w2c = se3_exp(torch.tensor([0.025, -0.015, 0.025, 0.006, -0.008, 0.004], dtype=torch.float64)).numpy() @ w2c
-        window.append(WindowFrame(k, w2c, rays, torch.tensor(eta + rng.normal(0, 0.08, len(ys))),
+        window.append(WindowFrame(k, w2c, rays, torch.tensor(compressed),
                                   [sample(l.features[0], uvt, 96, 72) for l in levels],
                                   [sample(l.confidence[0], uvt, 96, 72)[:, 0] for l in levels], prepare(levels)))
 
@@ -86,11 +88,16 @@ def test_bundle_adjustment_recovers_perturbed_poses_and_depths(tiny_scene):
         return [(np.degrees(np.linalg.norm(so3_log((f.w2c @ gt.c2w[k])[:3, :3]))), np.linalg.norm((f.w2c @ gt.c2w[k])[:3, 3]))
                 for f, k in zip(window[2:], keys[2:])]
 
-    before = pose_errors()
+    def depth_error():
+        return float(np.median(np.concatenate([np.abs(f.eta.numpy() - e) for f, e in zip(window, truth)])))
+
+    poses_before, depth_before = pose_errors(), depth_error()
     fixed = [f.w2c.copy() for f in window[:2]]
-    assert bundle_adjust(window, torch.tensor(K.as_array()), (96, 72), WindowConfig(keyframes=4, iterations=20, tolerance=1e-6))
-    after = pose_errors()
-    for (rot0, trans0), (rot1, trans1) in zip(before, after):
-        assert rot1 < 0.7 * rot0 and trans1 < 0.85 * trans0, (before, after)
+    stepped, gamma = bundle_adjust(window, torch.tensor(K.as_array()), (96, 72), WindowConfig(keyframes=4, iterations=20, tolerance=1e-6))
+    assert stepped
+    poses_after, depth_after = pose_errors(), depth_error()
+    for (rot0, trans0), (rot1, trans1) in zip(poses_before, poses_after):
+        assert rot1 < 0.7 * rot0 and trans1 < 0.85 * trans0, (poses_before, poses_after)
+    assert 1.1 < gamma < 1.4, gamma
+    assert depth_after < 0.8 * depth_before, (depth_before, depth_after)
     assert all(np.array_equal(f.w2c, w) for f, w in zip(window[:2], fixed))
-    assert all(torch.isfinite(f.eta).all() for f in window)
