@@ -54,19 +54,28 @@ def test_multi_view_pose_refinement_sharpens_the_prior(tiny_scene):
     assert scores[5] < scores[0], scores
 
 
-def test_pure_rotation_is_flagged_not_triangulated(tmp_path):
+def _corridor_views(folder, moves):
+    """Frames (96x72, 70 degree field of view) rendered from a point 3 m into the test corridor, one per move
+    (sideways offset in m, yaw in degrees); returns the frames, their camera-to-world poses and depths."""
+    import cv2
+
     scene = build_scene("corridor", np.random.default_rng(0))
     renderer = Renderer(scene)
     K = Intrinsics.from_fov(96, 72, 70)
-    folder = tmp_path / "spin"
     folder.mkdir()
-    import cv2
-
     start = np.array([scene.path[0][0] + 3.0, scene.path[0][1], 1.5])
-    for k in range(5):
-        rgb, _ = renderer.render(_look_at(start, np.deg2rad(4.0 * k), 0.0, 0.0), K, 96, 72)
+    poses, depths = [], []
+    for k, (offset, yaw) in enumerate(moves):
+        c2w = _look_at(start + [offset, 0.0, 0.0], np.deg2rad(yaw), 0.0, 0.0)
+        rgb, depth = renderer.render(c2w, K, 96, 72)
         cv2.imwrite(str(folder / f"{k}.png"), rgb[..., ::-1])
-    frames = load_frames(folder, intrinsics=K)
+        poses.append(c2w)
+        depths.append(depth)
+    return load_frames(folder, intrinsics=K), poses, depths
+
+
+def test_pure_rotation_is_flagged_not_triangulated(tmp_path):
+    frames, _, _ = _corridor_views(tmp_path / "spin", [(0.0, 4.0 * k) for k in range(5)])
     prior = GeometricDepth(frames)
     flags = [prior.predict(k) for k in range(5)]
     assert all(low for _, _, low in flags)
@@ -75,24 +84,10 @@ def test_pure_rotation_is_flagged_not_triangulated(tmp_path):
 
 def test_fast_turn_flow_is_found_against_the_rotation_prewarp(tmp_path):
     """A walk that turns 14 degrees a frame: raw DIS loses its way, the rotation-prewarped flow does not."""
-    import cv2
-
     from stages.common.geometry import invert_pose
 
-    scene = build_scene("corridor", np.random.default_rng(0))
-    renderer = Renderer(scene)
-    K = Intrinsics.from_fov(96, 72, 70)
-    folder = tmp_path / "turn"
-    folder.mkdir()
-    start = np.array([scene.path[0][0] + 3.0, scene.path[0][1], 1.5])
-    poses, depths = [], []
-    for k in range(2):
-        c2w = _look_at(start + [0.05 * k, 0.0, 0.0], np.deg2rad(14.0 * k), 0.0, 0.0)
-        rgb, depth = renderer.render(c2w, K, 96, 72)
-        cv2.imwrite(str(folder / f"{k}.png"), rgb[..., ::-1])
-        poses.append(c2w)
-        depths.append(depth)
-    frames = load_frames(folder, intrinsics=K)
+    frames, poses, depths = _corridor_views(tmp_path / "turn", [(0.05 * k, 14.0 * k) for k in range(2)])
+    K = frames.intrinsics
     prior = GeometricDepth(frames)
     assert prior._rotation_homography(0, 1) is not None
     # Ground-truth flow from the rendered depth and the poses.
