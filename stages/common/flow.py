@@ -80,27 +80,23 @@ def normalised_rays(uv: np.ndarray, K: Intrinsics) -> np.ndarray:
     return np.stack([(uv[..., 0] - K.cx) / K.fx, (uv[..., 1] - K.cy) / K.fy, np.ones(uv.shape[:-1], np.float32)], -1).astype(np.float32)
 
 
-def inverse_depth_along_rays(rays_a: np.ndarray, target_uv: np.ndarray, K: Intrinsics, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse depth in camera a of each ray ``rays_a [..., 3]`` (z = 1) seen at ``target_uv`` in camera b.
+def triangulate_along_rays(rays_a: np.ndarray, target_uv: np.ndarray, K: Intrinsics, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Depth in camera a of each ray ``rays_a [..., 3]`` (z = 1) seen at ``target_uv`` in camera b.
 
-    The point ``R (d_a / w) + t`` lies on the ray ``d_b`` through the target when ``(R d_a) x d_b + w (t x d_b)
-    = 0``; ``w`` is its least-squares solution. Solving for inverse depth rather than depth matters for
-    low-parallax pixels: the depth solution divides by the squared parallax, flow noise across the epipolar
-    line included, which pulls distant pixels towards the camera (a quarter too near in the farthest tenth of
-    a synthetic corridor's pixels with true poses; 8 % this way). ``(R, t)`` maps camera a points to camera b.
+    Closed form: the depth ``z`` that brings ``R (z d_a) + t`` closest to the ray through the target (a
+    least-squares fit of the cross product with that ray). ``(R, t)`` maps camera a points to camera b.
 
     Returns:
-        ``w`` in the units of ``1 / |t|`` (negative where the flow points the wrong way along the epipolar line,
-        which noise does for distant pixels) and the reprojection error in pixels of the point in camera b
-        (infinite where it falls behind b).
+        ``z`` (may be negative or not finite where the geometry is degenerate) and the reprojection error in
+        pixels of the triangulated point in camera b.
     """
     rot = rays_a @ R.T.astype(np.float32)
     d_b = normalised_rays(target_uv, K)
-    moved = np.cross(rot, d_b)
-    baseline = np.cross(np.broadcast_to(t.astype(np.float32), d_b.shape), d_b)
-    w = -(moved * baseline).sum(-1) / np.maximum((baseline * baseline).sum(-1), 1e-12)
-    direction_b = rot + w[..., None] * t.astype(np.float32)  # the point in b, times w
+    a = np.cross(rot, d_b)
+    b = np.cross(np.broadcast_to(t.astype(np.float32), d_b.shape), d_b)
+    z = -(a * b).sum(-1) / np.maximum((a * a).sum(-1), 1e-12)
+    point_b = rot * z[..., None] + t.astype(np.float32)
     with np.errstate(divide="ignore", invalid="ignore"):
-        proj = np.stack([K.fx * direction_b[..., 0] / direction_b[..., 2] + K.cx, K.fy * direction_b[..., 1] / direction_b[..., 2] + K.cy], -1)
-        error = np.where(direction_b[..., 2] > 0, np.linalg.norm(proj - target_uv, axis=-1), np.inf)
-    return w, error
+        proj = np.stack([K.fx * point_b[..., 0] / point_b[..., 2] + K.cx, K.fy * point_b[..., 1] / point_b[..., 2] + K.cy], -1)
+        error = np.where(point_b[..., 2] > 0, np.linalg.norm(proj - target_uv, axis=-1), np.inf)
+    return z, error

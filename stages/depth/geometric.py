@@ -7,9 +7,8 @@ For each frame:
    and estimate the relative pose from the essential matrix (USAC_ACCURATE, known intrinsics);
 2. skip a neighbour when a rotation alone (fitted to the flow's bearings) explains most of the flow, or when the
    flow left after removing the pose's rotation (the parallax) is too small;
-3. triangulate every consistent, textured pixel in closed form along its ray, solving for its inverse depth
-   (signed: a distant pixel's flow noise may point past infinity) and rejecting pixels far from their
-   epipolar line;
+3. triangulate every consistent, textured pixel in closed form along its ray, rejecting pixels far from their
+   epipolar line or behind either camera;
 4. let the views vote for a reference (a pair with a wrong pose disagrees with the others), bring every
    agreeing view's unit-baseline depths to the reference's scale, drop per-pixel outliers against the views'
    median, and fuse the rest in inverse depth weighted by each view's parallax;
@@ -30,7 +29,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..common.flow import DenseFlow, forward_backward_error, inverse_depth_along_rays, normalised_rays
+from ..common.flow import DenseFlow, forward_backward_error, normalised_rays, triangulate_along_rays
 from ..common.frames import FrameSet
 from ..common.geometry import pixel_centres
 
@@ -74,22 +73,17 @@ class GeometricConfig:
 class TwoView:
     """Depth of frame ``i`` triangulated against one neighbour, at unit baseline."""
 
-    inv_depth: np.ndarray  # [H, W] inverse z-depth, signed (noise turns distant pixels negative), 0 where invalid
-    confidence: np.ndarray  # [H, W] in [0, 1], 0 where invalid
+    depth: np.ndarray  # [H, W] z-depth, 0 where invalid
+    confidence: np.ndarray  # [H, W] in [0, 1]
     parallax_px: float
     R: np.ndarray  # [3, 3] with t [3] (unit length) maps frame i points to the neighbour's camera
     t: np.ndarray
     target: np.ndarray  # [H, W, 2] flow targets in the neighbour
 
 
-def _comparable(a: TwoView, b: TwoView) -> np.ndarray:
-    """Pixels where both views are confident and in front: those whose depth ratio means something."""
-    return (a.confidence > 0.5) & (b.confidence > 0.5) & (a.inv_depth > 0) & (b.inv_depth > 0)
-
-
 def _agreement(a: TwoView, b: TwoView, both: np.ndarray) -> float:
     """Share of jointly valid pixels whose depths agree within :data:`AGREEMENT` after one median scale."""
-    ratio = a.inv_depth[both] / b.inv_depth[both]
+    ratio = a.depth[both] / b.depth[both]
     return float((np.abs(ratio / np.median(ratio) - 1.0) < AGREEMENT).mean())
 
 
@@ -276,12 +270,10 @@ class GeometricDepth:
         if not np.isfinite(parallax) or parallax < cfg.min_parallax_px:
             return None
         # Epipolar check on every pixel: reprojection into j against the flow target (infinite behind j).
-        # Inverse depths keep their sign: dropping the negative ones (distant pixels whose flow noise points the
-        # wrong way) would leave the noise that points the right way and bring distant pixels nearer.
-        w, reproj = inverse_depth_along_rays(self._rays, target, K, R, t)
-        valid = consistent & (reproj < cfg.epipolar_threshold_px) & np.isfinite(w)
+        z, reproj = triangulate_along_rays(self._rays, target, K, R, t)
+        valid = consistent & (z > 0) & (reproj < cfg.epipolar_threshold_px) & np.isfinite(z)
         confidence = np.where(valid, np.exp(-(fb_err / cfg.fb_threshold_px) ** 2) * textured, 0.0)
-        return TwoView(np.where(valid, w, 0.0).astype(np.float32), confidence.astype(np.float32), parallax, R, t, target)
+        return TwoView(np.where(valid, z, 0.0).astype(np.float32), confidence.astype(np.float32), parallax, R, t, target)
 
     def _repose(self, view: TwoView, inv: np.ndarray, mask: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The neighbour's pose re-estimated from the fused depth (points of frame i) and the flow targets."""
@@ -313,7 +305,7 @@ class GeometricDepth:
         for other in views:
             if other is view:
                 continue
-            both = _comparable(view, other)
+            both = (view.confidence > 0.5) & (other.confidence > 0.5)
             others.append(_agreement(view, other, both) if both.sum() >= 50 else 0.0)
         return float(np.mean(others)) if others else 1.0
 
@@ -340,12 +332,13 @@ class GeometricDepth:
         ref, _ = max(scored, key=lambda vs: vs[1] * (vs[0].confidence > 0.5).mean() * min(vs[0].parallax_px / GOOD_PARALLAX_PX, 1.0))
         kept, inv_views, weights = [], [], []
         for view in views:
-            both = _comparable(ref, view)
+            both = (ref.confidence > 0.5) & (view.confidence > 0.5)
             if view is not ref and (both.sum() < 50 or _agreement(ref, view, both) < MIN_SUPPORT):
                 continue
-            scale = 1.0 if view is ref else float(np.median(ref.inv_depth[both] / view.inv_depth[both]))
-            inv_views.append(view.inv_depth * scale)
-            kept.append((view, view.R, view.t / scale))
+            scale = 1.0 if view is ref else float(np.median(ref.depth[both] / view.depth[both]))
+            with np.errstate(divide="ignore"):
+                inv_views.append(np.where(view.depth > 0, 1.0 / (view.depth * scale), 0.0))
+            kept.append((view, view.R, view.t * scale))
             # Inverse depth from a view is about as precise as its parallax is large. The weight is per view, not
             # per pixel: a pixel's own angle carries its flow noise, and weighting by it would favour pixels
             # whose noise happens to enlarge the parallax, biasing far depths towards the camera.
@@ -356,17 +349,15 @@ class GeometricDepth:
         # fused depth, its pixels are re-triangulated, and the views are fused again. The two-view poses of short
         # baselines are poor and distort the depth they triangulate; against depth that all views share, the
         # poses agree, and the per-view scale comes from the geometry instead of a median ratio.
-        round_weights = view_weights.copy()
         for _ in range(self.config.pose_rounds):
             good = _confidence(total) > 0.5
             for k, (view, R, t) in enumerate(kept):
                 R, t = self._repose(view, fused, good & keep[k], R, t)
                 kept[k] = (view, R, t)
-                w, reproj = inverse_depth_along_rays(self._rays, view.target, self.K, R, t)
-                still_valid = (view.confidence > 0) & (reproj < self.config.epipolar_threshold_px) & np.isfinite(w)
-                inv_views[k] = np.where(still_valid, w, 0.0)
-                round_weights[k] = np.where(still_valid, view_weights[k], 0.0)
-            fused, total, keep = _fuse(inv_views, round_weights)
+                z, reproj = triangulate_along_rays(self._rays, view.target, self.K, R, t)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    inv_views[k] = np.where((view.depth > 0) & (z > 0) & (reproj < self.config.epipolar_threshold_px), 1.0 / z, 0.0)
+            fused, total, keep = _fuse(inv_views, np.where(inv_views > 0, view_weights, 0.0))
         confidence = _confidence(total)
         good = confidence > 0.1
         if good.mean() < 0.01:

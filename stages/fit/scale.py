@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..common.flow import DenseFlow, forward_backward_error, inverse_depth_along_rays, normalised_rays
+from ..common.flow import DenseFlow, forward_backward_error, normalised_rays, triangulate_along_rays
 from ..common.geometry import Intrinsics, invert_pose, pixel_centres
 
 MIN_PIXELS = 100
@@ -59,8 +59,8 @@ def _ratio(flow: DenseFlow, a: np.ndarray, b: np.ndarray, uv: np.ndarray, rays: 
     with np.errstate(divide="ignore", invalid="ignore"):
         rot_uv = np.stack([K.fx * rotated[..., 0] / rotated[..., 2] + K.cx, K.fy * rotated[..., 1] / rotated[..., 2] + K.cy], -1)
     parallax = np.linalg.norm(target - rot_uv, axis=-1)
-    w, reproj = inverse_depth_along_rays(rays, target, K, R, t)
-    good = inside & (err < 1.0) & (parallax > MIN_PARALLAX_PX) & (reproj < 1.0) & (w > 0) & np.isfinite(w) & (prior > 0) & (conf > 0.1)
+    z, reproj = triangulate_along_rays(rays, target, K, R, t)
+    good = inside & (err < 1.0) & (parallax > MIN_PARALLAX_PX) & (reproj < 1.0) & (z > 0) & np.isfinite(z) & (prior > 0) & (conf > 0.1)
     if good.sum() < MIN_PIXELS:
         return None
-    return float(np.median(prior[good] / w[good]))
+    return float(np.median(z[good] * prior[good]))

@@ -164,8 +164,6 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
         ds.attrs["meaning"] = "alpha, beta of inv_depth_aligned = alpha * inv_depth_prior ** depth_exponent + beta (1 / scene unit)"
         ds = track.create_dataset("depth_exponent", data=result.depth_exponent)
         ds.attrs["meaning"] = "exponent each frame's prior was raised to (1 unless --window calibrated it; unitless)"
-        ds = track.create_dataset("prior_carried", data=result.prior_carried)
-        ds.attrs["meaning"] = "the frame's prior disagreed with the points tracked into it and was not used: they were carried on"
         k = track.create_dataset("intrinsics", data=frames.intrinsics.as_array())
         k.attrs["order"] = "fx fy cx cy"
 

@@ -5,9 +5,7 @@ For each new frame b (previous frame a, last keyframe k):
 1. Points of a (gradient-rich, with a confident aligned depth) are aligned into b coarse to fine, from the
    constant-velocity guess. Unless that converged cleanly, two more starts are tried: the identity, and the
    velocity guess at the two finer levels only (the coarse level can pull a good start into a wrong basin).
-   A pair that converged with a cost above ``retry_cost_factor`` x the recent median gets them too: in a
-   fast turn the coarse level can trade a rotation for a translation and settle in a wrong basin that only
-   looks costly next to its neighbours. The lowest cost wins.
+   The lowest cost wins.
 2. The pose is refined at the two finer levels against a local map: a's points and the last
    ``map_keyframes`` keyframes' points, moved into a's camera by their tracked poses, in one solve. The
    keyframes add longer baselines and other frames' depth priors, which cuts drift; the refinement is kept
@@ -15,10 +13,7 @@ For each new frame b (previous frame a, last keyframe k):
 3. b's depth prior is brought to the trajectory's scale: a robust fit ``inv = alpha * prior + beta`` against
    the inverse depths that a's points predict in b (the shift only for affine-invariant network priors,
    ``fit_shift``). Only a's points: the keyframes' points, seen from farther, carry the prior's depth-dependent
-   error into the fit and made the scale drift faster in the benchmark. A prior that disagrees with those
-   points (the fit's robust spread beyond ``prior_gate`` x the recent median: a wrong two-view pose in a fast
-   turn gives a prior of the wrong shape) is not used: b carries a's points on instead, moved by the tracked
-   pose, with b's features (``prior_carried``). A scale chained through a wrong-shaped prior jumps.
+   error into the fit and made the scale drift faster in the benchmark.
 4. At each new keyframe, a windowed bundle adjustment (:mod:`.window`) refines the last ``window.keyframes``
    keyframes' poses, depth scales and the prior's shape jointly, the oldest ``window.fixed`` poses held
    fixed. The frames tracked after an adjusted keyframe move rigidly with it, and its points keep the
@@ -63,10 +58,6 @@ class FBAConfig:
         fit_shift: fit an inverse-depth shift as well as a scale (set for affine-invariant network priors).
         scale_confidence: prior confidence in b that a point needs to enter the scale fit.
         min_inliers: inlier share below which a pair is flagged.
-        retry_cost_factor: a converged pair whose cost exceeds this many times the recent median is re-tried
-            from the other starts too.
-        prior_gate: a frame whose prior's spread against the carried points exceeds this many times the recent
-            median carries the previous frame's points on instead of its own prior's (0: never).
         jump_factor: a motion beyond this many times the recent median is flagged.
         jump_rotation_deg: margin added to the rotation jump test, degrees.
         map_keyframes: keyframes whose points join a's in the local-map refinement (0: a's points only).
@@ -80,8 +71,6 @@ class FBAConfig:
     fit_shift: bool = False
     scale_confidence: float = 0.6
     min_inliers: float = 0.3
-    retry_cost_factor: float = 2.0
-    prior_gate: float = 2.5
     jump_factor: float = 3.0
     jump_rotation_deg: float = 3.0
     map_keyframes: int = 1
@@ -101,7 +90,6 @@ class TrackResult:
     inlier_ratio: np.ndarray
     depth_scale: np.ndarray  # [N, 2] alpha, beta of inv_depth = alpha * prior ** exponent + beta
     depth_exponent: np.ndarray  # [N] the exponent each frame's prior was raised to
-    prior_carried: np.ndarray  # [N] the frame's prior disagreed with the map: its points were carried from the last frame
     keyframe: np.ndarray
 
 
@@ -221,14 +209,11 @@ class Tracker:
         cost, iters, inliers = np.zeros(n), np.zeros(n, np.int64), np.ones(n)
         scale = np.tile([1.0, 0.0], (n, 1))
         exponent = np.ones(n)
-        carried = np.zeros(n, bool)
         keyframe = np.zeros(n, bool)
         keyframe[0] = True
         prev = self.anchor(0, *scale[0])
         keys: list[_Anchor] = [prev] if prev is not None else []
         steps: list[tuple[float, float]] = []  # recent good motions: translation, rotation (degrees)
-        costs: list[float] = []  # recent good pairs' final costs
-        spreads: list[float] = []  # recent scale fits' robust spread (prior against the map)
         window: list[tuple[_Anchor, WindowFrame]] = []
         if prev is not None and cfg.window.keyframes:
             window = self._adjust(window, prev, 0, c2w)
@@ -243,8 +228,7 @@ class Tracker:
                 prev = self.anchor(b, *scale[a])
                 continue
             best = self._align(prev, b, velocity, lm)
-            usual = not costs or best.cost <= cfg.retry_cost_factor * float(np.median(costs[-5:]))
-            if not (self._good(best) and best.inlier_ratio > 0.5 and usual):
+            if not (self._good(best) and best.inlier_ratio > 0.5):
                 # Other starts: the identity (a stop), and velocity at the fine levels only (the coarse level
                 # can pull a good start into a wrong basin).
                 for T0, config in ((np.eye(4), lm), (velocity, fine_only)):
@@ -267,16 +251,8 @@ class Tracker:
             converged[b], cost[b], iters[b], inliers[b] = ok, best.cost, best.iterations, best.inlier_ratio
             if ok:
                 steps.append(motion(relative[b]))
-                costs.append(best.cost)
             scale[b], exponent[b] = self._fit_scale(prev, relative[b], b, scale[a]), self.exponent
-            spread = self._spread(prev, relative[b], b, scale[b])
-            moved_on = None
-            if cfg.prior_gate and spreads and spread > cfg.prior_gate * float(np.median(spreads[-10:])):
-                moved_on = self._carried(prev, relative[b], b)
-            carried[b] = moved_on is not None
-            if moved_on is None:
-                spreads.append(spread)
-            prev = moved_on if moved_on is not None else self.anchor(b, *scale[b])
+            prev = self.anchor(b, *scale[b])
             if prev is not None and (not keys or self._new_keyframe(keys[-1], c2w[keys[-1].index], c2w[b])):
                 keys.append(prev)
                 keyframe[b] = True
@@ -286,7 +262,7 @@ class Tracker:
                     first = max(window[0][1].index, 1)  # frames before the window did not move
                     relative[first:b + 1] = np.linalg.inv(c2w[first:b + 1]) @ c2w[first - 1:b]
             self._forget({b})  # anchors keep their own samples; only b's maps are needed next
-        return TrackResult(c2w, relative, converged, cost, iters, inliers, scale, exponent, carried, keyframe)
+        return TrackResult(c2w, relative, converged, cost, iters, inliers, scale, exponent, keyframe)
 
     def _adjust(self, window: list[tuple[_Anchor, WindowFrame]], anchor: _Anchor, b: int, c2w: np.ndarray) -> list[tuple[_Anchor, WindowFrame]]:
         """Add keyframe b to the window and bundle-adjust it. Each adjusted keyframe's correction moves the
@@ -336,31 +312,6 @@ class Tracker:
         with np.errstate(invalid="ignore"):
             inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < self.frames.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.frames.height)
         return uv, z, inside
-
-    def _spread(self, anchor: _Anchor, T_ab: np.ndarray, b: int, scale: np.ndarray) -> float:
-        """Median absolute deviation of log(aligned prior of b / inverse depth a's points predict), over the
-        points the scale fit uses; 0 when too few."""
-        uv, z, inside = self._project(anchor, T_ab)
-        r, c = uv[inside, 1].astype(int), uv[inside, 0].astype(int)
-        inv = scale[0] * self.shaped_prior(b)[r, c] + scale[1]
-        good = (self.conf[b][r, c] > self.config.scale_confidence) & (inv > 1e-6)
-        if good.sum() < 20:
-            return 0.0
-        lr = np.log(inv[good] * z[inside][good])
-        return float(np.median(np.abs(lr - np.median(lr))))
-
-    def _carried(self, anchor: _Anchor, T_ab: np.ndarray, b: int) -> _Anchor | None:
-        """The anchor's points that land in b, moved into b's camera, with b's features at their projections;
-        ``None`` when fewer than half of ``points`` land there (the frame's own prior is then used)."""
-        uv, z, inside = self._project(anchor, T_ab)
-        if inside.sum() < self.config.points // 2:
-            return None
-        points = torch.tensor(transform_points(T_ab, anchor.points.double().numpy()[inside]), dtype=torch.float32)
-        uvt = torch.tensor(uv[inside], dtype=torch.float32)
-        levels = self.levels(b)
-        refs = [sample(l.features[0], uvt, *self.size) for l in levels]
-        confs = [sample(l.confidence[0], uvt, *self.size)[:, 0] for l in levels]
-        return _Anchor(b, points, refs, confs, float(points[:, 2].median()), anchor.exponent)
 
     def _fit_scale(self, anchor: _Anchor, T_ab: np.ndarray, b: int, fallback: np.ndarray) -> np.ndarray:
         """Fit ``1 / z_predicted = alpha * prior_b ** exponent + beta`` on a's confident points seen in b."""

@@ -1,7 +1,5 @@
 """dpsr track --method fba end to end, the shipped feature weights, and bad input."""
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 import torch
@@ -38,7 +36,7 @@ def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features, wi
     assert result.exit_code == 0, result.output
     with open_artifact(out, "track") as (f, header):
         c2w = f["poses/c2w"][()]
-        for name in ("converged", "cost", "iterations", "inlier_ratio", "keyframe", "depth_scale", "depth_exponent", "prior_carried"):
+        for name in ("converged", "cost", "iterations", "inlier_ratio", "keyframe", "depth_scale", "depth_exponent"):
             assert len(f["track"][name]) == 12
         exponent = f["track/depth_exponent"][()]
         assert np.all(exponent == 1.0) if window == 0 else np.all((exponent >= 0.5) & (exponent <= 2.0))
@@ -118,30 +116,3 @@ def test_bad_input(tiny_scene, depth_of_tiny, tmp_path):
     bad.write_bytes(b"nope")
     assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--weights", str(bad), "-o", out]), "cannot read FBA feature weights")
     assert not (tmp_path / "t.h5").exists()
-
-
-def test_a_frame_whose_prior_disagrees_with_the_map_carries_the_points_on(tiny_scene):
-    """One frame's prior is given the wrong shape (cubed about its median, as a wrong two-view pose can give).
-    Chaining the scale through it makes the trajectory's scale jump; the gate carries the map's points on."""
-    from stages.common.datasets import load_ground_truth
-    from stages.track.tracker import Tracker
-
-    frames = FrameOptions().load(tiny_scene)
-    gt = load_ground_truth(tiny_scene)
-    order = gt.match(frames.names)
-    inv = np.stack([1.0 / gt.depth_m(k) for k in order]).astype(np.float32)
-    inv /= np.median(inv, axis=(1, 2), keepdims=True)
-    bad = 6
-    inv[bad] = inv[bad] ** 3.0
-    conf = np.ones_like(inv)
-    true_steps = np.linalg.norm(np.diff(gt.c2w[order][:, :3, 3], axis=0), axis=1)
-
-    def scale_jump(result) -> float:
-        steps = np.linalg.norm(np.diff(result.c2w[:, :3, 3], axis=0), axis=1) / true_steps
-        return abs(np.log(np.median(steps[bad + 1:]) / np.median(steps[:bad - 1])))
-
-    gated = Tracker(frames, inv, conf, load_unet(), FBAConfig()).run()
-    ungated = Tracker(frames, inv, conf, load_unet(), replace(FBAConfig(), prior_gate=0.0)).run()
-    assert gated.prior_carried[bad] and gated.prior_carried.sum() <= 2
-    assert not ungated.prior_carried.any()
-    assert scale_jump(gated) < 0.5 * scale_jump(ungated)
