@@ -133,6 +133,11 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     return np.concatenate([rho, w], -1)
 
 
+def motion(T: np.ndarray) -> tuple[float, float]:
+    """Size of a relative pose: translation (scene units) and rotation angle (degrees)."""
+    return float(np.linalg.norm(T[:3, 3])), float(np.degrees(np.linalg.norm(so3_log(T[:3, :3]))))
+
+
 def orthonormalize(T: np.ndarray) -> np.ndarray:
     """Poses ``[..., 4, 4]`` with each rotation projected onto SO(3) (the nearest rotation, by SVD), so that
     long chains of products and float32 round trips stay rigid."""

@@ -39,7 +39,7 @@ import torch
 
 from ..common import progress
 from ..common.frames import FrameSet
-from ..common.geometry import backproject, invert_pose, orthonormalize, pixel_centres, project, so3_log, transform_points
+from ..common.geometry import backproject, invert_pose, motion, orthonormalize, pixel_centres, project, transform_points
 from .fba import AlignResult, LMConfig, Prepared, align, prepare, sample, select_points
 from .features import Level
 from .window import WindowConfig, WindowFrame, bundle_adjust
@@ -96,11 +96,6 @@ class TrackResult:
 def _as_pose(T: torch.Tensor) -> np.ndarray:
     """A float32 solver pose as a rigid float64 transform."""
     return orthonormalize(T.double().numpy())
-
-
-def motion(T: np.ndarray) -> tuple[float, float]:
-    """Size of a relative pose: translation (scene units) and rotation angle (degrees)."""
-    return float(np.linalg.norm(T[:3, 3])), float(np.degrees(np.linalg.norm(so3_log(T[:3, :3]))))
 
 
 def motion_jumps(T_ab: np.ndarray, recent: list[tuple[float, float]], median_depth: float, config: FBAConfig) -> bool:
@@ -277,13 +272,8 @@ class Tracker:
         before = [invert_pose(f.w2c) for f in frames]
         if len(frames) <= cfg.fixed:
             return window
-        etas = [f.eta for f in frames]
-        stepped, gamma = bundle_adjust(frames, self.K, self.size, cfg)
+        stepped, gamma = bundle_adjust(frames, self.K, self.size, cfg, [a.median_depth for a, _ in window])
         if not stepped:
-            return window
-        if self._implausible(window, before):
-            for f, pose, eta in zip(frames, before, etas):
-                f.w2c, f.eta = invert_pose(pose), eta
             return window
         self._exponent_estimates.append(anchor.exponent * gamma)
         self.exponent = float(np.clip(np.median(self._exponent_estimates), 0.5, 2.0))
@@ -294,17 +284,6 @@ class Tracker:
             a.points = f.rays * torch.exp(-f.eta)[:, None]
             a.median_depth = float(a.points[:, 2].median())
         return window
-
-    def _implausible(self, window: list[tuple[_Anchor, WindowFrame]], before: list[np.ndarray]) -> bool:
-        """Whether the adjustment moved a keyframe farther than tracking can be off between two keyframes: by more
-        than ``max_correction_deg``, or by more than ``max_correction_depth`` x its points' median depth. A fast
-        turn's window, with short baselines, can slide into a wrong minimum of lower cost."""
-        cfg = self.config.window
-        for (a, f), old in zip(window, before):
-            moved, turned = motion(f.w2c @ old)
-            if turned > cfg.max_correction_deg or moved > cfg.max_correction_depth * a.median_depth:
-                return True
-        return False
 
     def _project(self, anchor: _Anchor, T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The anchor's points moved by ``T``: pixels, z-depth, and whether each lands in front, in the image."""

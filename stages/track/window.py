@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..common.geometry import orthonormalize
+from ..common.geometry import invert_pose, motion, orthonormalize
 from ..common.lie_torch import hat, se3_exp
 from .fba import Prepared, image_jacobians, project, sample
 
@@ -49,8 +49,10 @@ class WindowConfig:
         scale_prior: weight of the pull of each keyframe's log-scale offset towards its start.
         exponent_prior: weight of the pull of the window's shape exponent towards 1.
         tolerance: a level stops when a step lowers the cost by less than this share.
-        max_correction_deg, max_correction_depth: the tracker rejects an adjustment that moves a keyframe by more
-            than this rotation (degrees) or this translation (x the keyframe's median depth).
+        max_correction_deg, max_correction_depth: an adjustment that moves a keyframe by more than this rotation
+            (degrees) or this translation (x the keyframe's median depth) is rejected: that is farther than
+            tracking can be off between two keyframes, and a fast turn's window, with short baselines, can slide
+            into a wrong minimum of lower cost.
     """
 
     keyframes: int = 5
@@ -127,10 +129,13 @@ def _cost(observations: list[_Observation], c2: float, masks: list[torch.Tensor]
     return total / max(weight, 1e-9)
 
 
-def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, int], config: WindowConfig) -> tuple[bool, float]:
+def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, int], config: WindowConfig,
+                  median_depths: list[float]) -> tuple[bool, float]:
     """Adjust the free keyframes' poses and every keyframe's depth scale and shape in place.
 
-    Returns whether any step was taken, and the window's shape exponent ``gamma`` (1: the shapes it started from).
+    ``median_depths`` (per keyframe, scene units) size the largest correction accepted; a rejected adjustment
+    leaves the window as it was. Returns whether the window was adjusted, and its shape exponent ``gamma``
+    (1: the shapes it started from).
     """
     n_fixed = min(config.fixed, len(window))
     free = list(range(n_fixed, len(window)))
@@ -205,7 +210,14 @@ def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, i
                 lam *= 10.0
                 if lam > 1e4:
                     break
-    for k, (f, eta) in enumerate(zip(window, depths(offsets, gamma))):
-        f.w2c = orthonormalize(T[k].numpy()) if k in slot else f.w2c
-        f.eta = eta
+    poses = [orthonormalize(T[k].numpy()) if k in slot else f.w2c for k, f in enumerate(window)]
+    if stepped and any(_too_far(pose @ invert_pose(f.w2c), depth, config) for pose, f, depth in zip(poses, window, median_depths)):
+        return False, float(gamma)
+    for f, pose, eta in zip(window, poses, depths(offsets, gamma)):
+        f.w2c, f.eta = pose, eta
     return stepped, float(gamma)
+
+
+def _too_far(correction: np.ndarray, median_depth: float, config: WindowConfig) -> bool:
+    moved, turned = motion(correction)
+    return turned > config.max_correction_deg or moved > config.max_correction_depth * median_depth

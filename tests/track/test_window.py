@@ -93,7 +93,9 @@ def test_bundle_adjustment_recovers_poses_and_the_prior_compression(tiny_scene):
 
     poses_before, depth_before = pose_errors(), depth_error()
     fixed = [f.w2c.copy() for f in window[:2]]
-    stepped, gamma = bundle_adjust(window, torch.tensor(K.as_array()), (96, 72), WindowConfig(keyframes=4, iterations=20, tolerance=1e-6))
+    median_depths = [float(np.median(np.exp(-f.eta.numpy()))) for f in window]
+    stepped, gamma = bundle_adjust(window, torch.tensor(K.as_array()), (96, 72), WindowConfig(keyframes=4, iterations=20, tolerance=1e-6),
+                                   median_depths)
     assert stepped
     poses_after, depth_after = pose_errors(), depth_error()
     for (rot0, trans0), (rot1, trans1) in zip(poses_before, poses_after):
