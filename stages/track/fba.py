@@ -102,10 +102,27 @@ def image_jacobians(sampled: torch.Tensor, moved: torch.Tensor, level: Prepared,
     return J_uv, J_proj
 
 
-def residuals_and_jacobian(
+def normal_equations(weight: torch.Tensor, r: torch.Tensor, J_uv: torch.Tensor, J_geo: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``H = sum_n w_n J_n^T J_n`` and ``g = sum_n w_n J_n^T r_n`` for ``J_n = J_uv_n J_geo_n``, without forming J.
+
+    ``J_uv [N, D, 2]`` is the feature gradient, ``J_geo [N, 2, k]`` the pixel's Jacobian w.r.t. the k parameters.
+    Since ``J_n^T J_n = J_geo_n^T (J_uv_n^T J_uv_n) J_geo_n``, each point reduces its D feature channels to a 2x2
+    matrix and a 2-vector first: the cost no longer scales with D x k.
+    """
+    gx, gy = J_uv[..., 0], J_uv[..., 1]
+    mxx, mxy, myy = (weight * (gx * gx).sum(-1)), (weight * (gx * gy).sum(-1)), (weight * (gy * gy).sum(-1))
+    bx, by = weight * (gx * r).sum(-1), weight * (gy * r).sum(-1)
+    u, v = J_geo[:, 0], J_geo[:, 1]  # [N, k]
+    H = u.T @ (mxx[:, None] * u + mxy[:, None] * v) + v.T @ (mxy[:, None] * u + myy[:, None] * v)
+    g = u.T @ bx + v.T @ by
+    return H, g
+
+
+def residuals_and_factors(
     T: torch.Tensor, points: torch.Tensor, ref: torch.Tensor, level: Prepared, K: torch.Tensor, size: tuple[int, int]
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Residuals ``[N, D]``, Jacobians ``[N, D, 6]`` w.r.t. a left twist, confidences ``[N]`` and validity ``[N]``."""
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Residuals ``[N, D]``, the Jacobian w.r.t. a left twist as its two factors (feature gradient ``[N, D, 2]``
+    and pixel Jacobian ``[N, 2, 6]``), confidences ``[N]`` and validity ``[N]``."""
     width, height = size
     moved = points @ T[:3, :3].T + T[:3, 3]
     uv, z = project(moved, K)
@@ -116,8 +133,16 @@ def residuals_and_jacobian(
     J_uv, J_proj = image_jacobians(sampled, moved, level, K, size)
     eye = torch.eye(3, dtype=points.dtype).expand(len(points), 3, 3)
     J_pose = torch.cat([eye, -hat(moved)], -1)  # d(exp(delta) P') / d delta at 0, delta = (rho, omega)
-    J = J_uv @ (J_proj @ J_pose)
-    return r, J, sampled[:, 3 * d], valid
+    return r, J_uv, J_proj @ J_pose, sampled[:, 3 * d], valid
+
+
+def residuals_and_jacobian(
+    T: torch.Tensor, points: torch.Tensor, ref: torch.Tensor, level: Prepared, K: torch.Tensor, size: tuple[int, int]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Residuals ``[N, D]``, the full Jacobians ``[N, D, 6]`` w.r.t. a left twist, confidences ``[N]`` and
+    validity ``[N]`` (the reference the solver's factored normal equations are checked against)."""
+    r, J_uv, J_geo, conf, valid = residuals_and_factors(T, points, ref, level, K, size)
+    return r, J_uv @ J_geo, conf, valid
 
 
 def align(
@@ -138,16 +163,16 @@ def align(
     per_level, total_iters = [], 0
     cost = float("inf")
     # The start pose's cost at the finest level, so that the final cost can say whether the solve helped.
-    r0, _, conf0, valid0 = residuals_and_jacobian(T_init, points, refs[-1], levels[-1], K, size)
+    r0, _, _, conf0, valid0 = residuals_and_factors(T_init, points, refs[-1], levels[-1], K, size)
     w0 = ref_conf[-1] * conf0 * valid0
     initial_cost = float(((w0 * c2 * torch.log1p((r0 * r0).sum(-1) / c2)).sum() / w0.sum().clamp_min(1e-9)).detach())
     for level, ref, conf_a, iters in zip(levels, refs, ref_conf, config.iterations):
         lam = config.lambda_init
 
         def evaluate(T_: torch.Tensor):
-            r, J, conf_b, valid = residuals_and_jacobian(T_, points, ref, level, K, size)
+            r, J_uv, J_geo, conf_b, valid = residuals_and_factors(T_, points, ref, level, K, size)
             s = (r * r).sum(-1)
-            return r, J, s, conf_a * conf_b * valid, valid
+            return r, (J_uv, J_geo), s, conf_a * conf_b * valid, valid
 
         def cost_of(s: torch.Tensor, w: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
             w = w * mask
@@ -156,8 +181,7 @@ def align(
         r, J, s, w, valid = evaluate(T)
         for _ in range(iters):
             weight = w / (1 + s / c2)
-            H = torch.einsum("n,ndi,ndj->ij", weight, J, J)
-            g = torch.einsum("n,ndi,nd->i", weight, J, r)
+            H, g = normal_equations(weight, r, *J)
             damped = H + lam * torch.diag(torch.diagonal(H)) + 1e-9 * torch.eye(6, dtype=H.dtype)
             delta = -torch.linalg.solve(damped, g)
             T_new = se3_exp(delta) @ T

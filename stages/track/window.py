@@ -20,8 +20,9 @@ exponent and applies it to the frames that follow (:class:`~stages.track.tracker
 Jacobians for a point hosted in keyframe h, seen in keyframe t (poses world-to-camera, left updates
 ``T <- exp(delta) T``; ``P_t = R_th P_h + t_th``; ``G = dF/du du/dP_t``):
 ``J_t = G [I | -[P_t]x]``, ``J_h = -G R_th [I | -[P_h]x]``, ``J_eta = -G R_th P_h``, and by the chain rule
-``J_a = J_eta``, ``J_gamma = J_eta (eta0_i - m_h)``. The system is small (6 per free keyframe, 1 per keyframe,
-1), so each LM step solves it densely.
+``J_a = J_eta``, ``J_gamma = J_eta (eta0_i - m_h)``. Each is kept as ``dF/du`` times a pixel Jacobian, and the
+normal equations are built from those factors (:func:`~stages.track.fba.normal_equations`). The system is small
+(6 per free keyframe, 1 per keyframe, 1), so each LM step solves it densely.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ import torch
 
 from ..common.geometry import invert_pose, motion, orthonormalize
 from ..common.lie_torch import hat, se3_exp
-from .fba import Prepared, image_jacobians, project, sample
+from .fba import Prepared, image_jacobians, normal_equations, project, sample
 
 
 @dataclass
@@ -82,41 +83,63 @@ class WindowFrame:
 
 @dataclass
 class _Observation:
-    host: int
+    """Several host keyframes' points seen in one target keyframe, stacked; ``hosts`` gives each host's rows."""
+
+    hosts: list[tuple[int, int, int]]  # (host, first row, end row)
     target: int
     r: torch.Tensor  # [N, D]
-    J_h: torch.Tensor  # [N, D, 6]
-    J_t: torch.Tensor  # [N, D, 6]
-    J_eta: torch.Tensor  # [N, D]
+    J_uv: torch.Tensor  # [N, D, 2] feature gradient; each Jacobian is J_uv times a pixel Jacobian:
+    X_h: torch.Tensor  # [N, 2, 6] w.r.t. the host's pose
+    X_t: torch.Tensor  # [N, 2, 6] w.r.t. the target's pose
+    X_eta: torch.Tensor  # [N, 2] w.r.t. the point's log inverse depth
     s: torch.Tensor  # [N] squared residual norm
     w: torch.Tensor  # [N] confidence x validity
 
+    @property
+    def J_h(self) -> torch.Tensor:
+        return self.J_uv @ self.X_h
 
-def _observe(window: list[WindowFrame], h: int, t: int, T_h: torch.Tensor, T_t: torch.Tensor, eta: torch.Tensor,
+    @property
+    def J_t(self) -> torch.Tensor:
+        return self.J_uv @ self.X_t
+
+    @property
+    def J_eta(self) -> torch.Tensor:
+        return (self.J_uv @ self.X_eta[..., None])[..., 0]
+
+
+def _observe(window: list[WindowFrame], hosts: list[int], t: int, T: list[torch.Tensor], eta: list[torch.Tensor],
              level: int, K: torch.Tensor, size: tuple[int, int]) -> _Observation:
-    """Residuals and Jacobians of keyframe ``h``'s points (log inverse depths ``eta``) seen in keyframe ``t``
-    at one feature level, for world-to-camera poses ``T_h`` and ``T_t``."""
-    host, target = window[h], window[t]
+    """Residuals and Jacobians of the ``hosts``' points (log inverse depths ``eta[h]``) seen in keyframe ``t``
+    at one feature level, for world-to-camera poses ``T``; one lookup in t's maps for all hosts."""
+    target = window[t]
     width, height = size
-    T_th = (T_t @ torch.linalg.inv(T_h)).to(host.rays.dtype)
-    R = T_th[:3, :3]
-    P_h = host.rays * torch.exp(-eta)[:, None]
-    P_t = P_h @ R.T + T_th[:3, 3]
+    dtype = window[hosts[0]].rays.dtype
+    rotations, shifts, points, segments, first = [], [], [], [], 0
+    for h in hosts:
+        T_th = (T[t] @ torch.linalg.inv(T[h])).to(dtype)
+        P_h = window[h].rays * torch.exp(-eta[h])[:, None]
+        rotations.append(T_th[:3, :3].expand(len(P_h), 3, 3))
+        shifts.append(T_th[:3, 3].expand(len(P_h), 3))
+        points.append(P_h)
+        segments.append((h, first, first + len(P_h)))
+        first += len(P_h)
+    R, P_h = torch.cat(rotations), torch.cat(points)
+    P_t = (R @ P_h[:, :, None])[..., 0] + torch.cat(shifts)
     uv, z = project(P_t, K)
     valid = (z > 1e-3) & (uv[:, 0] >= 0) & (uv[:, 0] <= width) & (uv[:, 1] >= 0) & (uv[:, 1] <= height)
     maps = target.maps[level]
     d = maps.dim
     sampled = sample(maps.maps, uv, width, height)
-    r = sampled[:, :d] - host.refs[level]
+    r = sampled[:, :d] - torch.cat([window[h].refs[level] for h in hosts])
     J_uv, J_proj = image_jacobians(sampled, P_t, maps, K, size)
-    G = J_uv @ J_proj  # [N, D, 3]
     eye = torch.eye(3, dtype=P_t.dtype).expand(len(P_t), 3, 3)
-    J_t = G @ torch.cat([eye, -hat(P_t)], -1)
-    GR = G @ R
-    J_h = -GR @ torch.cat([eye, -hat(P_h)], -1)
-    J_eta = -(GR @ P_h[:, :, None])[..., 0]
-    w = host.confs[level] * sampled[:, 3 * d] * valid
-    return _Observation(h, t, r, J_h, J_t, J_eta, (r * r).sum(-1), w)
+    X_t = J_proj @ torch.cat([eye, -hat(P_t)], -1)
+    J_proj_R = J_proj @ R
+    X_h = -J_proj_R @ torch.cat([eye, -hat(P_h)], -1)
+    X_eta = -(J_proj_R @ P_h[:, :, None])[..., 0]
+    w = torch.cat([window[h].confs[level] for h in hosts]) * sampled[:, 3 * d] * valid
+    return _Observation(segments, t, r, J_uv, X_h, X_t, X_eta, (r * r).sum(-1), w)
 
 
 def _cost(observations: list[_Observation], c2: float, masks: list[torch.Tensor]) -> float:
@@ -156,8 +179,8 @@ def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, i
 
     def evaluate(T_, a, g, level):
         eta = depths(a, g)
-        return [_observe(window, h, t, T_[h], T_[t], eta[h], level, K, size)
-                for h in range(n_frames) for t in range(n_frames) if h != t and (h in slot or t in slot)]
+        return [_observe(window, [h for h in range(n_frames) if h != t and (h in slot or t in slot)], t, T_, eta, level, K, size)
+                for t in range(n_frames)]
 
     def total_cost(obs, a, g, masks):
         pulls = config.scale_prior * float(((a - start) ** 2).mean()) + config.exponent_prior * float((g - 1) ** 2)
@@ -172,18 +195,22 @@ def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, i
             g_vec = torch.zeros(n, dtype=torch.float64)
             norm = max(sum(float(o.w.sum()) for o in obs), 1e-9)
             for o in obs:
-                rows, dim = o.r.shape
-                J = torch.zeros(rows, dim, n, dtype=torch.float64)
-                for x, J_x in ((o.host, o.J_h), (o.target, o.J_t)):
-                    if x in slot:
-                        J[..., slot[x]:slot[x] + 6] = J_x.double()
-                J_eta = o.J_eta.double()
-                J[..., n_pose + o.host] = J_eta
-                J[..., n - 1] = J_eta * centred[o.host][:, None]
-                weight = ((o.w / (1 + o.s / c2)).double() / norm)[:, None].expand(rows, dim).reshape(-1)
-                J = J.reshape(rows * dim, n)
-                H += J.T @ (J * weight[:, None])
-                g_vec += J.T @ (weight * o.r.double().reshape(-1))
+                weights = (o.w / (1 + o.s / c2)).double() / norm
+                for h, first, end in o.hosts:
+                    # Only the columns this host-target pair touches: its free poses, its offset, the exponent.
+                    rows = slice(first, end)
+                    X_eta = o.X_eta[rows].double()
+                    blocks, columns = [], []
+                    for x, X in ((h, o.X_h), (o.target, o.X_t)):
+                        if x in slot:
+                            blocks.append(X[rows].double())
+                            columns += range(slot[x], slot[x] + 6)
+                    blocks += [X_eta[..., None], (X_eta * centred[h][:, None])[..., None]]
+                    columns += [n_pose + h, n - 1]
+                    H_pair, g_pair = normal_equations(weights[rows], o.r[rows].double(), o.J_uv[rows].double(), torch.cat(blocks, -1))
+                    index = torch.tensor(columns)
+                    H[index[:, None], index[None, :]] += H_pair
+                    g_vec[index] += g_pair
             # The pulls (the scale pull is a mean over keyframes, as in the cost).
             scales = slice(n_pose, n_pose + n_frames)
             H[scales, scales] += config.scale_prior / n_frames * torch.eye(n_frames, dtype=torch.float64)

@@ -6,7 +6,7 @@ import torch
 
 from stages.common.geometry import se3_exp as se3_exp_np
 from stages.common.lie_torch import se3_exp
-from stages.track.fba import LMConfig, align, prepare, residuals_and_jacobian, sample
+from stages.track.fba import LMConfig, align, normal_equations, prepare, residuals_and_jacobian, sample
 from stages.track.features import ImagePyramid
 
 
@@ -84,3 +84,14 @@ def test_lm_recovers_a_known_pose_from_a_perturbed_start(tiny_scene):
     trans_err = float(err[:3, 3].norm()) / np.median(depth)
     assert result.cost < result.initial_cost
     assert rot_err < 0.5 and trans_err < 0.02, (rot_err, trans_err)
+
+
+def test_factored_normal_equations_match_the_full_jacobian():
+    """The solver's H and g, built from the Jacobian's two factors, equal those of the full Jacobian."""
+    rng = torch.Generator().manual_seed(0)
+    J_uv, J_geo = torch.randn(50, 8, 2, generator=rng, dtype=torch.float64), torch.randn(50, 2, 6, generator=rng, dtype=torch.float64)
+    r, weight = torch.randn(50, 8, generator=rng, dtype=torch.float64), torch.rand(50, generator=rng, dtype=torch.float64)
+    J = J_uv @ J_geo
+    H, g = normal_equations(weight, r, J_uv, J_geo)
+    torch.testing.assert_close(H, torch.einsum("n,ndi,ndj->ij", weight, J, J))
+    torch.testing.assert_close(g, torch.einsum("n,ndi,nd->i", weight, J, r))

@@ -31,9 +31,10 @@ def test_window_jacobians_match_finite_differences():
     window = _linear_window()
     K = torch.tensor([50.0, 50.0, 80.0, 60.0], dtype=torch.float64)
     T = [torch.tensor(f.w2c) for f in window]
+    eta = [f.eta for f in window]
     eps = 1e-6
     for h, t in ((2, 0), (0, 2), (1, 2)):
-        o = _observe(window, h, t, T[h], T[t], window[h].eta, 0, K, (160, 120))
+        o = _observe(window, [h], t, T, eta, 0, K, (160, 120))
         inside = o.w > 0  # points that land outside the image see border values, with no gradient
         assert inside.float().mean() > 0.8
         for k_moved, J in ((h, o.J_h), (t, o.J_t)):
@@ -43,10 +44,11 @@ def test_window_jacobians_match_finite_differences():
                 step[k] = eps
                 moved = [list(T), list(T)]
                 moved[0][k_moved], moved[1][k_moved] = se3_exp(step) @ T[k_moved], se3_exp(-step) @ T[k_moved]
-                plus, minus = (_observe(window, h, t, m[h], m[t], window[h].eta, 0, K, (160, 120)).r for m in moved)
+                plus, minus = (_observe(window, [h], t, m, eta, 0, K, (160, 120)).r for m in moved)
                 numeric[..., k] = (plus - minus) / (2 * eps)
             assert ((numeric[inside] - J[inside]).norm() / numeric[inside].norm()) < 1e-5
-        plus, minus = (_observe(window, h, t, T[h], T[t], window[h].eta + d, 0, K, (160, 120)).r for d in (eps, -eps))
+        plus, minus = (_observe(window, [h], t, T, [e + d if k == h else e for k, e in enumerate(eta)], 0, K, (160, 120)).r
+                       for d in (eps, -eps))
         numeric = (plus - minus) / (2 * eps)
         assert ((numeric[inside] - o.J_eta[inside]).norm() / numeric[inside].norm()) < 1e-5
 
@@ -103,3 +105,16 @@ def test_bundle_adjustment_recovers_poses_and_the_prior_compression(tiny_scene):
     assert 1.1 < gamma < 1.4, gamma
     assert depth_after < 0.8 * depth_before, (depth_before, depth_after)
     assert all(np.array_equal(f.w2c, w) for f, w in zip(window[:2], fixed))
+
+
+def test_stacked_hosts_match_one_host_at_a_time():
+    """One lookup for several hosts gives each host's rows as its own observation does."""
+    window = _linear_window(4)
+    K = torch.tensor([50.0, 50.0, 80.0, 60.0], dtype=torch.float64)
+    T = [torch.tensor(f.w2c) for f in window]
+    eta = [f.eta for f in window]
+    stacked = _observe(window, [0, 1, 3], 2, T, eta, 0, K, (160, 120))
+    for h, first, end in stacked.hosts:
+        single = _observe(window, [h], 2, T, eta, 0, K, (160, 120))
+        for name in ("r", "J_h", "J_t", "J_eta", "w"):
+            torch.testing.assert_close(getattr(stacked, name)[first:end], getattr(single, name))
