@@ -32,6 +32,7 @@ exceeds ``keyframe_rotation_deg``.
 from __future__ import annotations
 
 import logging
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -131,25 +132,38 @@ class Tracker:
         self._images: dict[int, np.ndarray] = {}
         self._levels: dict[int, list[Level]] = {}
         self._prepared: dict[int, list[Prepared]] = {}
+        self._ahead: dict[int, Future] = {}  # frames whose features a worker thread is extracting
         self._uv = pixel_centres(frames.width, frames.height)
         self.exponent = 1.0  # applied to every prior; calibrated by the windowed adjustment
         self._exponent_estimates: list[float] = []
 
+    def _extract(self, k: int) -> tuple[np.ndarray, list[Level], list[Prepared]]:
+        """Frame k's image, feature levels and prepared maps (pure: safe in the worker thread)."""
+        image = self.frames.read_float(k)
+        with torch.no_grad():  # grad mode is per thread
+            levels = self.features(torch.from_numpy(image).permute(2, 0, 1)[None])
+            return image, levels, prepare(levels)
+
+    def _ensure(self, k: int) -> None:
+        if k in self._levels:
+            return
+        future = self._ahead.pop(k, None)
+        self._images[k], self._levels[k], self._prepared[k] = future.result() if future is not None else self._extract(k)
+
+    def _extract_ahead(self, pool: ThreadPoolExecutor, k: int) -> None:
+        if k < len(self.frames) and k not in self._levels and k not in self._ahead:
+            self._ahead[k] = pool.submit(self._extract, k)
+
     def image(self, k: int) -> np.ndarray:
-        if k not in self._images:
-            self._images[k] = self.frames.read_float(k)
+        self._ensure(k)
         return self._images[k]
 
     def levels(self, k: int) -> list[Level]:
-        if k not in self._levels:
-            image = torch.from_numpy(self.image(k)).permute(2, 0, 1)[None]
-            with torch.no_grad():
-                self._levels[k] = self.features(image)
+        self._ensure(k)
         return self._levels[k]
 
     def prepared(self, k: int) -> list[Prepared]:
-        if k not in self._prepared:
-            self._prepared[k] = prepare(self.levels(k))
+        self._ensure(k)
         return self._prepared[k]
 
     def _forget(self, keep: set[int]) -> None:
@@ -197,6 +211,18 @@ class Tracker:
         )
 
     def run(self) -> TrackResult:
+        """Track every frame. The solver's tensors are small (hundreds of points), so torch runs single-threaded
+        here (intra-op threads cost more than they gave: 46 s against 40 s for a 300-frame corridor on 2
+        cores), and a worker thread extracts the next frame's features meanwhile."""
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            with ThreadPoolExecutor(1) as pool:
+                return self._run(pool)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _run(self, pool: ThreadPoolExecutor) -> TrackResult:
         n, cfg = len(self.frames), self.config
         c2w = np.tile(np.eye(4), (n, 1, 1))
         relative = np.tile(np.eye(4), (n, 1, 1))
@@ -206,6 +232,7 @@ class Tracker:
         exponent = np.ones(n)
         keyframe = np.zeros(n, bool)
         keyframe[0] = True
+        self._extract_ahead(pool, 1)
         prev = self.anchor(0, *scale[0])
         keys: list[_Anchor] = [prev] if prev is not None else []
         steps: list[tuple[float, float]] = []  # recent good motions: translation, rotation (degrees)
@@ -216,6 +243,7 @@ class Tracker:
         fine_only = replace(lm, iterations=(0,) + tuple(lm.iterations[1:]))
         for b in progress.track(range(1, n), "tracking (FBA)", total=n - 1):
             a = b - 1
+            self._extract_ahead(pool, b + 1)
             velocity = relative[a]
             if prev is None:  # no usable points in a: keep moving as before
                 relative[b], converged[b] = velocity, False
