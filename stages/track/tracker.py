@@ -212,8 +212,8 @@ class Tracker:
 
     def run(self) -> TrackResult:
         """Track every frame. The solver's tensors are small (hundreds of points), so torch runs single-threaded
-        here (intra-op threads cost more than they gave: 46 s against 40 s for a 300-frame corridor on 2
-        cores), and a worker thread extracts the next frame's features meanwhile."""
+        here, and a worker thread extracts the next frame's features meanwhile: a 300-frame corridor took 46 s
+        with two intra-op threads, 40 s with one, 35 s with the features extracted ahead (2 cores)."""
         threads = torch.get_num_threads()
         torch.set_num_threads(1)
         try:
