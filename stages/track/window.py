@@ -95,6 +95,7 @@ class _Observation:
     s: torch.Tensor  # [N] squared residual norm
     w: torch.Tensor  # [N] confidence x validity
 
+    # The full Jacobians, which the solver never forms (the tests check them against finite differences).
     @property
     def J_h(self) -> torch.Tensor:
         return self.J_uv @ self.X_h
