@@ -129,9 +129,7 @@ class Tracker:
         self.features, self.config = features, config
         self.K = torch.tensor(frames.intrinsics.as_array(), dtype=torch.float32)
         self.size = (frames.width, frames.height)
-        self._images: dict[int, np.ndarray] = {}
-        self._levels: dict[int, list[Level]] = {}
-        self._prepared: dict[int, list[Prepared]] = {}
+        self._extracted: dict[int, tuple[np.ndarray, list[Level], list[Prepared]]] = {}  # image, levels, maps
         self._ahead: dict[int, Future] = {}  # frames whose features a worker thread is extracting
         self._uv = pixel_centres(frames.width, frames.height)
         self.exponent = 1.0  # applied to every prior; calibrated by the windowed adjustment
@@ -144,32 +142,27 @@ class Tracker:
             levels = self.features(torch.from_numpy(image).permute(2, 0, 1)[None])
             return image, levels, prepare(levels)
 
-    def _ensure(self, k: int) -> None:
-        if k in self._levels:
-            return
-        future = self._ahead.pop(k, None)
-        self._images[k], self._levels[k], self._prepared[k] = future.result() if future is not None else self._extract(k)
+    def _get(self, k: int) -> tuple[np.ndarray, list[Level], list[Prepared]]:
+        if k not in self._extracted:
+            future = self._ahead.pop(k, None)
+            self._extracted[k] = future.result() if future is not None else self._extract(k)
+        return self._extracted[k]
 
     def _extract_ahead(self, pool: ThreadPoolExecutor, k: int) -> None:
-        if k < len(self.frames) and k not in self._levels and k not in self._ahead:
+        if k < len(self.frames) and k not in self._extracted and k not in self._ahead:
             self._ahead[k] = pool.submit(self._extract, k)
 
     def image(self, k: int) -> np.ndarray:
-        self._ensure(k)
-        return self._images[k]
+        return self._get(k)[0]
 
     def levels(self, k: int) -> list[Level]:
-        self._ensure(k)
-        return self._levels[k]
+        return self._get(k)[1]
 
     def prepared(self, k: int) -> list[Prepared]:
-        self._ensure(k)
-        return self._prepared[k]
+        return self._get(k)[2]
 
     def _forget(self, keep: set[int]) -> None:
-        for cache in (self._images, self._levels, self._prepared):
-            for k in [k for k in cache if k not in keep]:
-                del cache[k]
+        self._extracted = {k: v for k, v in self._extracted.items() if k in keep}
 
     def shaped_prior(self, k: int) -> np.ndarray:
         """Frame k's prior raised to the current exponent (a median of 1 stays 1)."""
