@@ -83,11 +83,12 @@ def rows(name: str, frames: Path, work: Path, options: FrameOptions, fba: FBACon
             t = f["track"]
             n = len(f["poses/c2w"])
             failed = int((~t["converged"][()][1:]).sum()) if "converged" in t else n - int(t.attrs["n_registered"])
+            carried = str(int(t["prior_carried"][()].sum())) if "prior_carried" in t else "-"
             fps = n / float(t.attrs["wall_s"])
         report = evaluate(EvaluateConfig(), frames, work / f"{name}_{tag}_report", poses=artifact)
         r = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]
         out.append((label, r["ate_percent_of_path"], f"| {name} | {label} | {r['ate']:.4f} | {r['ate_percent_of_path']:.2f} | {r['gt_path_length_m']:.1f} | "
-                   f"{r['rpe_trans_x100']:.3f} | {r['rpe_rot_deg']:.3f} | {fps:.1f} | {failed} of {n} |"))
+                   f"{r['rpe_trans_x100']:.3f} | {r['rpe_rot_deg']:.3f} | {fps:.1f} | {failed} of {n} | {carried} |"))
     return out
 
 
@@ -97,12 +98,14 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--seeds", default="0,1,2", help="comma-separated corridor seeds")
     parser.add_argument("--window", type=int, default=WindowConfig().keyframes, help="FBA: dpsr track --window (0: no bundle adjustment)")
+    parser.add_argument("--shape-gate", type=float, default=FBAConfig().shape_gate, help="FBA: dpsr track --shape-gate (0: off)")
     args = parser.parse_args()
     progress.set_enabled(False)
-    fba = FBAConfig(window=WindowConfig(keyframes=args.window))
-    print(f"cores: {os.cpu_count()}; Sim(3) alignment; ATE % of the evaluated frames' ground-truth path; FBA --window {args.window}\n")
-    print("| dataset | method | ATE (m) | ATE % path | path (m) | RPE_t x100 | RPE_r (deg) | frames/s | failed |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    fba = FBAConfig(shape_gate=args.shape_gate, window=WindowConfig(keyframes=args.window))
+    print(f"cores: {os.cpu_count()}; Sim(3) alignment; ATE % of the evaluated frames' ground-truth path; FBA --window {args.window} "
+          f"--shape-gate {args.shape_gate}; carried: frames whose prior failed the shape gate\n")
+    print("| dataset | method | ATE (m) | ATE % path | path (m) | RPE_t x100 | RPE_r (deg) | frames/s | failed | carried |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     per_method: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)

@@ -262,6 +262,7 @@ def track(
     weights: Optional[Path] = typer.Option(None, help="fba: feature weights from dpsr train-fba [default: shipped]."),
     points: int = typer.Option(400, help="fba: points aligned per frame."),
     window: int = typer.Option(5, help="fba: keyframes in the windowed bundle adjustment (0: off, frame-to-frame tracking only)."),
+    shape_gate: float = typer.Option(0.6, help="fba: a frame whose prior's log-log slope against the map is below this carries the map's points on instead (0: off)."),
     export_tum: Optional[Path] = typer.Option(None, help="Also write the trajectory as a TUM file (for evo)."),
     overlap: int = typer.Option(10, help="colmap: match each frame with this many following frames."),
     size: Optional[str] = typer.Option(None, help=SIZE_HELP),
@@ -275,7 +276,7 @@ def track(
     from stages.track.tracker import FBAConfig
     from stages.track.window import WindowConfig
 
-    fba = FBAConfig(points=points, window=WindowConfig(keyframes=window))
+    fba = FBAConfig(points=points, shape_gate=shape_gate, window=WindowConfig(keyframes=window))
     config = TrackConfig(method=method, frames=_frame_options(size, max_side, intrinsics, fov), features=features,
                          weights=weights, fba=fba, overlap=overlap, seed=seed)
     typer.echo(str(run(config, frames, out, depth=depth, export_tum=export_tum)))

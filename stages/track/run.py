@@ -67,6 +67,8 @@ def run(config: TrackConfig, frames_path: Path, out: Path, depth: Path | None = 
     window = config.fba.window
     if window.keyframes < 0 or 0 < window.keyframes <= window.fixed:
         raise DpsrInputError(f"--window must be 0 (off) or more than {window.fixed} keyframes, got {window.keyframes}")
+    if not 0.0 <= config.fba.shape_gate < 1.0:
+        raise DpsrInputError(f"--shape-gate must be in [0, 1) (0: off), got {config.fba.shape_gate}")
     if config.features not in FEATURES:
         raise DpsrInputError(f"--features must be one of {', '.join(FEATURES)}, got {config.features!r}")
     if config.method == "fba" and depth is None:
@@ -164,6 +166,10 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
         ds.attrs["meaning"] = "alpha, beta of inv_depth_aligned = alpha * inv_depth_prior ** depth_exponent + beta (1 / scene unit)"
         ds = track.create_dataset("depth_exponent", data=result.depth_exponent)
         ds.attrs["meaning"] = "exponent each frame's prior was raised to (1 unless --window calibrated it; unitless)"
+        ds = track.create_dataset("prior_slope", data=result.prior_slope)
+        ds.attrs["meaning"] = "robust slope of log(aligned prior) against the log inverse depths the previous frame's points predict (1: the map's shape; unitless)"
+        ds = track.create_dataset("prior_carried", data=result.prior_carried)
+        ds.attrs["meaning"] = "slope below --shape-gate: the frame's points were carried on from the previous frame instead of its prior"
         k = track.create_dataset("intrinsics", data=frames.intrinsics.as_array())
         k.attrs["order"] = "fx fy cx cy"
 

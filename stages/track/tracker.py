@@ -14,6 +14,13 @@ For each new frame b (previous frame a, last keyframe k):
    the inverse depths that a's points predict in b (the shift only for affine-invariant network priors,
    ``fit_shift``). Only a's points: the keyframes' points, seen from farther, carry the prior's depth-dependent
    error into the fit and made the scale drift faster in the benchmark.
+   Shape gate: a wrong two-view pose in the depth stage (in fast turns) leaves a confident prior of the wrong
+   shape, flattened or even inverted, and a scale fitted to it makes the trajectory's scale jump. So the fit
+   also measures the robust slope of log(aligned prior) against log(predicted inverse depth); when it is
+   below ``shape_gate`` (1 for a prior of the map's shape) and the pair converged, b does not use its prior:
+   it carries a's points on, moved by the tracked pose, with b's features at their projections
+   (``prior_carried``). Only low slopes: a steep one came, in the benchmark, from a wrong pose, with b's
+   prior right. Only converged pairs, for the same reason: a wrong pose makes a right prior look wrong.
 4. At each new keyframe, a windowed bundle adjustment (:mod:`.window`) refines the last ``window.keyframes``
    keyframes' poses, depth scales and the prior's shape jointly, the oldest ``window.fixed`` poses held
    fixed. The frames tracked after an adjusted keyframe move rigidly with it, and its points keep the
@@ -58,6 +65,8 @@ class FBAConfig:
         min_confidence: prior confidence a point needs.
         fit_shift: fit an inverse-depth shift as well as a scale (set for affine-invariant network priors).
         scale_confidence: prior confidence in b that a point needs to enter the scale fit.
+        shape_gate: a frame whose prior's log-log slope against the predicted inverse depths is below this
+            carries the previous frame's points on instead of its prior's (0: off).
         min_inliers: inlier share below which a pair is flagged.
         jump_factor: a motion beyond this many times the recent median is flagged.
         jump_rotation_deg: margin added to the rotation jump test, degrees.
@@ -71,6 +80,7 @@ class FBAConfig:
     min_confidence: float = 0.3
     fit_shift: bool = False
     scale_confidence: float = 0.6
+    shape_gate: float = 0.6
     min_inliers: float = 0.3
     jump_factor: float = 3.0
     jump_rotation_deg: float = 3.0
@@ -91,6 +101,8 @@ class TrackResult:
     inlier_ratio: np.ndarray
     depth_scale: np.ndarray  # [N, 2] alpha, beta of inv_depth = alpha * prior ** exponent + beta
     depth_exponent: np.ndarray  # [N] the exponent each frame's prior was raised to
+    prior_slope: np.ndarray  # [N] slope of log(prior) against the log inverse depths the map predicts in the frame
+    prior_carried: np.ndarray  # [N] the prior's shape disagreed with the map: the frame carries the map's points on
     keyframe: np.ndarray
 
 
@@ -119,6 +131,18 @@ class _Anchor:
     confs: list[torch.Tensor]
     median_depth: float
     exponent: float = 1.0  # the exponent of the prior the points were back-projected with
+
+
+def _robust_slope(x: np.ndarray, y: np.ndarray) -> float:
+    """Slope of the line ``y = s x + c`` by Huber IRLS (a few far points must not decide it)."""
+    A = np.stack([x, np.ones_like(x)], 1)
+    solution = np.linalg.lstsq(A, y, rcond=None)[0]
+    for _ in range(5):
+        res = A @ solution - y
+        delta = 1.345 * 1.4826 * max(float(np.median(np.abs(res))), 1e-9)
+        w = np.sqrt(delta / np.maximum(np.abs(res), delta))
+        solution = np.linalg.lstsq(A * w[:, None], y * w, rcond=None)[0]
+    return float(solution[0])
 
 
 class Tracker:
@@ -223,6 +247,7 @@ class Tracker:
         cost, iters, inliers = np.zeros(n), np.zeros(n, np.int64), np.ones(n)
         scale = np.tile([1.0, 0.0], (n, 1))
         exponent = np.ones(n)
+        slope, carried = np.ones(n), np.zeros(n, bool)
         keyframe = np.zeros(n, bool)
         keyframe[0] = True
         self._extract_ahead(pool, 1)
@@ -267,8 +292,10 @@ class Tracker:
             converged[b], cost[b], iters[b], inliers[b] = ok, best.cost, best.iterations, best.inlier_ratio
             if ok:
                 steps.append(motion(relative[b]))
-            scale[b], exponent[b] = self._fit_scale(prev, relative[b], b, scale[a]), self.exponent
-            prev = self.anchor(b, *scale[b])
+            (scale[b], slope[b]), exponent[b] = self._fit_scale(prev, relative[b], b, scale[a]), self.exponent
+            moved_on = self._carried(prev, relative[b], b) if ok and cfg.shape_gate and slope[b] < cfg.shape_gate else None
+            carried[b] = moved_on is not None
+            prev = moved_on if moved_on is not None else self.anchor(b, *scale[b])
             if prev is not None and (not keys or self._new_keyframe(keys[-1], c2w[keys[-1].index], c2w[b])):
                 keys.append(prev)
                 keyframe[b] = True
@@ -278,7 +305,7 @@ class Tracker:
                     first = max(window[0][1].index, 1)  # frames before the window did not move
                     relative[first:b + 1] = np.linalg.inv(c2w[first:b + 1]) @ c2w[first - 1:b]
             self._forget({b})  # anchors keep their own samples; only b's maps are needed next
-        return TrackResult(c2w, relative, converged, cost, iters, inliers, scale, exponent, keyframe)
+        return TrackResult(c2w, relative, converged, cost, iters, inliers, scale, exponent, slope, carried, keyframe)
 
     def _adjust(self, window: list[tuple[_Anchor, WindowFrame]], anchor: _Anchor, b: int, c2w: np.ndarray) -> list[tuple[_Anchor, WindowFrame]]:
         """Add keyframe b to the window and bundle-adjust it. Each adjusted keyframe's correction moves the
@@ -313,17 +340,34 @@ class Tracker:
             inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < self.frames.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.frames.height)
         return uv, z, inside
 
-    def _fit_scale(self, anchor: _Anchor, T_ab: np.ndarray, b: int, fallback: np.ndarray) -> np.ndarray:
-        """Fit ``1 / z_predicted = alpha * prior_b ** exponent + beta`` on a's confident points seen in b."""
+    def _carried(self, anchor: _Anchor, T_ab: np.ndarray, b: int) -> _Anchor | None:
+        """The anchor's points that land in b, moved into b's camera, with b's features at their projections;
+        ``None`` when fewer than half of ``points`` land there (b's own prior is then used)."""
+        uv, z, inside = self._project(anchor, T_ab)
+        if inside.sum() < self.config.points // 2:
+            return None
+        points = torch.tensor(transform_points(T_ab, anchor.points.double().numpy()[inside]), dtype=torch.float32)
+        uvt = torch.tensor(uv[inside], dtype=torch.float32)
+        levels = self.levels(b)
+        refs = [sample(l.features[0], uvt, *self.size) for l in levels]
+        confs = [sample(l.confidence[0], uvt, *self.size)[:, 0] for l in levels]
+        return _Anchor(b, points, refs, confs, float(points[:, 2].median()), anchor.exponent)
+
+    def _fit_scale(self, anchor: _Anchor, T_ab: np.ndarray, b: int, fallback: np.ndarray) -> tuple[np.ndarray, float]:
+        """Fit ``1 / z_predicted = alpha * prior_b ** exponent + beta`` on a's confident points seen in b.
+
+        Also returns the shape test: the robust slope of the log of b's aligned prior against the log of the
+        predicted inverse depths (1 for a prior of the map's shape; 1 when there are too few points to tell).
+        """
         uv, z, inside = self._project(anchor, T_ab)
         if inside.sum() < 20:
-            return fallback
+            return fallback, 1.0
         r, c = uv[inside, 1].astype(int), uv[inside, 0].astype(int)
         x = self.shaped_prior(b)[r, c].astype(np.float64)
         y = 1.0 / z[inside]
         good = self.conf[b][r, c] > self.config.scale_confidence
         if good.sum() < 20:
-            return fallback
+            return fallback, 1.0
         x, y = x[good], y[good]
         # Huber IRLS: scale (and, for affine-invariant network priors, shift), from the median ratio.
         columns = [x, np.ones_like(x)] if self.config.fit_shift else [x]
@@ -336,8 +380,12 @@ class Tracker:
             solution = np.linalg.lstsq(A, y * np.sqrt(w), rcond=None)[0]
             alpha, beta = float(solution[0]), float(solution[1]) if self.config.fit_shift else 0.0
         if alpha <= 0 or not np.isfinite(alpha):
-            return fallback
-        return np.array([alpha, beta])
+            return fallback, 1.0
+        aligned = alpha * x + beta
+        positive = aligned > 1e-9
+        if positive.sum() < 20:
+            return fallback, 1.0
+        return np.array([alpha, beta]), _robust_slope(np.log(y[positive]), np.log(aligned[positive]))
 
     def _new_keyframe(self, key: _Anchor, c2w_key: np.ndarray, c2w_b: np.ndarray) -> bool:
         cfg = self.config

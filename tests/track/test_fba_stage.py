@@ -36,7 +36,7 @@ def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features, wi
     assert result.exit_code == 0, result.output
     with open_artifact(out, "track") as (f, header):
         c2w = f["poses/c2w"][()]
-        for name in ("converged", "cost", "iterations", "inlier_ratio", "keyframe", "depth_scale", "depth_exponent"):
+        for name in ("converged", "cost", "iterations", "inlier_ratio", "keyframe", "depth_scale", "depth_exponent", "prior_slope", "prior_carried"):
             assert len(f["track"][name]) == 12
         exponent = f["track/depth_exponent"][()]
         assert np.all(exponent == 1.0) if window == 0 else np.all((exponent >= 0.5) & (exponent <= 2.0))
@@ -112,6 +112,7 @@ def test_bad_input(tiny_scene, depth_of_tiny, tmp_path):
     assert_input_error(runner.invoke(app, ["track", str(single), "--depth", str(depth_of_tiny), "-o", out]), "at least 2 frames")
     assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--features", "sift", "-o", out]), "--features")
     assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--window", "2", "-o", out]), "--window")
+    assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--shape-gate", "1.5", "-o", out]), "--shape-gate")
     bad = tmp_path / "w.pt"
     bad.write_bytes(b"nope")
     assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--weights", str(bad), "-o", out]), "cannot read FBA feature weights")

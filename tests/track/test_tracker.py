@@ -1,0 +1,59 @@
+"""The FBA tracker's shape gate: a frame whose depth prior has the wrong shape carries the map's points on."""
+
+import numpy as np
+import pytest
+
+from stages.common.datasets import load_ground_truth
+from stages.common.frames import load_frames
+from stages.common.geometry import invert_pose
+from stages.track.features import load_unet
+from stages.track.tracker import FBAConfig, Tracker, _robust_slope
+from stages.track.window import WindowConfig
+
+
+def test_robust_slope_ignores_a_few_wild_points():
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-1.0, 1.0, 300)
+    y = 0.4 * x + 0.2 + rng.normal(0, 0.01, 300)
+    y[:30] = rng.uniform(-5, 5, 30)  # 10 % wild points
+    assert _robust_slope(x, y) == pytest.approx(0.4, abs=0.03)
+
+
+def _track(frames, inv, gate: float):
+    conf = np.ones_like(inv)
+    config = FBAConfig(shape_gate=gate, window=WindowConfig(keyframes=0))
+    return Tracker(frames, inv, conf, load_unet(), config).run()
+
+
+def _step_errors(result, gt_c2w) -> np.ndarray:
+    """Per-step translation error, with the estimate brought to the truth's scale by its first step."""
+    est = np.linalg.norm(np.diff(result.c2w[:, :3, 3], axis=0), axis=1)
+    truth = np.linalg.norm(np.diff(gt_c2w[:, :3, 3], axis=0), axis=1)
+    return np.abs(est * truth[0] / est[0] - truth)
+
+
+@pytest.mark.parametrize("corrupt", ["flattened", "inverted"])
+def test_a_wrong_shaped_prior_is_gated_and_its_frame_carries_the_map(tiny_scene, corrupt):
+    """Exact inverse-depth priors, except frame 5's: flattened (raised to 0.2, as a wrong two-view pose in a fast
+    turn leaves it) or inverted (near and far swapped). Only frame 5 may carry the map's points, and the steps
+    after it must stay as accurate as with the clean prior; without the gate they get worse."""
+    frames = load_frames(tiny_scene)
+    gt = load_ground_truth(tiny_scene)
+    gt_c2w = gt.c2w[gt.match(frames.names)]
+    inv = np.stack([1.0 / gt.depth_m(k) for k in gt.match(frames.names)]).astype(np.float32)
+    bad = inv.copy()
+    bad[5] = inv[5] ** 0.2 if corrupt == "flattened" else 1.0 / inv[5]
+
+    clean = _track(frames, inv, 0.6)
+    gated = _track(frames, bad, 0.6)
+    ungated = _track(frames, bad, 0.0)
+
+    assert not clean.prior_carried.any()
+    assert np.flatnonzero(gated.prior_carried).tolist() == [5]
+    assert gated.prior_slope[5] < 0.6 and np.all(gated.prior_slope[np.r_[1:5, 6:12]] > 0.9)
+    after = slice(5, None)  # steps 5->6 onwards use frame 5's points
+    clean_error, gated_error, ungated_error = (_step_errors(r, gt_c2w)[after].max() for r in (clean, gated, ungated))
+    assert gated_error < 1.5 * clean_error + 1e-3, (clean_error, gated_error)
+    assert ungated_error > 2 * gated_error, (gated_error, ungated_error)
+    # The carried frame's points sit where the map put them: the relative poses stay rigid transforms.
+    assert np.allclose(invert_pose(gated.c2w[6]) @ gated.c2w[5], gated.relative[6], atol=1e-6)
