@@ -201,11 +201,15 @@ class Tracker:
         uv = self._uv[rc[:, 0], rc[:, 1]]
         depth = 1.0 / inv[rc[:, 0], rc[:, 1]]
         points = torch.tensor(backproject(uv, depth, self.frames.intrinsics), dtype=torch.float32)
+        refs, confs = self._references(k, uv)
+        return _Anchor(k, points, refs, confs, float(np.median(depth)), self.exponent)
+
+    def _references(self, k: int, uv: np.ndarray) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+        """Frame k's features and confidences at pixels ``uv``, per level: an anchor's reference values."""
         uvt = torch.tensor(uv, dtype=torch.float32)
         levels = self.levels(k)
-        refs = [sample(l.features[0], uvt, *self.size) for l in levels]
-        confs = [sample(l.confidence[0], uvt, *self.size)[:, 0] for l in levels]
-        return _Anchor(k, points, refs, confs, float(np.median(depth)), self.exponent)
+        return ([sample(l.features[0], uvt, *self.size) for l in levels],
+                [sample(l.confidence[0], uvt, *self.size)[:, 0] for l in levels])
 
     def _align(self, anchor: _Anchor, target: int, T0: np.ndarray, lm: LMConfig) -> AlignResult:
         with torch.no_grad():
@@ -347,10 +351,7 @@ class Tracker:
         if inside.sum() < self.config.points // 2:
             return None
         points = torch.tensor(transform_points(T_ab, anchor.points.double().numpy()[inside]), dtype=torch.float32)
-        uvt = torch.tensor(uv[inside], dtype=torch.float32)
-        levels = self.levels(b)
-        refs = [sample(l.features[0], uvt, *self.size) for l in levels]
-        confs = [sample(l.confidence[0], uvt, *self.size)[:, 0] for l in levels]
+        refs, confs = self._references(b, uv[inside])
         return _Anchor(b, points, refs, confs, float(points[:, 2].median()), anchor.exponent)
 
     def _fit_scale(self, anchor: _Anchor, T_ab: np.ndarray, b: int, fallback: np.ndarray) -> tuple[np.ndarray, float]:
