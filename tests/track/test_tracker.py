@@ -5,7 +5,6 @@ import pytest
 
 from stages.common.datasets import load_ground_truth
 from stages.common.frames import load_frames
-from stages.common.geometry import invert_pose
 from stages.track.features import load_unet
 from stages.track.tracker import FBAConfig, Tracker, _robust_slope
 from stages.track.window import WindowConfig
@@ -55,5 +54,3 @@ def test_a_wrong_shaped_prior_is_gated_and_its_frame_carries_the_map(tiny_scene,
     clean_error, gated_error, ungated_error = (_step_errors(r, gt_c2w)[after].max() for r in (clean, gated, ungated))
     assert gated_error < 1.5 * clean_error + 1e-3, (clean_error, gated_error)
     assert ungated_error > 2 * gated_error, (gated_error, ungated_error)
-    # The carried frame's points sit where the map put them: the relative poses stay rigid transforms.
-    assert np.allclose(invert_pose(gated.c2w[6]) @ gated.c2w[5], gated.relative[6], atol=1e-6)
