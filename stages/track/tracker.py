@@ -133,16 +133,21 @@ class _Anchor:
     exponent: float = 1.0  # the exponent of the prior the points were back-projected with
 
 
-def _robust_slope(x: np.ndarray, y: np.ndarray) -> float:
-    """Slope of the line ``y = s x + c`` by Huber IRLS (a few far points must not decide it)."""
-    A = np.stack([x, np.ones_like(x)], 1)
-    solution = np.linalg.lstsq(A, y, rcond=None)[0]
-    for _ in range(5):
+def _huber_lstsq(A: np.ndarray, y: np.ndarray, solution: np.ndarray, iterations: int = 5) -> np.ndarray:
+    """``A @ solution ~ y`` by Huber IRLS from a start, the threshold scaled by the residuals' MAD (a few far
+    points must not decide it)."""
+    for _ in range(iterations):
         res = A @ solution - y
         delta = 1.345 * 1.4826 * max(float(np.median(np.abs(res))), 1e-9)
         w = np.sqrt(delta / np.maximum(np.abs(res), delta))
         solution = np.linalg.lstsq(A * w[:, None], y * w, rcond=None)[0]
-    return float(solution[0])
+    return solution
+
+
+def _robust_slope(x: np.ndarray, y: np.ndarray) -> float:
+    """Slope of the line ``y = s x + c`` by Huber IRLS."""
+    A = np.stack([x, np.ones_like(x)], 1)
+    return float(_huber_lstsq(A, y, np.linalg.lstsq(A, y, rcond=None)[0])[0])
 
 
 class Tracker:
@@ -371,15 +376,11 @@ class Tracker:
             return fallback, 1.0
         x, y = x[good], y[good]
         # Huber IRLS: scale (and, for affine-invariant network priors, shift), from the median ratio.
-        columns = [x, np.ones_like(x)] if self.config.fit_shift else [x]
-        alpha, beta = float(np.median(y / np.maximum(x, 1e-9))), 0.0
-        for _ in range(5):
-            res = alpha * x + beta - y
-            delta = 1.345 * 1.4826 * max(float(np.median(np.abs(res))), 1e-9)
-            w = delta / np.maximum(np.abs(res), delta)
-            A = np.stack(columns, 1) * np.sqrt(w)[:, None]
-            solution = np.linalg.lstsq(A, y * np.sqrt(w), rcond=None)[0]
-            alpha, beta = float(solution[0]), float(solution[1]) if self.config.fit_shift else 0.0
+        shift = self.config.fit_shift
+        A = np.stack([x, np.ones_like(x)] if shift else [x], 1)
+        start = np.array([float(np.median(y / np.maximum(x, 1e-9)))] + ([0.0] if shift else []))
+        solution = _huber_lstsq(A, y, start)
+        alpha, beta = float(solution[0]), float(solution[1]) if shift else 0.0
         if alpha <= 0 or not np.isfinite(alpha):
             return fallback, 1.0
         aligned = alpha * x + beta
