@@ -64,7 +64,8 @@ class FBAConfig:
         lm: the solver's options.
         min_confidence: prior confidence a point needs.
         fit_shift: fit an inverse-depth shift as well as a scale (set for affine-invariant network priors).
-        scale_confidence: prior confidence in b that a point needs to enter the scale fit.
+        scale_confidence: prior confidence in b that a point needs to enter the scale fit (``min_confidence``
+            where fewer than 20 points have it).
         shape_gate: a frame whose prior's log-log slope against the predicted inverse depths is below this
             carries the previous frame's points on instead of its prior's (0: off).
         min_inliers: inlier share below which a pair is flagged.
@@ -372,6 +373,10 @@ class Tracker:
         x = self.shaped_prior(b)[r, c].astype(np.float64)
         y = 1.0 / z[inside]
         good = self.conf[b][r, c] > self.config.scale_confidence
+        if good.sum() < 20:
+            # A frame turning onto new structure can have little confident prior where the map lands. The
+            # fallback (a's scale) holds only for a prior of a's median depth, so fit on the usable points first.
+            good = self.conf[b][r, c] > self.config.min_confidence
         if good.sum() < 20:
             return fallback, 1.0
         x, y = x[good], y[good]

@@ -1,4 +1,5 @@
-"""The FBA tracker's shape gate: a frame whose depth prior has the wrong shape carries the map's points on."""
+"""The FBA tracker's depth-scale fit: the shape gate (a frame whose depth prior has the wrong shape carries the
+map's points on), and the fit of a frame whose prior is confident nowhere the map lands."""
 
 import numpy as np
 import pytest
@@ -18,8 +19,8 @@ def test_robust_slope_ignores_a_few_wild_points():
     assert _robust_slope(x, y) == pytest.approx(0.4, abs=0.03)
 
 
-def _track(frames, inv, gate: float):
-    conf = np.ones_like(inv)
+def _track(frames, inv, gate: float, conf: np.ndarray | None = None):
+    conf = np.ones_like(inv) if conf is None else conf
     config = FBAConfig(shape_gate=gate, window=WindowConfig(keyframes=0))
     return Tracker(frames, inv, conf, load_unet(), config).run()
 
@@ -54,3 +55,22 @@ def test_a_wrong_shaped_prior_is_gated_and_its_frame_carries_the_map(tiny_scene,
     clean_error, gated_error, ungated_error = (_step_errors(r, gt_c2w)[after].max() for r in (clean, gated, ungated))
     assert gated_error < 1.5 * clean_error + 1e-3, (clean_error, gated_error)
     assert ungated_error > 2 * gated_error, (gated_error, ungated_error)
+
+
+def test_a_frame_of_little_confident_prior_is_still_fitted_to_the_map(tiny_scene):
+    """Frame 5's prior is the truth at another normalisation (3x the inverse depth), at a confidence (0.5) below
+    the scale fit's threshold: it must be fitted on its usable points, not take frame 4's scale, which would
+    shrink every later step by 3."""
+    frames = load_frames(tiny_scene)
+    gt = load_ground_truth(tiny_scene)
+    gt_c2w = gt.c2w[gt.match(frames.names)]
+    inv = np.stack([1.0 / gt.depth_m(k) for k in gt.match(frames.names)]).astype(np.float32)
+    inv[5] *= 3.0
+    conf = np.ones_like(inv)
+    conf[5] = 0.5
+
+    result = _track(frames, inv, 0.6, conf)
+
+    assert result.depth_scale[5, 0] * 3.0 == pytest.approx(result.depth_scale[4, 0], rel=0.05)
+    truth = np.linalg.norm(np.diff(gt_c2w[:, :3, 3], axis=0), axis=1)
+    assert _step_errors(result, gt_c2w)[5:].max() < 0.1 * truth.mean()
