@@ -372,11 +372,12 @@ class Tracker:
         r, c = uv[inside, 1].astype(int), uv[inside, 0].astype(int)
         x = self.shaped_prior(b)[r, c].astype(np.float64)
         y = 1.0 / z[inside]
-        good = self.conf[b][r, c] > self.config.scale_confidence
+        confidence = self.conf[b][r, c]
+        good = confidence > self.config.scale_confidence
         if good.sum() < 20:
             # A frame turning onto new structure can have little confident prior where the map lands. The
             # fallback (a's scale) holds only for a prior of a's median depth, so fit on the usable points first.
-            good = self.conf[b][r, c] > self.config.min_confidence
+            good = confidence > self.config.min_confidence
         if good.sum() < 20:
             return fallback, 1.0
         x, y = x[good], y[good]
