@@ -2,10 +2,12 @@
 
 For each new frame b (previous frame a, last keyframe k):
 
-1. Points of a (gradient-rich, with a confident aligned depth) are aligned into b coarse to fine, from the
-   constant-velocity guess. Unless that converged cleanly, two more starts are tried: the identity, and the
-   velocity guess at the two finer levels only (the coarse level can pull a good start into a wrong basin).
-   The lowest cost wins.
+1. Points of a (gradient-rich, with a confident aligned depth) are aligned into b from the constant-velocity
+   guess, twice: coarse to fine, and at the two finer levels only (the coarse level can pull a good start into
+   a wrong basin, as on a brick wall in a turn). A turn that speeds up leaves the velocity guess a degree or
+   more behind, outside the fine levels' basin on such a texture, so the velocity changed once more by its last
+   change (constant acceleration) is solved at the finer levels too. Unless the best converged cleanly, the
+   identity is tried as well. The lowest cost wins.
 2. The pose is refined at the two finer levels against a local map: a's points and the last
    ``map_keyframes`` keyframes' points, moved into a's camera by their tracked poses, in one solve. The
    keyframes add longer baselines and other frames' depth priors, which cuts drift; the refinement is kept
@@ -53,6 +55,8 @@ from .features import Level
 from .window import WindowConfig, WindowFrame, bundle_adjust
 
 log = logging.getLogger("dpsr")
+
+SAME_START_PX = 0.5  # starts closer than this (pixels) end in the same minimum at the finest level
 
 
 @dataclass
@@ -222,6 +226,27 @@ class Tracker:
             return align(anchor.points, anchor.refs, anchor.confs, self.prepared(target), self.K, self.size,
                          torch.tensor(T0, dtype=torch.float32), lm)
 
+    def _solve_pair(self, anchor: _Anchor, b: int, velocity: np.ndarray, lm: LMConfig, fine_only: LMConfig,
+                    accelerated: np.ndarray | None = None) -> AlignResult:
+        """Align the anchor's points into frame b from several starts and keep the lowest final cost.
+
+        The constant-velocity guess is solved both coarse to fine and at the finer levels only: on a repetitive
+        texture in a turn (a brick wall filling the view) the coarse level can pull a good start into a wrong
+        basin, and lowers its own cost doing so. The ``accelerated`` guess (constant acceleration) is solved at
+        the finer levels, unless it is within :data:`SAME_START_PX` of the velocity guess. Unless the best
+        converged cleanly, the identity (a stop) is tried as well."""
+        best = min(self._align(anchor, b, velocity, lm), self._align(anchor, b, velocity, fine_only), key=lambda r: r.cost)
+        if accelerated is not None and self._pixels_apart(accelerated, velocity, anchor.median_depth) > SAME_START_PX:
+            best = min(best, self._align(anchor, b, accelerated, fine_only), key=lambda r: r.cost)
+        if not (self._good(best) and best.inlier_ratio > 0.5):
+            best = min(best, self._align(anchor, b, np.eye(4), lm), key=lambda r: r.cost)
+        return best
+
+    def _pixels_apart(self, A: np.ndarray, B: np.ndarray, depth: float) -> float:
+        """About how far apart (pixels) two relative poses put a point at ``depth``: rotation plus translation."""
+        moved, turned = motion(A @ invert_pose(B))
+        return float(self.K[0]) * (np.radians(turned) + moved / max(depth, 1e-9))
+
     def _good(self, r: AlignResult) -> bool:
         return r.cost <= r.initial_cost and r.inlier_ratio >= self.config.min_inliers
 
@@ -278,14 +303,9 @@ class Tracker:
                 c2w[b] = orthonormalize(c2w[a] @ invert_pose(relative[b]))
                 prev = self.anchor(b, *scale[a])
                 continue
-            best = self._align(prev, b, velocity, lm)
-            if not (self._good(best) and best.inlier_ratio > 0.5):
-                # Other starts: the identity (a stop), and velocity at the fine levels only (the coarse level
-                # can pull a good start into a wrong basin).
-                for T0, config in ((np.eye(4), lm), (velocity, fine_only)):
-                    other = self._align(prev, b, T0, config)
-                    if other.cost < best.cost:
-                        best = other
+            # Constant acceleration: the velocity changed once more by its last change (two good pairs needed).
+            accelerated = velocity @ velocity @ invert_pose(relative[a - 1]) if a >= 2 and converged[a] and converged[a - 1] else None
+            best = self._solve_pair(prev, b, velocity, lm, fine_only, accelerated)
             T_ab = _as_pose(best.T)
             ok = self._good(best) and not motion_jumps(T_ab, steps, prev.median_depth, cfg)
             if not ok:

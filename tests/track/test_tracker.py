@@ -1,11 +1,17 @@
-"""The FBA tracker's depth-scale fit: the shape gate (a frame whose depth prior has the wrong shape carries the
-map's points on), and the fit of a frame whose prior is confident nowhere the map lands."""
+"""The FBA tracker: the choice among a pair's starts, and its depth-scale fit: the shape gate (a frame whose
+depth prior has the wrong shape carries the map's points on), and the fit of a frame whose prior is confident
+nowhere the map lands."""
 
+from types import SimpleNamespace
+
+import cv2
 import numpy as np
 import pytest
+import torch
 
 from stages.common.datasets import load_ground_truth
 from stages.common.frames import load_frames
+from stages.track.fba import AlignResult, LMConfig
 from stages.track.features import load_unet
 from stages.track.tracker import FBAConfig, Tracker, _robust_slope
 from stages.track.window import WindowConfig
@@ -74,3 +80,45 @@ def test_a_frame_of_little_confident_prior_is_still_fitted_to_the_map(tiny_scene
     assert result.depth_scale[5, 0] * 3.0 == pytest.approx(result.depth_scale[4, 0], rel=0.05)
     truth = np.linalg.norm(np.diff(gt_c2w[:, :3, 3], axis=0), axis=1)
     assert _step_errors(result, gt_c2w)[5:].max() < 0.1 * truth.mean()
+
+
+def test_a_pair_keeps_the_lowest_cost_start_and_tries_the_identity_only_when_needed(tiny_scene):
+    """The solver is scripted: each start (velocity coarse to fine, velocity at the finer levels only, constant
+    acceleration at the finer levels, the identity) returns a result of a given cost and inlier share. The
+    lowest cost wins; the accelerated start is solved only when it differs from the velocity guess, and the
+    identity only when no velocity solve converged cleanly."""
+    frames = load_frames(tiny_scene)
+    inv = np.ones((len(frames), frames.height, frames.width), np.float32)
+    tracker = Tracker(frames, inv, np.ones_like(inv), load_unet(), FBAConfig())
+    lm = LMConfig()
+    fine_only = LMConfig(iterations=(0,) + tuple(lm.iterations[1:]))
+    velocity = np.eye(4)
+    velocity[2, 3] = 0.1
+    turned = velocity.copy()
+    turned[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(2.0), 0.0]))[0]
+    anchor = SimpleNamespace(median_depth=2.0)
+
+    def scripted(costs: dict[str, tuple[float, float]], tried: list[str]):
+        def align(anchor, b, T0, config):
+            start = ("identity" if np.allclose(T0, np.eye(4)) else "accelerated" if np.allclose(T0, turned)
+                     else "fine" if config.iterations[0] == 0 else "full")
+            tried.append(start)
+            cost, inliers = costs[start]
+            return AlignResult(torch.tensor(T0, dtype=torch.float32), cost, 1.0, 10, inliers, [])
+        return align
+
+    costs = {"full": (0.02, 0.9), "fine": (0.01, 0.9), "accelerated": (0.005, 0.9), "identity": (0.001, 0.9)}
+    cases = [  # (cost, inlier share) per start, the accelerated guess -> the start kept, the starts tried
+        (costs, None, "fine", ["full", "fine"]),
+        (costs, turned, "accelerated", ["full", "fine", "accelerated"]),
+        (costs, velocity, "fine", ["full", "fine"]),  # no different from the velocity guess: not solved again
+        ({**costs, "full": (0.005, 0.9), "accelerated": (0.02, 0.9)}, turned, "full", ["full", "fine", "accelerated"]),
+        ({**costs, "full": (0.01, 0.2)}, None, "identity", ["full", "fine", "identity"]),
+        ({**costs, "full": (0.01, 0.2), "identity": (0.05, 0.9)}, None, "full", ["full", "fine", "identity"]),
+    ]
+    for costs_, accelerated, kept, starts in cases:
+        tried: list[str] = []
+        tracker._align = scripted(costs_, tried)
+        best = tracker._solve_pair(anchor, 1, velocity, lm, fine_only, accelerated)
+        assert best.cost == costs_[kept][0], (costs_, kept)
+        assert tried == starts
