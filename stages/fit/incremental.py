@@ -292,10 +292,19 @@ class IncrementalFit:
         trim_memory()
 
     def _bake(self) -> None:
-        """Fold every twist into its base pose, so that what is saved is exactly what continues."""
-        c2w = self.poses.matrices()
-        for k in np.nonzero(self.posed)[0]:
-            self.poses.set(int(k), c2w[k].astype(np.float32).astype(np.float64))
+        """Fold every twist into its base pose, so that what is saved is exactly what continues.
+
+        The artifact stores the poses re-orthonormalised in float64, and a resumed run takes them back as
+        float32 bases; that round trip can move a base by one float32 step, which later fields amplify. So the
+        bases are taken through it until it leaves them unchanged (one or two rounds)."""
+        posed = np.nonzero(self.posed)[0]
+        for _ in range(4):
+            before = self.poses.base[posed].clone()
+            c2w = self.poses.matrices()
+            for k in posed:
+                self.poses.set(int(k), c2w[k])
+            if torch.equal(self.poses.base[posed], before):
+                break
 
     @torch.no_grad()
     def refined_depth(self, trainer: FieldTrainer, frames: list[int]) -> dict[int, np.ndarray]:
