@@ -296,7 +296,7 @@ class IncrementalFit:
 
         The artifact stores the poses re-orthonormalised in float64, and a resumed run takes them back as
         float32 bases; that round trip can move a base by one float32 step, which later fields amplify. So the
-        bases are taken through it until it leaves them unchanged (one or two rounds)."""
+        bases are taken through it until it leaves them unchanged (at most 4 rounds)."""
         posed = np.nonzero(self.posed)[0]
         for _ in range(4):
             before = self.poses.base[posed].clone()
