@@ -40,7 +40,7 @@ class LMConfig:
 @dataclass
 class AlignResult:
     T: torch.Tensor  # [4, 4] a -> b
-    cost: float
+    cost: float  # finest level, at the end and at the start, over the points visible at both poses
     initial_cost: float
     iterations: int
     inlier_ratio: float
@@ -161,11 +161,8 @@ def align(
     T = T_init
     c2 = config.cauchy**2
     per_level, total_iters = [], 0
-    cost = float("inf")
-    # The start pose's cost at the finest level, so that the final cost can say whether the solve helped.
+    # The start pose's finest-level residuals, so that the final cost can say whether the solve helped.
     r0, _, _, conf0, valid0 = residuals_and_factors(T_init, points, refs[-1], levels[-1], K, size)
-    w0 = ref_conf[-1] * conf0 * valid0
-    initial_cost = float(((w0 * c2 * torch.log1p((r0 * r0).sum(-1) / c2)).sum() / w0.sum().clamp_min(1e-9)).detach())
     for level, ref, conf_a, iters in zip(levels, refs, ref_conf, config.iterations):
         lam = config.lambda_init
 
@@ -175,8 +172,7 @@ def align(
             return r, (J_uv, J_geo), s, conf_a * conf_b * valid, valid
 
         def cost_of(s: torch.Tensor, w: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-            w = w * mask
-            return (w * c2 * torch.log1p(s / c2)).sum() / w.sum().clamp_min(1e-9)
+            return robust_cost(s, w * mask, c2)
 
         r, J, s, w, valid = evaluate(T)
         for _ in range(iters):
@@ -202,11 +198,28 @@ def align(
                     break
             if float(delta.norm()) < config.tolerance:
                 break
-        cost_t = cost_of(s, w, valid)
         per_level.append(T)
-        cost = float(cost_t.detach())
+    # Start and end are compared on the points visible in both: a pose that moves points out of view must not
+    # look cheaper for averaging over fewer of them.
+    both = valid & valid0
+    initial_cost = float(robust_cost((r0 * r0).sum(-1), ref_conf[-1] * conf0 * both, c2).detach())
+    cost = float(robust_cost(s, w * both, c2).detach())
     inliers = float(((s < c2) & valid).float().mean().detach())
     return AlignResult(T, cost, initial_cost, total_iters, inliers, per_level)
+
+
+def robust_cost(squared: torch.Tensor, weight: torch.Tensor, c2: float) -> torch.Tensor:
+    """The weighted mean Cauchy cost ``c^2 log(1 + s / c^2)`` of squared residual norms ``s``."""
+    return (weight * c2 * torch.log1p(squared / c2)).sum() / weight.sum().clamp_min(1e-9)
+
+
+def shared_costs(points: torch.Tensor, ref: torch.Tensor, ref_conf: torch.Tensor, level: Prepared, K: torch.Tensor,
+                 size: tuple[int, int], poses: list[torch.Tensor], cauchy: float) -> torch.Tensor:
+    """The robust cost of each pose at one level, over the points that every pose keeps in view: poses that
+    come from different starts can then be ranked on the same residuals."""
+    evaluated = [residuals_and_factors(T, points, ref, level, K, size) for T in poses]
+    shared = torch.stack([valid for *_, valid in evaluated]).all(0)
+    return torch.stack([robust_cost((r * r).sum(-1), ref_conf * conf * shared, cauchy**2) for r, _, _, conf, _ in evaluated])
 
 
 def select_points(image: np.ndarray, valid: np.ndarray, count: int) -> np.ndarray:

@@ -7,7 +7,8 @@ For each new frame b (previous frame a, last keyframe k):
    a wrong basin, as on a brick wall in a turn). A turn that speeds up leaves the velocity guess a degree or
    more behind, outside the fine levels' basin on such a texture, so the velocity changed once more by its last
    change (constant acceleration) is solved at the finer levels too. Unless the best converged cleanly, the
-   identity is tried as well. The lowest cost wins.
+   identity is tried as well. Solved poses and starts are ranked by their finest-level cost on the points
+   all of them keep in view; a start that ranks first is solved at the finest level alone.
 2. The pose is refined at the two finer levels against a local map: a's points and the last
    ``map_keyframes`` keyframes' points, moved into a's camera by their tracked poses, in one solve. The
    keyframes add longer baselines and other frames' depth priors, which cuts drift; the refinement is kept
@@ -50,7 +51,7 @@ import torch
 from ..common import progress
 from ..common.frames import FrameSet
 from ..common.geometry import backproject, invert_pose, motion, orthonormalize, pixel_centres, project, transform_points
-from .fba import AlignResult, LMConfig, Prepared, align, prepare, sample, select_points
+from .fba import AlignResult, LMConfig, Prepared, align, prepare, sample, select_points, shared_costs
 from .features import Level
 from .window import WindowConfig, WindowFrame, bundle_adjust
 
@@ -228,19 +229,38 @@ class Tracker:
 
     def _solve_pair(self, anchor: _Anchor, b: int, velocity: np.ndarray, lm: LMConfig, fine_only: LMConfig,
                     accelerated: np.ndarray | None = None) -> AlignResult:
-        """Align the anchor's points into frame b from several starts and keep the lowest final cost.
+        """Align the anchor's points into frame b from several starts and keep the best pose seen.
 
         The constant-velocity guess is solved both coarse to fine and at the finer levels only: on a repetitive
         texture in a turn (a brick wall filling the view) the coarse level can pull a good start into a wrong
         basin, and lowers its own cost doing so. The ``accelerated`` guess (constant acceleration) is solved at
-        the finer levels, unless it is within :data:`SAME_START_PX` of the velocity guess. Unless the best
-        converged cleanly, the identity (a stop) is tried as well."""
-        best = min(self._align(anchor, b, velocity, lm), self._align(anchor, b, velocity, fine_only), key=lambda r: r.cost)
+        the finer levels, unless it is within :data:`SAME_START_PX` of the velocity guess. Results and starts
+        are ranked by their finest-level cost on the points all of them keep in view. The middle level can pull
+        even a start that was already right away; when a start ranks first it is solved at the finest level
+        alone. Unless the best converged cleanly, the identity (a stop) is tried as well."""
+        starts = [velocity]
         if accelerated is not None and self._pixels_apart(accelerated, velocity, anchor.median_depth) > SAME_START_PX:
-            best = min(best, self._align(anchor, b, accelerated, fine_only), key=lambda r: r.cost)
+            starts.append(accelerated)
+        results = [self._align(anchor, b, velocity, lm)] + [self._align(anchor, b, T0, fine_only) for T0 in starts]
+        poses = [r.T for r in results] + [torch.tensor(T0, dtype=torch.float32) for T0 in starts]
+        costs = self._shared_costs(anchor, b, poses)
+        first = int(np.argmin(costs))
+        if first < len(results):
+            best = results[first]
+        else:
+            finest_only = replace(lm, iterations=(0,) * (len(lm.iterations) - 1) + lm.iterations[-1:])
+            best = self._align(anchor, b, starts[first - len(results)], finest_only)
         if not (self._good(best) and best.inlier_ratio > 0.5):
-            best = min(best, self._align(anchor, b, np.eye(4), lm), key=lambda r: r.cost)
+            stopped = self._align(anchor, b, np.eye(4), lm)
+            kept, stop = self._shared_costs(anchor, b, [best.T, stopped.T])
+            best = stopped if stop < kept else best
         return best
+
+    def _shared_costs(self, anchor: _Anchor, b: int, poses: list[torch.Tensor]) -> np.ndarray:
+        """Finest-level costs of the anchor's points in b at each pose, over the points every pose keeps in view."""
+        with torch.no_grad():
+            return shared_costs(anchor.points, anchor.refs[-1], anchor.confs[-1], self.prepared(b)[-1], self.K, self.size,
+                                poses, self.config.lm.cauchy).numpy()
 
     def _pixels_apart(self, A: np.ndarray, B: np.ndarray, depth: float) -> float:
         """About how far apart (pixels) two relative poses put a point at ``depth``: rotation plus translation."""

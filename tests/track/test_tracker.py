@@ -82,11 +82,12 @@ def test_a_frame_of_little_confident_prior_is_still_fitted_to_the_map(tiny_scene
     assert _step_errors(result, gt_c2w)[5:].max() < 0.1 * truth.mean()
 
 
-def test_a_pair_keeps_the_lowest_cost_start_and_tries_the_identity_only_when_needed(tiny_scene):
-    """The solver is scripted: each start (velocity coarse to fine, velocity at the finer levels only, constant
-    acceleration at the finer levels, the identity) returns a result of a given cost and inlier share. The
-    lowest cost wins; the accelerated start is solved only when it differs from the velocity guess, and the
-    identity only when no velocity solve converged cleanly."""
+def test_a_pair_keeps_the_best_pose_seen_and_tries_the_identity_only_when_needed(tiny_scene):
+    """The solver is scripted: each solve (velocity coarse to fine, velocity at the finer levels only, constant
+    acceleration at the finer levels, a start at the finest level alone, the identity) returns its own pose at
+    a given inlier share, and each pose, solved or not, has a given cost on the shared points. The lowest cost
+    wins; a start that ranks first is solved at the finest level alone; the accelerated start is solved only
+    when it differs from the velocity guess, and the identity only when the best did not converge cleanly."""
     frames = load_frames(tiny_scene)
     inv = np.ones((len(frames), frames.height, frames.width), np.float32)
     tracker = Tracker(frames, inv, np.ones_like(inv), load_unet(), FBAConfig())
@@ -96,29 +97,43 @@ def test_a_pair_keeps_the_lowest_cost_start_and_tries_the_identity_only_when_nee
     velocity[2, 3] = 0.1
     turned = velocity.copy()
     turned[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(2.0), 0.0]))[0]
+    kinds = ["full", "fine", "accelerated", "finest", "identity"]
+    solved = {kind: np.eye(4) for kind in kinds}
+    for n, kind in enumerate(kinds):
+        solved[kind][0, 3] = n + 1.0  # each solve ends at a pose of its own
     anchor = SimpleNamespace(median_depth=2.0)
 
-    def scripted(costs: dict[str, tuple[float, float]], tried: list[str]):
-        def align(anchor, b, T0, config):
-            start = ("identity" if np.allclose(T0, np.eye(4)) else "accelerated" if np.allclose(T0, turned)
-                     else "fine" if config.iterations[0] == 0 else "full")
-            tried.append(start)
-            cost, inliers = costs[start]
-            return AlignResult(torch.tensor(T0, dtype=torch.float32), cost, 1.0, 10, inliers, [])
-        return align
+    def kind_of(T: np.ndarray) -> str:
+        named = {**{f"{k} solved": v for k, v in solved.items()}, "velocity start": velocity, "accelerated start": turned}
+        return next(name for name, pose in named.items() if np.allclose(T, pose))
 
-    costs = {"full": (0.02, 0.9), "fine": (0.01, 0.9), "accelerated": (0.005, 0.9), "identity": (0.001, 0.9)}
-    cases = [  # (cost, inlier share) per start, the accelerated guess -> the start kept, the starts tried
-        (costs, None, "fine", ["full", "fine"]),
-        (costs, turned, "accelerated", ["full", "fine", "accelerated"]),
-        (costs, velocity, "fine", ["full", "fine"]),  # no different from the velocity guess: not solved again
-        ({**costs, "full": (0.005, 0.9), "accelerated": (0.02, 0.9)}, turned, "full", ["full", "fine", "accelerated"]),
-        ({**costs, "full": (0.01, 0.2)}, None, "identity", ["full", "fine", "identity"]),
-        ({**costs, "full": (0.01, 0.2), "identity": (0.05, 0.9)}, None, "full", ["full", "fine", "identity"]),
+    def scripted(costs: dict[str, float], inliers: dict[str, float], tried: list[str]):
+        def align(anchor, b, T0, config):
+            kind = ("identity" if np.allclose(T0, np.eye(4)) else "finest" if config.iterations[1] == 0
+                    else "accelerated" if np.allclose(T0, turned) else "fine" if config.iterations[0] == 0 else "full")
+            tried.append(kind)
+            return AlignResult(torch.tensor(solved[kind], dtype=torch.float32), costs[f"{kind} solved"], 1.0, 10,
+                               inliers.get(kind, 0.9), [])
+
+        def shared(anchor, b, poses):
+            return np.array([costs[kind_of(T.double().numpy())] for T in poses])
+        return align, shared
+
+    costs = {"full solved": 0.02, "fine solved": 0.01, "accelerated solved": 0.005, "finest solved": 0.004,
+             "identity solved": 0.001, "velocity start": 0.03, "accelerated start": 0.03}
+    cases = [  # (costs, inlier shares, the accelerated guess) -> the pose kept, the solves tried
+        (costs, {}, None, "fine", ["full", "fine"]),
+        (costs, {}, turned, "accelerated", ["full", "fine", "accelerated"]),
+        (costs, {}, velocity, "fine", ["full", "fine"]),  # no different from the velocity guess: not solved again
+        ({**costs, "full solved": 0.005, "accelerated solved": 0.02}, {}, turned, "full", ["full", "fine", "accelerated"]),
+        ({**costs, "accelerated start": 0.003}, {}, turned, "finest", ["full", "fine", "accelerated", "finest"]),
+        ({**costs, "velocity start": 0.002}, {}, None, "finest", ["full", "fine", "finest"]),
+        (costs, {"fine": 0.2}, None, "identity", ["full", "fine", "identity"]),
+        ({**costs, "identity solved": 0.05}, {"fine": 0.2}, None, "fine", ["full", "fine", "identity"]),
     ]
-    for costs_, accelerated, kept, starts in cases:
+    for costs_, inliers, accelerated, kept, starts in cases:
         tried: list[str] = []
-        tracker._align = scripted(costs_, tried)
+        tracker._align, tracker._shared_costs = scripted(costs_, inliers, tried)
         best = tracker._solve_pair(anchor, 1, velocity, lm, fine_only, accelerated)
-        assert best.cost == costs_[kept][0], (costs_, kept)
-        assert tried == starts
+        assert np.allclose(best.T.double().numpy(), solved[kept]), (costs_, inliers, kept)
+        assert tried == starts, (costs_, inliers, tried)
