@@ -138,6 +138,15 @@ def motion(T: np.ndarray) -> tuple[float, float]:
     return float(np.linalg.norm(T[:3, 3])), float(np.degrees(np.linalg.norm(so3_log(T[:3, :3]))))
 
 
+def blend_poses(A: np.ndarray, B: np.ndarray, share: float) -> np.ndarray:
+    """The pose ``share`` of the way from 4x4 pose ``A`` to ``B``: the rotation along the geodesic, the
+    translation on the straight line (``A`` at 0, ``B`` at 1)."""
+    out = np.array(A, dtype=np.float64)
+    out[:3, :3] = A[:3, :3] @ so3_exp(share * so3_log(A[:3, :3].T @ B[:3, :3]))
+    out[:3, 3] = (1 - share) * A[:3, 3] + share * B[:3, 3]
+    return out
+
+
 def orthonormalize(T: np.ndarray) -> np.ndarray:
     """Poses ``[..., 4, 4]`` with each rotation projected onto SO(3) (the nearest rotation, by SVD), so that
     long chains of products and float32 round trips stay rigid."""

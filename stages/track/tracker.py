@@ -26,10 +26,13 @@ For each new frame b (previous frame a, last keyframe k):
    prior right. Only converged pairs, for the same reason: a wrong pose makes a right prior look wrong.
 4. At each new keyframe, a windowed bundle adjustment (:mod:`.window`) refines the last ``window.keyframes``
    keyframes' poses, depth scales and the prior's shape jointly, the oldest ``window.fixed`` poses held
-   fixed. The frames tracked after an adjusted keyframe move rigidly with it, and its points keep the
-   adjusted depths. Each window's shape exponent, times the exponent the newest keyframe's prior was raised
-   to, estimates the prior's depth compression: every later frame's prior is raised to the median of those
-   estimates (``inv = alpha * prior ** exponent + beta``), so the scale fit no longer inherits the compression.
+   fixed. Each adjusted keyframe's points keep the adjusted depths, and the frames tracked between two
+   keyframes take a blend of the two keyframes' corrections, by where they lie between them: moved rigidly
+   with the earlier keyframe, they left a step of up to 1.5x the others into the next one, and the velocity
+   guess after it inherited that step. Each window's shape exponent, times the exponent the newest
+   keyframe's prior was raised to, estimates the prior's depth compression: every later frame's prior is
+   raised to the median of those estimates (``inv = alpha * prior ** exponent + beta``), so the scale fit no
+   longer inherits the compression.
 5. Failure detection: a pair whose cost did not drop, whose inlier share is below ``min_inliers``, or whose
    translation or rotation jumps beyond ``jump_factor`` times the recent median (plus a margin) is flagged
    ``converged = False``; its pose then falls back to constant velocity.
@@ -50,7 +53,7 @@ import torch
 
 from ..common import progress
 from ..common.frames import FrameSet
-from ..common.geometry import backproject, invert_pose, motion, orthonormalize, pixel_centres, project, transform_points
+from ..common.geometry import backproject, blend_poses, invert_pose, motion, orthonormalize, pixel_centres, project, transform_points
 from .fba import AlignResult, LMConfig, Prepared, align, prepare, sample, select_points, shared_costs
 from .features import Level
 from .window import WindowConfig, WindowFrame, bundle_adjust
@@ -358,10 +361,10 @@ class Tracker:
         return TrackResult(c2w, relative, converged, cost, iters, inliers, scale, exponent, slope, carried, keyframe)
 
     def _adjust(self, window: list[tuple[_Anchor, WindowFrame]], anchor: _Anchor, b: int, c2w: np.ndarray) -> list[tuple[_Anchor, WindowFrame]]:
-        """Add keyframe b to the window and bundle-adjust it. Each adjusted keyframe's correction moves the
-        frames tracked after it (up to the next keyframe) rigidly with it, and its anchor takes the adjusted
-        depths. The window's shape exponent updates the prior's exponent (the median of all windows' estimates:
-        a fast turn's window can be far off)."""
+        """Add keyframe b to the window and bundle-adjust it. Each adjusted keyframe moves by its correction and
+        its anchor takes the adjusted depths; each frame between two keyframes moves by a blend of their
+        corrections, by its place between them. The window's shape exponent updates the prior's exponent (the
+        median of all windows' estimates: a fast turn's window can be far off)."""
         cfg = self.config.window
         z = anchor.points[:, 2]
         frame = WindowFrame(b, invert_pose(c2w[b]), anchor.points / z[:, None], -torch.log(z), anchor.refs, anchor.confs, self.prepared(b))
@@ -375,10 +378,14 @@ class Tracker:
             return window
         self._exponent_estimates.append(anchor.exponent * gamma)
         self.exponent = float(np.clip(np.median(self._exponent_estimates), 0.5, 2.0))
-        ends = [f.index for f in frames[1:]] + [b + 1]
-        for (a, f), old, end in zip(window, before, ends):
-            correction = invert_pose(f.w2c) @ invert_pose(old)
-            c2w[f.index:end] = correction @ c2w[f.index:end]
+        corrections = [invert_pose(f.w2c) @ invert_pose(old) for f, old in zip(frames, before)]
+        for i in range(len(frames) - 1):
+            start, end = frames[i].index, frames[i + 1].index
+            for j in range(start + 1, end):
+                share = (j - start) / (end - start)
+                c2w[j] = blend_poses(corrections[i] @ c2w[j], corrections[i + 1] @ c2w[j], share)
+        for (a, f), correction in zip(window, corrections):
+            c2w[f.index] = correction @ c2w[f.index]
             a.points = f.rays * torch.exp(-f.eta)[:, None]
             a.median_depth = float(a.points[:, 2].median())
         return window

@@ -7,6 +7,7 @@ from stages.common.datasets import read_tum_trajectory, rigid3d_to_c2w, write_tu
 from stages.common.geometry import (
     Intrinsics,
     backproject,
+    blend_poses,
     c2w_to_cam_from_world,
     cam_from_world_to_c2w,
     invert_pose,
@@ -52,6 +53,17 @@ def test_se3_round_trip_and_inverse():
     assert np.allclose(T @ invert_pose(T), np.eye(4), atol=1e-9)
     small = np.array([1e-9, -2e-9, 3e-9, 1e-10, 2e-10, -1e-10])
     assert np.allclose(se3_log(se3_exp(small)), small, atol=1e-15)
+
+
+def test_blend_poses_runs_along_the_rotation_geodesic_and_the_translation_line():
+    A, B = random_poses(2, seed=3)
+    assert np.allclose(blend_poses(A, B, 0.0), A, atol=1e-12)
+    assert np.allclose(blend_poses(A, B, 1.0), B, atol=1e-9)
+    halfway = blend_poses(A, B, 0.5)
+    relative = so3_log(A[:3, :3].T @ B[:3, :3])
+    assert np.allclose(so3_log(A[:3, :3].T @ halfway[:3, :3]), relative / 2, atol=1e-9)
+    assert np.allclose(halfway[:3, 3], (A[:3, 3] + B[:3, 3]) / 2)
+    assert np.allclose(halfway[3], [0, 0, 0, 1])
 
 
 def test_quaternion_round_trip_covers_every_branch():
