@@ -28,6 +28,7 @@ normal equations are built from those factors (:func:`~stages.track.fba.normal_e
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import torch
@@ -83,17 +84,54 @@ class WindowFrame:
 
 @dataclass
 class _Observation:
-    """Several host keyframes' points seen in one target keyframe, stacked; ``hosts`` gives each host's rows."""
+    """Several host keyframes' points seen in one target keyframe, stacked; ``hosts`` gives each host's rows.
+
+    The cost needs only ``r``, ``s`` and ``w``; the Jacobians are built on first use (a trial state whose step is
+    rejected never needs them)."""
 
     hosts: list[tuple[int, int, int]]  # (host, first row, end row)
     target: int
     r: torch.Tensor  # [N, D]
-    J_uv: torch.Tensor  # [N, D, 2] feature gradient; each Jacobian is J_uv times a pixel Jacobian:
-    X_h: torch.Tensor  # [N, 2, 6] w.r.t. the host's pose
-    X_t: torch.Tensor  # [N, 2, 6] w.r.t. the target's pose
-    X_eta: torch.Tensor  # [N, 2] w.r.t. the point's log inverse depth
     s: torch.Tensor  # [N] squared residual norm
     w: torch.Tensor  # [N] confidence x validity
+    uv: torch.Tensor  # [N, 2] projections in the target
+    R: torch.Tensor  # [N, 3, 3] host-to-target rotation of each row
+    P_h: torch.Tensor  # [N, 3] points in their host's camera
+    P_t: torch.Tensor  # [N, 3] points in the target's camera
+    maps: Prepared
+    K: torch.Tensor
+    size: tuple[int, int]
+
+    @cached_property
+    def _factors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        J_uv, J_proj = image_jacobians(self.uv, self.P_t, self.maps, self.K, self.size)
+        eye = torch.eye(3, dtype=self.P_t.dtype).expand(len(self.P_t), 3, 3)
+        X_t = J_proj @ torch.cat([eye, -hat(self.P_t)], -1)
+        J_proj_R = J_proj @ self.R
+        X_h = -J_proj_R @ torch.cat([eye, -hat(self.P_h)], -1)
+        X_eta = -(J_proj_R @ self.P_h[:, :, None])[..., 0]
+        return J_uv, X_h, X_t, X_eta
+
+    # Each Jacobian is the feature gradient J_uv times a pixel Jacobian.
+    @property
+    def J_uv(self) -> torch.Tensor:
+        """``[N, D, 2]`` feature gradient."""
+        return self._factors[0]
+
+    @property
+    def X_h(self) -> torch.Tensor:
+        """``[N, 2, 6]`` pixel Jacobian w.r.t. the host's pose."""
+        return self._factors[1]
+
+    @property
+    def X_t(self) -> torch.Tensor:
+        """``[N, 2, 6]`` pixel Jacobian w.r.t. the target's pose."""
+        return self._factors[2]
+
+    @property
+    def X_eta(self) -> torch.Tensor:
+        """``[N, 2]`` pixel Jacobian w.r.t. the point's log inverse depth."""
+        return self._factors[3]
 
     # The full Jacobians, which the solver never forms (the tests check them against finite differences).
     @property
@@ -111,8 +149,8 @@ class _Observation:
 
 def _observe(window: list[WindowFrame], hosts: list[int], t: int, T: list[torch.Tensor], eta: list[torch.Tensor],
              level: int, K: torch.Tensor, size: tuple[int, int]) -> _Observation:
-    """Residuals and Jacobians of the ``hosts``' points (log inverse depths ``eta[h]``) seen in keyframe ``t``
-    at one feature level, for world-to-camera poses ``T``; one lookup in t's maps for all hosts."""
+    """Residuals (and, on demand, Jacobians) of the ``hosts``' points (log inverse depths ``eta[h]``) seen in
+    keyframe ``t`` at one feature level, for world-to-camera poses ``T``; one lookup in t's maps for all hosts."""
     target = window[t]
     width, height = size
     dtype = window[hosts[0]].rays.dtype
@@ -131,16 +169,10 @@ def _observe(window: list[WindowFrame], hosts: list[int], t: int, T: list[torch.
     valid = (z > 1e-3) & (uv[:, 0] >= 0) & (uv[:, 0] <= width) & (uv[:, 1] >= 0) & (uv[:, 1] <= height)
     maps = target.maps[level]
     d = maps.dim
-    sampled = sample(maps.maps, uv, width, height)
+    sampled = sample(maps.values, uv, width, height)
     r = sampled[:, :d] - torch.cat([window[h].refs[level] for h in hosts])
-    J_uv, J_proj = image_jacobians(sampled, P_t, maps, K, size)
-    eye = torch.eye(3, dtype=P_t.dtype).expand(len(P_t), 3, 3)
-    X_t = J_proj @ torch.cat([eye, -hat(P_t)], -1)
-    J_proj_R = J_proj @ R
-    X_h = -J_proj_R @ torch.cat([eye, -hat(P_h)], -1)
-    X_eta = -(J_proj_R @ P_h[:, :, None])[..., 0]
-    w = torch.cat([window[h].confs[level] for h in hosts]) * sampled[:, 3 * d] * valid
-    return _Observation(segments, t, r, J_uv, X_h, X_t, X_eta, (r * r).sum(-1), w)
+    w = torch.cat([window[h].confs[level] for h in hosts]) * sampled[:, d] * valid
+    return _Observation(segments, t, r, (r * r).sum(-1), w, uv, R, P_h, P_t, maps, K, size)
 
 
 def _cost(observations: list[_Observation], c2: float, masks: list[torch.Tensor]) -> float:
@@ -191,27 +223,11 @@ def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, i
     for level in range(n_levels - config.levels, n_levels):
         lam = 1e-3
         obs = evaluate(T, offsets, gamma, level)
+        data = None  # the data terms' normal equations at the current state; a rejected step leaves them
         for _ in range(config.iterations):
-            H = torch.zeros(n, n, dtype=torch.float64)
-            g_vec = torch.zeros(n, dtype=torch.float64)
-            norm = max(sum(float(o.w.sum()) for o in obs), 1e-9)
-            for o in obs:
-                weights = (o.w / (1 + o.s / c2)).double() / norm
-                for h, first, end in o.hosts:
-                    # Only the columns this host-target pair touches: its free poses, its offset, the exponent.
-                    rows = slice(first, end)
-                    X_eta = o.X_eta[rows].double()
-                    blocks, columns = [], []
-                    for x, X in ((h, o.X_h), (o.target, o.X_t)):
-                        if x in slot:
-                            blocks.append(X[rows].double())
-                            columns += range(slot[x], slot[x] + 6)
-                    blocks += [X_eta[..., None], (X_eta * centred[h][:, None])[..., None]]
-                    columns += [n_pose + h, n - 1]
-                    H_pair, g_pair = normal_equations(weights[rows], o.r[rows].double(), o.J_uv[rows].double(), torch.cat(blocks, -1))
-                    index = torch.tensor(columns)
-                    H[index[:, None], index[None, :]] += H_pair
-                    g_vec[index] += g_pair
+            if data is None:
+                data = _normal_equations(obs, n, n_pose, slot, centred, c2)
+            H, g_vec = data[0].clone(), data[1].clone()
             # The pulls (the scale pull is a mean over keyframes, as in the cost).
             scales = slice(n_pose, n_pose + n_frames)
             H[scales, scales] += config.scale_prior / n_frames * torch.eye(n_frames, dtype=torch.float64)
@@ -229,7 +245,7 @@ def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, i
             masks = [(a.w > 0) & (b.w > 0) for a, b in zip(obs, obs_new)]
             old, new = total_cost(obs, offsets, gamma, masks), total_cost(obs_new, offsets_new, gamma_new, masks)
             if new < old:
-                T, offsets, gamma, obs = T_new, offsets_new, gamma_new, obs_new
+                T, offsets, gamma, obs, data = T_new, offsets_new, gamma_new, obs_new, None
                 lam = max(lam * 0.1, 1e-6)
                 stepped = True
                 if old - new < config.tolerance * old:
@@ -244,6 +260,33 @@ def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, i
     for f, pose, eta in zip(window, poses, depths(offsets, gamma)):
         f.w2c, f.eta = pose, eta
     return stepped, float(gamma)
+
+
+def _normal_equations(obs: list[_Observation], n: int, n_pose: int, slot: dict[int, int], centred: list[torch.Tensor],
+                      c2: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """The data terms' ``H [n, n]`` and ``g [n]`` (poses of the free keyframes at ``slot``, then one log-scale
+    offset per keyframe from ``n_pose``, then the exponent), with Cauchy weights, normalised by the total weight."""
+    H = torch.zeros(n, n, dtype=torch.float64)
+    g_vec = torch.zeros(n, dtype=torch.float64)
+    norm = max(sum(float(o.w.sum()) for o in obs), 1e-9)
+    for o in obs:
+        weights = (o.w / (1 + o.s / c2)).double() / norm
+        for h, first, end in o.hosts:
+            # Only the columns this host-target pair touches: its free poses, its offset, the exponent.
+            rows = slice(first, end)
+            X_eta = o.X_eta[rows].double()
+            blocks, columns = [], []
+            for x, X in ((h, o.X_h), (o.target, o.X_t)):
+                if x in slot:
+                    blocks.append(X[rows].double())
+                    columns += range(slot[x], slot[x] + 6)
+            blocks += [X_eta[..., None], (X_eta * centred[h][:, None])[..., None]]
+            columns += [n_pose + h, n - 1]
+            H_pair, g_pair = normal_equations(weights[rows], o.r[rows].double(), o.J_uv[rows].double(), torch.cat(blocks, -1))
+            index = torch.tensor(columns)
+            H[index[:, None], index[None, :]] += H_pair
+            g_vec[index] += g_pair
+    return H, g_vec
 
 
 def _too_far(correction: np.ndarray, median_depth: float, config: WindowConfig) -> bool:
