@@ -25,7 +25,7 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     theta = torch.sqrt(theta2.clamp_min(1e-24))
     if xi.dim() == 1:
         # One twist (each LM step of the trackers): only the branch it needs, the same values as below.
-        if float(theta2) < 1e-8:
+        if float(theta2.detach()) < 1e-8:
             a, b, c = 1 - theta2 / 6, 0.5 - theta2 / 24, 1 / 6 - theta2 / 120
         else:
             sin = torch.sin(theta)

@@ -136,3 +136,23 @@ def test_intrinsics_scale_exactly_under_resize():
     point = np.array([[0.4, -0.2, 2.0]])
     assert np.allclose(project(point, K.scaled(0.5))[0], project(point, K)[0] * 0.5)
     assert Intrinsics.from_fov(320, 240, 90).fx == pytest.approx(160.0)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-6, 1e-3, 0.1, 2.0])
+def test_torch_se3_exp_of_one_twist_matches_the_batched_path_and_numpy(scale):
+    """The single-twist branch (each LM step) gives the batched path's values exactly, and numpy's to rounding;
+    gradients flow through both branches."""
+    import torch
+
+    from stages.common.lie_torch import se3_exp as se3_exp_torch
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        xi = rng.normal(0, 1, 6) * scale
+        for dtype in (torch.float32, torch.float64):
+            t = torch.tensor(xi, dtype=dtype)
+            assert torch.equal(se3_exp_torch(t), se3_exp_torch(t[None])[0])
+        np.testing.assert_allclose(se3_exp_torch(torch.tensor(xi)).numpy(), se3_exp(xi), atol=1e-12)
+    t = torch.tensor(rng.normal(0, 1, 6) * scale, requires_grad=True)
+    se3_exp_torch(t).sum().backward()
+    assert torch.isfinite(t.grad).all()
