@@ -23,18 +23,19 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     rho, w = xi[..., :3], xi[..., 3:]
     theta2 = (w * w).sum(-1, keepdim=True)[..., None]
     theta = torch.sqrt(theta2.clamp_min(1e-24))
-    if xi.dim() == 1:
-        # One twist (each LM step of the trackers): only the branch it needs, the same values as below.
-        if float(theta2.detach()) < 1e-8:
-            a, b, c = 1 - theta2 / 6, 0.5 - theta2 / 24, 1 / 6 - theta2 / 120
-        else:
-            sin = torch.sin(theta)
-            a, b, c = sin / theta, (1 - torch.cos(theta)) / theta2.clamp_min(1e-24), (theta - sin) / (theta2 * theta).clamp_min(1e-24)
+
+    def series():  # near zero
+        return 1 - theta2 / 6, 0.5 - theta2 / 24, 1 / 6 - theta2 / 120
+
+    def closed():
+        sin = torch.sin(theta)
+        return sin / theta, (1 - torch.cos(theta)) / theta2.clamp_min(1e-24), (theta - sin) / (theta2 * theta).clamp_min(1e-24)
+
+    if xi.dim() == 1:  # one twist (each LM step of the trackers): only the branch it needs, the same values
+        a, b, c = series() if float(theta2.detach()) < 1e-8 else closed()
     else:
         small = theta2 < 1e-8
-        a = torch.where(small, 1 - theta2 / 6, torch.sin(theta) / theta)
-        b = torch.where(small, 0.5 - theta2 / 24, (1 - torch.cos(theta)) / theta2.clamp_min(1e-24))
-        c = torch.where(small, 1 / 6 - theta2 / 120, (theta - torch.sin(theta)) / (theta2 * theta).clamp_min(1e-24))
+        a, b, c = (torch.where(small, s, f) for s, f in zip(series(), closed()))
     W = hat(w)
     eye = torch.eye(3, dtype=xi.dtype, device=xi.device).expand(W.shape)
     WW = W @ W

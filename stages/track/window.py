@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -82,6 +83,17 @@ class WindowFrame:
     maps: list[Prepared]
 
 
+class _Factors(NamedTuple):
+    """An observation's Jacobians, each the feature gradient ``J_uv [N, D, 2]`` times a pixel Jacobian: w.r.t.
+    the host's pose ``X_h [N, 2, 6]``, the target's pose ``X_t [N, 2, 6]``, the point's log inverse depth
+    ``X_eta [N, 2]``."""
+
+    J_uv: torch.Tensor
+    X_h: torch.Tensor
+    X_t: torch.Tensor
+    X_eta: torch.Tensor
+
+
 @dataclass
 class _Observation:
     """Several host keyframes' points seen in one target keyframe, stacked; ``hosts`` gives each host's rows.
@@ -103,48 +115,27 @@ class _Observation:
     size: tuple[int, int]
 
     @cached_property
-    def _factors(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def factors(self) -> _Factors:
         J_uv, J_proj = image_jacobians(self.uv, self.P_t, self.maps, self.K, self.size)
         eye = torch.eye(3, dtype=self.P_t.dtype).expand(len(self.P_t), 3, 3)
         X_t = J_proj @ torch.cat([eye, -hat(self.P_t)], -1)
         J_proj_R = J_proj @ self.R
         X_h = -J_proj_R @ torch.cat([eye, -hat(self.P_h)], -1)
         X_eta = -(J_proj_R @ self.P_h[:, :, None])[..., 0]
-        return J_uv, X_h, X_t, X_eta
-
-    # Each Jacobian is the feature gradient J_uv times a pixel Jacobian.
-    @property
-    def J_uv(self) -> torch.Tensor:
-        """``[N, D, 2]`` feature gradient."""
-        return self._factors[0]
-
-    @property
-    def X_h(self) -> torch.Tensor:
-        """``[N, 2, 6]`` pixel Jacobian w.r.t. the host's pose."""
-        return self._factors[1]
-
-    @property
-    def X_t(self) -> torch.Tensor:
-        """``[N, 2, 6]`` pixel Jacobian w.r.t. the target's pose."""
-        return self._factors[2]
-
-    @property
-    def X_eta(self) -> torch.Tensor:
-        """``[N, 2]`` pixel Jacobian w.r.t. the point's log inverse depth."""
-        return self._factors[3]
+        return _Factors(J_uv, X_h, X_t, X_eta)
 
     # The full Jacobians, which the solver never forms (the tests check them against finite differences).
     @property
     def J_h(self) -> torch.Tensor:
-        return self.J_uv @ self.X_h
+        return self.factors.J_uv @ self.factors.X_h
 
     @property
     def J_t(self) -> torch.Tensor:
-        return self.J_uv @ self.X_t
+        return self.factors.J_uv @ self.factors.X_t
 
     @property
     def J_eta(self) -> torch.Tensor:
-        return (self.J_uv @ self.X_eta[..., None])[..., 0]
+        return (self.factors.J_uv @ self.factors.X_eta[..., None])[..., 0]
 
 
 def _observe(window: list[WindowFrame], hosts: list[int], t: int, T: list[torch.Tensor], eta: list[torch.Tensor],
@@ -271,18 +262,19 @@ def _normal_equations(obs: list[_Observation], n: int, n_pose: int, slot: dict[i
     norm = max(sum(float(o.w.sum()) for o in obs), 1e-9)
     for o in obs:
         weights = (o.w / (1 + o.s / c2)).double() / norm
+        f = o.factors
         for h, first, end in o.hosts:
             # Only the columns this host-target pair touches: its free poses, its offset, the exponent.
             rows = slice(first, end)
-            X_eta = o.X_eta[rows].double()
+            X_eta = f.X_eta[rows].double()
             blocks, columns = [], []
-            for x, X in ((h, o.X_h), (o.target, o.X_t)):
+            for x, X in ((h, f.X_h), (o.target, f.X_t)):
                 if x in slot:
                     blocks.append(X[rows].double())
                     columns += range(slot[x], slot[x] + 6)
             blocks += [X_eta[..., None], (X_eta * centred[h][:, None])[..., None]]
             columns += [n_pose + h, n - 1]
-            H_pair, g_pair = normal_equations(weights[rows], o.r[rows].double(), o.J_uv[rows].double(), torch.cat(blocks, -1))
+            H_pair, g_pair = normal_equations(weights[rows], o.r[rows].double(), f.J_uv[rows].double(), torch.cat(blocks, -1))
             index = torch.tensor(columns)
             H[index[:, None], index[None, :]] += H_pair
             g_vec[index] += g_pair
