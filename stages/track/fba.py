@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..common.lie_torch import hat, se3_exp
+from ..common.lie_torch import se3_exp
 from .features import Level
 
 
@@ -28,13 +28,19 @@ class LMConfig:
         iterations: LM iterations per level, coarse to fine.
         cauchy: scale of the Cauchy robust cost, in feature-residual units (features are unit vectors).
         lambda_init: initial damping.
-        tolerance: stop when the update's norm falls below this.
+        lambda_reject: a rejected step raises the damping to at least this. The damping is relative to
+            ``diag H``, so a step retried at a smaller one is almost the step just rejected (after a run of
+            accepted steps the damping sits at 1e-6, and raising it tenfold took five retries to matter).
+        tolerance: stop when the update's norm falls below this (twist units: 1e-4 rad is about 0.01 px at
+            160 px wide). With these two, the pair solver needs 39 % fewer LM evaluations on a benchmark
+            corridor than with 1e-5 and no floor, and its poses move by at most 0.1 px (README, dpsr track).
     """
 
     iterations: tuple[int, ...] = (12, 12, 12)
     cauchy: float = 0.3
     lambda_init: float = 1e-3
-    tolerance: float = 1e-5
+    lambda_reject: float = 0.1
+    tolerance: float = 1e-4
 
 
 @dataclass
@@ -52,7 +58,7 @@ def sample(maps: torch.Tensor, uv: torch.Tensor, width: int, height: int) -> tor
 
     Every level covers the whole image, so normalised coordinates are the same at every resolution.
     """
-    grid = torch.stack([2 * uv[:, 0] / width - 1, 2 * uv[:, 1] / height - 1], -1)
+    grid = uv * uv.new_tensor([2.0 / width, 2.0 / height]) - 1
     return F.grid_sample(maps[None], grid[None, None], mode="bilinear", padding_mode="border", align_corners=False)[0, :, 0].T
 
 
@@ -88,27 +94,45 @@ def _channels_last(maps: torch.Tensor) -> torch.Tensor:
 
 def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Camera points ``[N, 3]`` to pixels ``[N, 2]`` with ``K = (fx, fy, cx, cy)``; also returns z."""
-    z = points[:, 2].clamp_min(1e-6)
-    return torch.stack([K[0] * points[:, 0] / z + K[2], K[1] * points[:, 1] / z + K[3]], -1), points[:, 2]
+    return points[:, :2] / points[:, 2:].clamp_min(1e-6) * K[:2] + K[2:], points[:, 2]
 
 
-def image_jacobians(uv: torch.Tensor, moved: torch.Tensor, level: Prepared, K: torch.Tensor,
-                    size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
-    """The feature gradient ``dF/du [N, D, 2]`` (a level's gradients at pixels ``uv``) and the projection
-    Jacobian ``du/dP [N, 2, 3]`` of camera points ``moved``."""
+def in_view(uv: torch.Tensor, z: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """``[N]``: in front of the camera and inside the image (pixel coordinates within ``[0, w] x [0, h]``)."""
+    return (z > 1e-3) & (uv >= 0).all(-1) & (uv <= uv.new_tensor(size)).all(-1)
+
+
+def feature_gradients(uv: torch.Tensor, level: Prepared, size: tuple[int, int]) -> torch.Tensor:
+    """The feature gradient ``dF/du [N, D, 2]`` of a level at full-resolution pixels ``uv``."""
     width, height = size
     d = level.dim
     h_l, w_l = level.values.shape[-2:]
     sampled = sample(level.gradients, uv, width, height)
     # Feature gradients are per level pixel; one full-resolution pixel is w_l / width level pixels.
-    J_uv = torch.stack([sampled[:, :d] * (w_l / width), sampled[:, d:] * (h_l / height)], -1)
-    zc = moved[:, 2].clamp_min(1e-6)
-    x, y = moved[:, 0], moved[:, 1]
-    zero = torch.zeros_like(zc)
-    J_proj = torch.stack(
-        [torch.stack([K[0] / zc, zero, -K[0] * x / zc**2], -1), torch.stack([zero, K[1] / zc, -K[1] * y / zc**2], -1)], -2
+    return torch.stack([sampled[:, :d] * (w_l / width), sampled[:, d:] * (h_l / height)], -1)
+
+
+def projection_jacobian(points: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """``du/dP [N, 2, 3]`` of camera points."""
+    z = points[:, 2].clamp_min(1e-6)
+    x, y = points[:, 0], points[:, 1]
+    zero = torch.zeros_like(z)
+    return torch.stack(
+        [torch.stack([K[0] / z, zero, -K[0] * x / z**2], -1), torch.stack([zero, K[1] / z, -K[1] * y / z**2], -1)], -2
     )
-    return J_uv, J_proj
+
+
+def pose_jacobian(points: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """``du/d delta [N, 2, 6]`` of camera points ``P`` for a left twist ``delta = (rho, omega)``: the projection
+    Jacobian times ``d(exp(delta) P)/d delta = [I | -[P]x]``, multiplied out."""
+    z = points[:, 2].clamp_min(1e-6)
+    a, b, inverse_z = points[:, 0] / z, points[:, 1] / z, 1 / z
+    fx, fy = K[0], K[1]
+    zero, ab = torch.zeros_like(z), a * b
+    return torch.stack(
+        [torch.stack([fx * inverse_z, zero, -fx * a * inverse_z, -fx * ab, fx * (1 + a * a), -fx * b], -1),
+         torch.stack([zero, fy * inverse_z, -fy * b * inverse_z, -fy * (1 + b * b), fy * ab, fy * a], -1)], -2
+    )
 
 
 def normal_equations(weight: torch.Tensor, r: torch.Tensor, J_uv: torch.Tensor, J_geo: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -140,21 +164,16 @@ class Lookup:
     def factors(self, level: Prepared, K: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
         """The Jacobian w.r.t. a left twist as its two factors: feature gradient ``[N, D, 2]`` and pixel Jacobian
         ``[N, 2, 6]``."""
-        J_uv, J_proj = image_jacobians(self.uv, self.moved, level, K, size)
-        eye = torch.eye(3, dtype=self.moved.dtype).expand(len(self.moved), 3, 3)
-        J_pose = torch.cat([eye, -hat(self.moved)], -1)  # d(exp(delta) P') / d delta at 0, delta = (rho, omega)
-        return J_uv, J_proj @ J_pose
+        return feature_gradients(self.uv, level, size), pose_jacobian(self.moved, K)
 
 
 def look_up(T: torch.Tensor, points: torch.Tensor, ref: torch.Tensor, level: Prepared, K: torch.Tensor, size: tuple[int, int]) -> Lookup:
     """Points of a (reference features ``ref``) moved by ``T`` and looked up in one of b's levels."""
-    width, height = size
     moved = points @ T[:3, :3].T + T[:3, 3]
     uv, z = project(moved, K)
-    valid = (z > 1e-3) & (uv[:, 0] >= 0) & (uv[:, 0] <= width) & (uv[:, 1] >= 0) & (uv[:, 1] <= height)
     d = level.dim
-    sampled = sample(level.values, uv, width, height)
-    return Lookup(moved, uv, sampled[:, :d] - ref, sampled[:, d], valid)
+    sampled = sample(level.values, uv, *size)
+    return Lookup(moved, uv, sampled[:, :d] - ref, sampled[:, d], in_view(uv, z, size))
 
 
 def residuals_and_factors(
@@ -226,7 +245,7 @@ def align(
                 T, found, s, w, normal = T_new, found_n, s_n, w_n, None
                 lam = max(lam * 0.1, 1e-6)
             else:
-                lam *= 10.0
+                lam = max(lam * 10.0, config.lambda_reject)
                 if lam > 1e4:
                     break
             if float(delta.norm()) < config.tolerance:

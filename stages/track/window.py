@@ -36,7 +36,7 @@ import torch
 
 from ..common.geometry import invert_pose, motion, orthonormalize
 from ..common.lie_torch import hat, se3_exp
-from .fba import Prepared, image_jacobians, normal_equations, project, sample
+from .fba import Prepared, feature_gradients, in_view, normal_equations, pose_jacobian, project, projection_jacobian, sample
 
 
 @dataclass
@@ -116,13 +116,11 @@ class _Observation:
 
     @cached_property
     def factors(self) -> _Factors:
-        J_uv, J_proj = image_jacobians(self.uv, self.P_t, self.maps, self.K, self.size)
+        J_proj_R = projection_jacobian(self.P_t, self.K) @ self.R
         eye = torch.eye(3, dtype=self.P_t.dtype).expand(len(self.P_t), 3, 3)
-        X_t = J_proj @ torch.cat([eye, -hat(self.P_t)], -1)
-        J_proj_R = J_proj @ self.R
         X_h = -J_proj_R @ torch.cat([eye, -hat(self.P_h)], -1)
         X_eta = -(J_proj_R @ self.P_h[:, :, None])[..., 0]
-        return _Factors(J_uv, X_h, X_t, X_eta)
+        return _Factors(feature_gradients(self.uv, self.maps, self.size), X_h, pose_jacobian(self.P_t, self.K), X_eta)
 
     # The full Jacobians, which the solver never forms (the tests check them against finite differences).
     @property
@@ -143,7 +141,6 @@ def _observe(window: list[WindowFrame], hosts: list[int], t: int, T: list[torch.
     """Residuals (and, on demand, Jacobians) of the ``hosts``' points (log inverse depths ``eta[h]``) seen in
     keyframe ``t`` at one feature level, for world-to-camera poses ``T``; one lookup in t's maps for all hosts."""
     target = window[t]
-    width, height = size
     dtype = window[hosts[0]].rays.dtype
     rotations, shifts, points, segments, first = [], [], [], [], 0
     for h in hosts:
@@ -157,12 +154,11 @@ def _observe(window: list[WindowFrame], hosts: list[int], t: int, T: list[torch.
     R, P_h = torch.cat(rotations), torch.cat(points)
     P_t = (R @ P_h[:, :, None])[..., 0] + torch.cat(shifts)
     uv, z = project(P_t, K)
-    valid = (z > 1e-3) & (uv[:, 0] >= 0) & (uv[:, 0] <= width) & (uv[:, 1] >= 0) & (uv[:, 1] <= height)
     maps = target.maps[level]
     d = maps.dim
-    sampled = sample(maps.values, uv, width, height)
+    sampled = sample(maps.values, uv, *size)
     r = sampled[:, :d] - torch.cat([window[h].refs[level] for h in hosts])
-    w = torch.cat([window[h].confs[level] for h in hosts]) * sampled[:, d] * valid
+    w = torch.cat([window[h].confs[level] for h in hosts]) * sampled[:, d] * in_view(uv, z, size)
     return _Observation(segments, t, r, (r * r).sum(-1), w, uv, R, P_h, P_t, maps, K, size)
 
 
@@ -256,29 +252,29 @@ def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, i
 def _normal_equations(obs: list[_Observation], n: int, n_pose: int, slot: dict[int, int], centred: list[torch.Tensor],
                       c2: float) -> tuple[torch.Tensor, torch.Tensor]:
     """The data terms' ``H [n, n]`` and ``g [n]`` (poses of the free keyframes at ``slot``, then one log-scale
-    offset per keyframe from ``n_pose``, then the exponent), with Cauchy weights, normalised by the total weight."""
-    H = torch.zeros(n, n, dtype=torch.float64)
-    g_vec = torch.zeros(n, dtype=torch.float64)
+    offset per keyframe from ``n_pose``, then the exponent), with Cauchy weights, normalised by the total weight.
+
+    Each row's pixel Jacobian is placed in the columns it touches (its host's and its target's free poses, its
+    host's offset, the exponent; zero elsewhere), and one factored product covers every row: the system is so
+    small that a product per host-target pair cost more in per-call overhead than in arithmetic.
+    """
     norm = max(sum(float(o.w.sum()) for o in obs), 1e-9)
+    pixel_jacobians = []
     for o in obs:
-        weights = (o.w / (1 + o.s / c2)).double() / norm
         f = o.factors
+        X = torch.zeros(len(o.r), 2, n, dtype=torch.float64)
+        if o.target in slot:
+            X[..., slot[o.target]:slot[o.target] + 6] = f.X_t
         for h, first, end in o.hosts:
-            # Only the columns this host-target pair touches: its free poses, its offset, the exponent.
             rows = slice(first, end)
-            X_eta = f.X_eta[rows].double()
-            blocks, columns = [], []
-            for x, X in ((h, f.X_h), (o.target, f.X_t)):
-                if x in slot:
-                    blocks.append(X[rows].double())
-                    columns += range(slot[x], slot[x] + 6)
-            blocks += [X_eta[..., None], (X_eta * centred[h][:, None])[..., None]]
-            columns += [n_pose + h, n - 1]
-            H_pair, g_pair = normal_equations(weights[rows], o.r[rows].double(), f.J_uv[rows].double(), torch.cat(blocks, -1))
-            index = torch.tensor(columns)
-            H[index[:, None], index[None, :]] += H_pair
-            g_vec[index] += g_pair
-    return H, g_vec
+            if h in slot:
+                X[rows, :, slot[h]:slot[h] + 6] = f.X_h[rows]
+            X[rows, :, n_pose + h] = f.X_eta[rows]
+            X[rows, :, n - 1] = f.X_eta[rows].double() * centred[h][:, None]
+        pixel_jacobians.append(X)
+    weights = torch.cat([o.w / (1 + o.s / c2) for o in obs]).double() / norm
+    return normal_equations(weights, torch.cat([o.r for o in obs]).double(), torch.cat([o.factors.J_uv for o in obs]).double(),
+                            torch.cat(pixel_jacobians))
 
 
 def _too_far(correction: np.ndarray, median_depth: float, config: WindowConfig) -> bool:

@@ -140,8 +140,8 @@ def test_intrinsics_scale_exactly_under_resize():
 
 @pytest.mark.parametrize("scale", [0.0, 1e-6, 1e-3, 0.1, 2.0])
 def test_torch_se3_exp_of_one_twist_matches_the_batched_path_and_numpy(scale):
-    """The single-twist branch (each LM step) gives the batched path's values exactly, and numpy's to rounding;
-    gradients flow through both branches."""
+    """One twist without a gradient (each LM step, computed on the host) gives the batched torch path's values to
+    rounding, and numpy's; with a gradient (training) it takes the torch path, and gradients flow."""
     import torch
 
     from stages.common.lie_torch import se3_exp as se3_exp_torch
@@ -149,9 +149,13 @@ def test_torch_se3_exp_of_one_twist_matches_the_batched_path_and_numpy(scale):
     rng = np.random.default_rng(3)
     for _ in range(20):
         xi = rng.normal(0, 1, 6) * scale
-        for dtype in (torch.float32, torch.float64):
+        for dtype, tolerance in ((torch.float32, 1e-6), (torch.float64, 1e-14)):
             t = torch.tensor(xi, dtype=dtype)
-            assert torch.equal(se3_exp_torch(t), se3_exp_torch(t[None])[0])
+            one = se3_exp_torch(t)
+            assert one.dtype == dtype
+            torch.testing.assert_close(one, se3_exp_torch(t[None])[0], rtol=0, atol=tolerance * max(1.0, scale))
+            with_grad = t.clone().requires_grad_(True)
+            torch.testing.assert_close(se3_exp_torch(with_grad).detach(), se3_exp_torch(t[None])[0], rtol=0, atol=0)
         np.testing.assert_allclose(se3_exp_torch(torch.tensor(xi)).numpy(), se3_exp(xi), atol=1e-12)
     t = torch.tensor(rng.normal(0, 1, 6) * scale, requires_grad=True)
     se3_exp_torch(t).sum().backward()

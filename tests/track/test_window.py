@@ -8,7 +8,7 @@ from stages.common.geometry import invert_pose, pixel_centres, so3_log
 from stages.common.lie_torch import se3_exp
 from stages.track.fba import prepare, sample, select_points
 from stages.track.features import load_unet
-from stages.track.window import WindowConfig, WindowFrame, _observe, bundle_adjust
+from stages.track.window import WindowConfig, WindowFrame, _normal_equations, _observe, bundle_adjust
 
 from .test_fba import linear_level
 
@@ -118,3 +118,35 @@ def test_stacked_hosts_match_one_host_at_a_time():
         single = _observe(window, [h], 2, T, eta, 0, K, (160, 120))
         for name in ("r", "J_h", "J_t", "J_eta", "w"):
             torch.testing.assert_close(getattr(stacked, name)[first:end], getattr(single, name))
+
+
+def test_normal_equations_match_the_dense_jacobian():
+    """The window's normal equations, built from every row's factors at once, equal ``J^T W J`` and ``J^T W r``
+    from each observation's full Jacobians placed column by column (two free keyframes, as in the tracker)."""
+    window = _linear_window(4)
+    K = torch.tensor([50.0, 50.0, 80.0, 60.0], dtype=torch.float64)
+    T = [torch.tensor(f.w2c) for f in window]
+    eta = [f.eta for f in window]
+    slot = {2: 0, 3: 6}
+    n_pose, n = 12, 12 + 4 + 1
+    centred = [e - e.median() for e in eta]
+    c2 = 0.3**2
+    obs = [_observe(window, [h for h in range(4) if h != t and (h in slot or t in slot)], t, T, eta, 0, K, (160, 120)) for t in range(4)]
+    H, g = _normal_equations(obs, n, n_pose, slot, centred, c2)
+    norm = sum(float(o.w.sum()) for o in obs)
+    H_ref, g_ref = torch.zeros(n, n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
+    for o in obs:
+        J = torch.zeros(*o.r.shape, n, dtype=torch.float64)
+        if o.target in slot:
+            J[..., slot[o.target]:slot[o.target] + 6] = o.J_t
+        for h, first, end in o.hosts:
+            if h in slot:
+                J[first:end, :, slot[h]:slot[h] + 6] = o.J_h[first:end]
+            J[first:end, :, n_pose + h] = o.J_eta[first:end]
+            J[first:end, :, n - 1] = o.J_eta[first:end] * centred[h][:, None]
+        w = o.w / (1 + o.s / c2) / norm
+        H_ref += torch.einsum("n,nda,ndb->ab", w, J, J)
+        g_ref += torch.einsum("n,nda,nd->a", w, J, o.r)
+    assert H_ref.abs().max() > 0 and g_ref.abs().max() > 0
+    torch.testing.assert_close(H, H_ref, rtol=1e-10, atol=1e-14)
+    torch.testing.assert_close(g, g_ref, rtol=1e-10, atol=1e-14)
