@@ -56,8 +56,8 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
 def _se3_exp_of_one(xi: torch.Tensor) -> torch.Tensor:
     """One twist without a gradient (each LM step of the trackers), by the same formulas in float64 on the host:
     two dozen torch ops on 3x3 matrices cost about 0.4 ms, mostly per-op overhead."""
-    rho = np.array(xi.tolist())
-    w = rho[3:]
+    twist = np.array(xi.tolist())
+    rho, w = twist[:3], twist[3:]
     theta2 = float(w @ w)
     if theta2 < 1e-8:
         a, b, c = 1 - theta2 / 6, 0.5 - theta2 / 24, 1 / 6 - theta2 / 120
@@ -69,5 +69,5 @@ def _se3_exp_of_one(xi: torch.Tensor) -> torch.Tensor:
     WW = np.outer(w, w) - theta2 * np.eye(3)  # W @ W
     T = np.eye(4)
     T[:3, :3] += a * W + b * WW
-    T[:3, 3] = (np.eye(3) + b * W + c * WW) @ rho[:3]
+    T[:3, 3] = (np.eye(3) + b * W + c * WW) @ rho
     return torch.from_numpy(T).to(dtype=xi.dtype, device=xi.device)
