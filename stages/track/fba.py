@@ -176,22 +176,14 @@ def look_up(T: torch.Tensor, points: torch.Tensor, ref: torch.Tensor, level: Pre
     return Lookup(moved, uv, sampled[:, :d] - ref, sampled[:, d], in_view(uv, z, size))
 
 
-def residuals_and_factors(
-    T: torch.Tensor, points: torch.Tensor, ref: torch.Tensor, level: Prepared, K: torch.Tensor, size: tuple[int, int]
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Residuals ``[N, D]``, the Jacobian w.r.t. a left twist as its two factors (feature gradient ``[N, D, 2]``
-    and pixel Jacobian ``[N, 2, 6]``), confidences ``[N]`` and validity ``[N]``."""
-    found = look_up(T, points, ref, level, K, size)
-    return found.r, *found.factors(level, K, size), found.conf, found.valid
-
-
 def residuals_and_jacobian(
     T: torch.Tensor, points: torch.Tensor, ref: torch.Tensor, level: Prepared, K: torch.Tensor, size: tuple[int, int]
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Residuals ``[N, D]``, the full Jacobians ``[N, D, 6]`` w.r.t. a left twist, confidences ``[N]`` and
     validity ``[N]`` (the reference the solver's factored normal equations are checked against)."""
-    r, J_uv, J_geo, conf, valid = residuals_and_factors(T, points, ref, level, K, size)
-    return r, J_uv @ J_geo, conf, valid
+    found = look_up(T, points, ref, level, K, size)
+    J_uv, J_geo = found.factors(level, K, size)
+    return found.r, J_uv @ J_geo, found.conf, found.valid
 
 
 def align(
