@@ -55,26 +55,28 @@ class Intrinsics:
 def hat(w: np.ndarray) -> np.ndarray:
     """Skew-symmetric matrices of 3-vectors, ``[..., 3] -> [..., 3, 3]``."""
     w = np.asarray(w, dtype=np.float64)
-    zero = np.zeros(w.shape[:-1])
-    return np.stack(
-        [
-            np.stack([zero, -w[..., 2], w[..., 1]], -1),
-            np.stack([w[..., 2], zero, -w[..., 0]], -1),
-            np.stack([-w[..., 1], w[..., 0], zero], -1),
-        ],
-        -2,
-    )
+    W = np.zeros(w.shape + (3,))
+    W[..., 0, 1], W[..., 0, 2], W[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    W[..., 1, 0], W[..., 2, 0], W[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return W
+
+
+def _exp_coefficients(w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``hat(w)`` and the coefficients ``sin(t)/t``, ``(1-cos(t))/t^2``, ``(t-sin(t))/t^3`` of rotation vectors
+    ``w [..., 3]`` (t = |w|), shaped to scale ``[..., 3, 3]`` matrices; Taylor-expanded near zero."""
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]
+    small = theta < 1e-4
+    safe = np.where(small, 1.0, theta)
+    sin = np.sin(safe)
+    a = np.where(small, 1 - theta**2 / 6, sin / safe)
+    b = np.where(small, 0.5 - theta**2 / 24, (1 - np.cos(safe)) / safe**2)
+    c = np.where(small, 1 / 6 - theta**2 / 120, (safe - sin) / safe**3)
+    return hat(w), a, b, c
 
 
 def so3_exp(w: np.ndarray) -> np.ndarray:
     """Rodrigues' formula, ``[..., 3] -> [..., 3, 3]``, with a Taylor expansion near zero."""
-    w = np.asarray(w, dtype=np.float64)
-    theta = np.linalg.norm(w, axis=-1)[..., None, None]
-    W = hat(w)
-    small = theta < 1e-4
-    safe = np.where(small, 1.0, theta)
-    a = np.where(small, 1 - theta**2 / 6, np.sin(safe) / safe)
-    b = np.where(small, 0.5 - theta**2 / 24, (1 - np.cos(safe)) / safe**2)
+    W, a, b, _ = _exp_coefficients(np.asarray(w, dtype=np.float64))
     return np.eye(3) + a * W + b * (W @ W)
 
 
@@ -105,12 +107,7 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 
 
 def _so3_left_jacobian(w: np.ndarray) -> np.ndarray:
-    theta = np.linalg.norm(w, axis=-1)[..., None, None]
-    W = hat(w)
-    small = theta < 1e-4
-    safe = np.where(small, 1.0, theta)
-    b = np.where(small, 0.5 - theta**2 / 24, (1 - np.cos(safe)) / safe**2)
-    c = np.where(small, 1 / 6 - theta**2 / 120, (safe - np.sin(safe)) / safe**3)
+    W, _, b, c = _exp_coefficients(w)
     return np.eye(3) + b * W + c * (W @ W)
 
 
@@ -118,9 +115,11 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     """Exponential map of twists ``(rho, omega)``, ``[..., 6] -> [..., 4, 4]``."""
     xi = np.asarray(xi, dtype=np.float64)
     rho, w = xi[..., :3], xi[..., 3:]
+    W, a, b, c = _exp_coefficients(w)
+    WW = W @ W
     T = np.zeros(xi.shape[:-1] + (4, 4))
-    T[..., :3, :3] = so3_exp(w)
-    T[..., :3, 3] = (_so3_left_jacobian(w) @ rho[..., None])[..., 0]
+    T[..., :3, :3] = np.eye(3) + a * W + b * WW
+    T[..., :3, 3] = ((np.eye(3) + b * W + c * WW) @ rho[..., None])[..., 0]
     T[..., 3, 3] = 1.0
     return T
 

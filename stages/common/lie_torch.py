@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import math
-
-import numpy as np
 import torch
+
+from .geometry import se3_exp as se3_exp_host
 
 
 def hat(w: torch.Tensor) -> torch.Tensor:
@@ -24,7 +23,9 @@ def hat(w: torch.Tensor) -> torch.Tensor:
 def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     """Twists ``(rho, omega)`` ``[..., 6]`` to ``[..., 4, 4]``; differentiable, Taylor-expanded near zero."""
     if xi.dim() == 1 and not xi.requires_grad:
-        return _se3_exp_of_one(xi)
+        # One twist without a gradient (each LM step of the trackers): the same formulas in float64 on the host,
+        # as two dozen torch ops on 3x3 matrices cost about 0.4 ms, mostly per-op overhead.
+        return torch.from_numpy(se3_exp_host(xi.tolist())).to(dtype=xi.dtype, device=xi.device)
     rho, w = xi[..., :3], xi[..., 3:]
     theta2 = (w * w).sum(-1, keepdim=True)[..., None]
     theta = torch.sqrt(theta2.clamp_min(1e-24))
@@ -52,22 +53,3 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     T[..., 3, 3] = 1.0
     return T
 
-
-def _se3_exp_of_one(xi: torch.Tensor) -> torch.Tensor:
-    """One twist without a gradient (each LM step of the trackers), by the same formulas in float64 on the host:
-    two dozen torch ops on 3x3 matrices cost about 0.4 ms, mostly per-op overhead."""
-    twist = np.array(xi.tolist())
-    rho, w = twist[:3], twist[3:]
-    theta2 = float(w @ w)
-    if theta2 < 1e-8:
-        a, b, c = 1 - theta2 / 6, 0.5 - theta2 / 24, 1 / 6 - theta2 / 120
-    else:
-        theta = math.sqrt(theta2)
-        sin = math.sin(theta)
-        a, b, c = sin / theta, (1 - math.cos(theta)) / theta2, (theta - sin) / (theta2 * theta)
-    W = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    WW = np.outer(w, w) - theta2 * np.eye(3)  # W @ W
-    T = np.eye(4)
-    T[:3, :3] += a * W + b * WW
-    T[:3, 3] = (np.eye(3) + b * W + c * WW) @ rho
-    return torch.from_numpy(T).to(dtype=xi.dtype, device=xi.device)

@@ -5,8 +5,7 @@ import pytest
 import torch
 
 from stages.common.geometry import se3_exp as se3_exp_np
-from stages.common.lie_torch import se3_exp
-from stages.common.lie_torch import hat
+from stages.common.lie_torch import hat, se3_exp
 from stages.track.fba import (LMConfig, align, normal_equations, pose_jacobian, prepare, projection_jacobian,
                               residuals_and_jacobian, sample)
 from stages.track.features import ImagePyramid
