@@ -1,13 +1,14 @@
-"""Tracking against ground truth: FBA (shipped weights), FBA with --features image, and COLMAP.
+"""Tracking against ground truth: FBA (shipped weights), FBA with --features image, each with and without the
+global bundle adjustment (``--no-global-ba``), and COLMAP.
 
 Datasets: 300-frame synthetic corridor walks at 160x120 (30 m, 0.1 m per frame), one per ``--seeds`` value
 (different layouts, textures and walks; a single walk's ATE hinges on a few hard frames), and a real TUM sequence
 (default ../shared/data/tum_fr2_desk, 20 frames, at 320x240). FBA uses the weight-free geometric depth prior.
 Columns: ATE after Sim(3) alignment (m and % of the ground-truth path), RPE over consecutive frames
-(translation x100, rotation in degrees), frames/s of the tracking stage, and frames flagged as failed
-(FBA: converged = False; COLMAP: not registered). On the corridor, a last row runs FBA on the ground-truth
-depth (scaled to median 1 per frame, so the scale is still fitted): the tracker's accuracy without the prior's
-error; another runs FBA on the prior with the multi-view pose refinement (``dpsr depth --pose-rounds 10``).
+(translation x100, rotation in degrees), frames/s of the whole tracking stage (features and the global
+adjustment included), and frames flagged as failed (FBA: converged = False; COLMAP: not registered). On the
+corridor, a last row runs FBA on the ground-truth depth (scaled to median 1 per frame, so the scale is still
+fitted): the tracker's accuracy without the prior's error.
 A summary gives each method's mean ATE % over the corridor seeds. ``--window N`` runs every FBA row with the
 windowed bundle adjustment over N keyframes (``dpsr track --window``; default: the tracker's, 5; 0 turns it off).
 Run: `make bench` or `.venv/bin/python benchmarks/track.py [--tum PATH] [--window N]`.
@@ -28,13 +29,13 @@ from stages.common import progress
 from stages.common.artifacts import create_artifact, open_artifact
 from stages.common.datasets import load_ground_truth
 from stages.common.frames import FrameOptions
-from stages.depth.geometric import GeometricConfig
 from stages.depth.run import DepthConfig
 from stages.depth.run import run as depth
 from stages.evaluate.run import EvaluateConfig
 from stages.evaluate.run import run as evaluate
 from stages.synth.run import SynthConfig
 from stages.synth.run import run as synth
+from stages.track.global_ba import GlobalBAConfig
 from stages.track.run import TrackConfig
 from stages.track.run import run as track
 from stages.track.tracker import FBAConfig
@@ -65,13 +66,14 @@ def oracle_depth(frames_path: Path, options: FrameOptions, out: Path,
 def rows(name: str, frames: Path, work: Path, options: FrameOptions, fba: FBAConfig, oracle: bool = False) -> list[tuple[str, float, str]]:
     """(method, ATE % of path, table row) for each method on one dataset."""
     prior = depth(DepthConfig(frames=options), frames, work / f"{name}_depth.h5")
-    refined = depth(DepthConfig(frames=options, geometric=GeometricConfig(pose_rounds=10)), frames, work / f"{name}_depth_pr.h5")
     out = []
+    tracker_only = GlobalBAConfig(corners=0)
     runs = [
         ("FBA (learned)", TrackConfig(method="fba", features="learned", frames=options, fba=fba), prior),
+        ("FBA (learned), --no-global-ba", TrackConfig(method="fba", features="learned", frames=options, fba=fba, global_ba=tracker_only), prior),
         ("FBA (--features image)", TrackConfig(method="fba", features="image", frames=options, fba=fba), prior),
+        ("FBA (--features image), --no-global-ba", TrackConfig(method="fba", features="image", frames=options, fba=fba, global_ba=tracker_only), prior),
         ("COLMAP", TrackConfig(method="colmap", frames=options), prior),
-        ("FBA (learned), prior --pose-rounds 10", TrackConfig(method="fba", features="learned", frames=options, fba=fba), refined),
     ]
     if oracle:
         runs.append(("FBA (learned), ground-truth depth", TrackConfig(method="fba", features="learned", frames=options, fba=fba),

@@ -263,6 +263,7 @@ def track(
     points: int = typer.Option(400, help="fba: points aligned per frame."),
     window: int = typer.Option(5, help="fba: keyframes in the windowed bundle adjustment (0: off, frame-to-frame tracking only)."),
     shape_gate: float = typer.Option(0.6, help="fba: a frame whose prior's log-log slope against the map is below this carries the map's points on instead (0: off)."),
+    global_ba: bool = typer.Option(True, "--global-ba/--no-global-ba", help="fba: refine the finished track by a bundle adjustment over corners tracked through the sequence."),
     export_tum: Optional[Path] = typer.Option(None, help="Also write the trajectory as a TUM file (for evo)."),
     overlap: int = typer.Option(10, help="colmap: match each frame with this many following frames."),
     size: Optional[str] = typer.Option(None, help=SIZE_HELP),
@@ -272,13 +273,15 @@ def track(
     seed: int = typer.Option(0, help="Random seed."),
 ) -> None:
     """Estimate a camera pose for every frame and write a track artifact."""
+    from stages.track.global_ba import GlobalBAConfig
     from stages.track.run import TrackConfig, run
     from stages.track.tracker import FBAConfig
     from stages.track.window import WindowConfig
 
     fba = FBAConfig(points=points, shape_gate=shape_gate, window=WindowConfig(keyframes=window))
     config = TrackConfig(method=method, frames=_frame_options(size, max_side, intrinsics, fov), features=features,
-                         weights=weights, fba=fba, overlap=overlap, seed=seed)
+                         weights=weights, fba=fba, global_ba=GlobalBAConfig(corners=GlobalBAConfig.corners if global_ba else 0),
+                         overlap=overlap, seed=seed)
     typer.echo(str(run(config, frames, out, depth=depth, export_tum=export_tum)))
 
 

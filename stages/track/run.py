@@ -19,6 +19,8 @@ from ..common.datasets import write_tum_trajectory
 from ..common.device import seed_everything
 from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
+from ..common.geometry import invert_pose
+from .global_ba import GlobalBAConfig, GlobalBAResult, refine_track
 from .tracker import FBAConfig
 
 log = logging.getLogger("dpsr")
@@ -39,6 +41,8 @@ class TrackConfig:
         features: FBA: ``learned`` (the UNet, shipped weights unless ``weights``) or ``image`` (intensity pyramid).
         weights: FBA: a feature-network weights file from ``dpsr train-fba``.
         fba: FBA solver and tracker options.
+        global_ba: FBA: the global bundle adjustment over point tracks that refines the finished track
+            (``corners=0``: off).
         overlap: COLMAP sequential matching: each frame is matched with this many following frames.
         seed: random seed of the mapper.
         threads: CPU threads for COLMAP (-1 = all).
@@ -49,6 +53,7 @@ class TrackConfig:
     features: str = "learned"
     weights: Path | None = None
     fba: FBAConfig = field(default_factory=FBAConfig)
+    global_ba: GlobalBAConfig = field(default_factory=GlobalBAConfig)
     overlap: int = 10
     seed: int = 0
     threads: int = -1
@@ -69,6 +74,8 @@ def run(config: TrackConfig, frames_path: Path, out: Path, depth: Path | None = 
         raise DpsrInputError(f"--window must be 0 (off) or more than {window.fixed} keyframes, got {window.keyframes}")
     if not 0.0 <= config.fba.shape_gate < 1.0:
         raise DpsrInputError(f"--shape-gate must be in [0, 1) (0: off), got {config.fba.shape_gate}")
+    if config.global_ba.corners < 0 or config.global_ba.stride < 1:
+        raise DpsrInputError(f"the global bundle adjustment needs corners >= 0 (0: off) and a stride >= 1, got {config.global_ba.corners} and {config.global_ba.stride}")
     if config.features not in FEATURES:
         raise DpsrInputError(f"--features must be one of {', '.join(FEATURES)}, got {config.features!r}")
     if config.method == "fba" and depth is None:
@@ -148,21 +155,31 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
     # Network priors are affine-invariant (unknown shift); the geometric prior's inverse depth is not.
     fba = replace(config.fba, fit_shift=prior_model != "geometric")
     result = Tracker(frames, inv, conf, features, fba).run()
-    wall = time.perf_counter() - start
+    fba_wall = time.perf_counter() - start
     failed = int((~result.converged[1:]).sum())
-    log.info("FBA (%s features) tracked %d frames at %.1f frames/s; %d pairs flagged", config.features, len(frames), len(frames) / wall, failed)
+    log.info("FBA (%s features) tracked %d frames at %.1f frames/s; %d pairs flagged", config.features, len(frames), len(frames) / fba_wall, failed)
+    c2w, relative, depth_scale = result.c2w, result.relative, result.depth_scale
+    refined = refine_track(frames, c2w, config.global_ba) if config.global_ba.corners > 0 else None
+    if refined is not None:
+        c2w = refined.c2w
+        relative = np.concatenate([np.eye(4)[None], invert_pose(c2w[1:]) @ c2w[:-1]])
+        # z-depths changed by depth_ratio, so the aligned inverse depths change by its inverse.
+        depth_scale = depth_scale / refined.depth_ratio[:, None]
+    wall = time.perf_counter() - start
     with create_artifact(out, STAGE, config, frames=frames, inputs=inputs, schema_version=SCHEMA_VERSION) as f:
-        _write_poses(f, result.c2w, np.ones(len(frames), bool))
-        rel = f["poses"].create_dataset("relative", data=result.relative)
+        _write_poses(f, c2w, np.ones(len(frames), bool))
+        rel = f["poses"].create_dataset("relative", data=relative)
         rel.attrs["convention"] = "T_{k-1 -> k}: maps camera k-1 points to camera k; identity for frame 0"
         track = _track_group(f, config.method, wall, len(frames), len(frames))
         track.attrs["features"] = config.features
         track.attrs["weights_sha256"] = weights_sha
         track.attrs["frames_per_s"] = len(frames) / wall
         track.attrs["n_failed"] = failed
+        track.attrs["fba_wall_s"] = fba_wall
         for name in ("converged", "cost", "iterations", "inlier_ratio", "keyframe"):
             track.create_dataset(name, data=getattr(result, name))
-        ds = track.create_dataset("depth_scale", data=result.depth_scale)
+        _write_global_ba(track, refined, result.c2w, wall - fba_wall)
+        ds = track.create_dataset("depth_scale", data=depth_scale)
         ds.attrs["meaning"] = "alpha, beta of inv_depth_aligned = alpha * inv_depth_prior ** depth_exponent + beta (1 / scene unit)"
         ds = track.create_dataset("depth_exponent", data=result.depth_exponent)
         ds.attrs["meaning"] = "exponent each frame's prior was raised to (1 unless --window calibrated it; unitless)"
@@ -172,6 +189,21 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
         ds.attrs["meaning"] = "slope below --shape-gate: the frame's points were carried on from the previous frame instead of its prior"
         k = track.create_dataset("intrinsics", data=frames.intrinsics.as_array())
         k.attrs["order"] = "fx fy cx cy"
+
+
+def _write_global_ba(track, refined: GlobalBAResult | None, fba_c2w: np.ndarray, wall: float) -> None:
+    track.attrs["global_ba"] = refined is not None
+    if refined is None:
+        return
+    track.attrs["global_ba_wall_s"] = wall
+    track.attrs["global_ba_points"] = refined.n_points
+    track.attrs["global_ba_iterations"] = refined.iterations
+    track.attrs["global_ba_error_before_px"] = refined.error_before_px
+    track.attrs["global_ba_error_after_px"] = refined.error_after_px
+    ds = track.create_dataset("fba_c2w", data=fba_c2w)
+    ds.attrs["meaning"] = "the FBA tracker's camera-to-world poses before the global bundle adjustment (scene units)"
+    ds = track.create_dataset("global_ba_observations", data=refined.observations)
+    ds.attrs["meaning"] = "point-track observations per frame in the global bundle adjustment (frames with fewer than min_frame_observations followed their neighbours)"
 
 
 def _write_poses(f, c2w: np.ndarray, registered: np.ndarray) -> None:

@@ -28,14 +28,23 @@ def depth_of_tiny(tiny_scene, tmp_path_factory):
     return depth_run(DepthConfig(frames=FrameOptions()), tiny_scene, tmp_path_factory.mktemp("fba") / "depth.h5")
 
 
-@pytest.mark.parametrize("features, window", [("image", 0), ("learned", 0), ("learned", 4)])
-def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features, window):
+@pytest.mark.parametrize("features, window, global_ba", [("image", 0, False), ("learned", 0, True), ("learned", 4, True)])
+def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features, window, global_ba):
     out, tum = tmp_path / "track.h5", tmp_path / "traj.txt"
     result = runner.invoke(app, ["-q", "track", str(tiny_scene), "--depth", str(depth_of_tiny), "--features", features,
-                                 "--window", str(window), "-o", str(out), "--export-tum", str(tum)])
+                                 "--window", str(window), "-o", str(out), "--export-tum", str(tum)]
+                           + ([] if global_ba else ["--no-global-ba"]))
     assert result.exit_code == 0, result.output
     with open_artifact(out, "track") as (f, header):
         c2w = f["poses/c2w"][()]
+        assert f["track"].attrs["global_ba"] == global_ba
+        if global_ba:
+            assert f["track/fba_c2w"].shape == (12, 4, 4) and len(f["track/global_ba_observations"]) == 12
+            assert f["track"].attrs["global_ba_error_after_px"] <= f["track"].attrs["global_ba_error_before_px"]
+            relative = f["poses/relative"][()]
+            np.testing.assert_allclose(relative[1:], np.linalg.inv(c2w[1:]) @ c2w[:-1], atol=1e-9)
+        else:
+            assert "fba_c2w" not in f["track"]
         for name in ("converged", "cost", "iterations", "inlier_ratio", "keyframe", "depth_scale", "depth_exponent", "prior_slope", "prior_carried"):
             assert len(f["track"][name]) == 12
         exponent = f["track/depth_exponent"][()]

@@ -1,0 +1,462 @@
+"""Global bundle adjustment of a finished track over long point tracks.
+
+The FBA tracker ties each frame's depth prior to the last few frames' map, so its scale walks slowly over a
+long sequence: every scale fit and window passes its error on. A point that stays in view for tens of frames
+ties all of them to one scale. This pass follows corners through the whole sequence (pyramidal Lucas-Kanade,
+forward-backward checked), triangulates each track with the tracker's poses, and refines every pose and point
+together: Levenberg-Marquardt on the Cauchy-robust reprojection error, with the points eliminated by a Schur
+complement and the reduced camera system solved densely. Every third frame is adjusted (every frame in fast
+turns), the first two of them held (the gauge: origin, orientation and scale); the frames between, and those
+with too few observations, move by a blend of the corrections of the adjusted frames on either side. Points
+come from the frames and the tracker's poses alone.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from ..common import progress
+from ..common.frames import FrameSet
+from ..common.geometry import Intrinsics, blend_poses, invert_pose, orthonormalize, se3_exp, so3_log
+
+log = logging.getLogger("dpsr")
+
+CORNER_SPACING_PX = 6  # minimum distance between tracked corners
+# Lucas-Kanade window: walking forward magnifies a patch; with 15x15 windows the tracks lagged the true image
+# motion by 0.4-2.5 % of their displacement (corridor seed 2, against the truth), with 9x9 by 0.01-0.2 %, and
+# that lag shrank the adjusted trajectory steadily.
+LK_WINDOW = (9, 9)
+LK_ITERATIONS = 30
+LK_EPSILON_PX = 0.01
+GAUGE_FRAMES = 2  # the first adjusted frames are held: they set the origin, the orientation and the scale
+POINT_STEPS = 3  # points-only Gauss-Newton steps after each accepted joint step
+EXPLODED_PX = 100.0  # a residual this large after a step means the point crossed or neared a camera
+MIN_DAMPING = 1e-10  # the scale walk is a direction of very low curvature: a higher floor damps its steps away
+
+
+@dataclass
+class GlobalBAConfig:
+    """Options of the global bundle adjustment.
+
+    Attributes:
+        corners: corners tracked at a time; new ones are detected where tracks were lost (0: no global pass).
+        stride: every this many frames one is adjusted (the cost grows with the square of the frames adjusted;
+            on the benchmark corridors every third frame did as well as every frame).
+        stride_turn_deg: a frame is adjusted sooner once the camera turned this much since the last one, degrees.
+        fb_threshold_px: a corner whose forward-backward Lucas-Kanade round trip misses by more ends its track, pixels.
+        min_track: frames a track needs to be triangulated.
+        max_observations: observations kept per track, evenly spaced along it (cost grows with their square).
+        min_parallax_deg: largest angle between a track's rays and their mean a point needs, degrees.
+        max_error_px: reprojection error at the tracker's poses above which a whole track is dropped, pixels.
+        cauchy_px: scale of the Cauchy loss on reprojection errors, pixels.
+        iterations: Levenberg-Marquardt iterations at most.
+        tolerance: iterations stop once a step lowers the cost by less than this share.
+        min_frame_observations: a frame with fewer observations is not adjusted (it follows its neighbours).
+    """
+
+    corners: int = 300
+    stride: int = 3
+    stride_turn_deg: float = 3.0
+    fb_threshold_px: float = 0.5
+    min_track: int = 3
+    max_observations: int = 20
+    min_parallax_deg: float = 1.0
+    max_error_px: float = 3.0
+    cauchy_px: float = 1.0
+    iterations: int = 50
+    tolerance: float = 1e-6
+    min_frame_observations: int = 8
+
+
+@dataclass
+class PointTracks:
+    """Observations of tracked points, sorted by point.
+
+    Attributes:
+        point: ``[n]`` point index of each observation (0 .. n_points - 1).
+        frame: ``[n]`` frame index of each observation.
+        uv: ``[n, 2]`` pixel coordinates (pixel centres at +0.5).
+        n_points: number of points.
+    """
+
+    point: np.ndarray
+    frame: np.ndarray
+    uv: np.ndarray
+    n_points: int
+
+    def subset(self, observations: np.ndarray) -> "PointTracks":
+        """The tracks with only the observations where ``observations`` (a boolean mask) is set, points
+        renumbered and those left without an observation dropped."""
+        point, frame, uv = self.point[observations], self.frame[observations], self.uv[observations]
+        kept, point = np.unique(point, return_inverse=True)
+        order = np.argsort(point, kind="stable")
+        return PointTracks(point[order], frame[order], uv[order], len(kept))
+
+    def lengths(self) -> np.ndarray:
+        """Observations per point."""
+        return np.bincount(self.point, minlength=self.n_points)
+
+
+@dataclass
+class GlobalBAResult:
+    """What the global bundle adjustment did.
+
+    Attributes:
+        c2w: ``[N, 4, 4]`` adjusted camera-to-world poses.
+        depth_ratio: ``[N]`` per frame, the median ratio of its points' z-depth after to before the adjustment
+            (the local change of scale; interpolated where a frame has no observation).
+        observations: ``[N]`` observations per frame.
+        n_points: points adjusted.
+        iterations: Levenberg-Marquardt iterations run.
+        error_before_px, error_after_px: median reprojection error at the tracker's and the adjusted poses, pixels.
+    """
+
+    c2w: np.ndarray
+    depth_ratio: np.ndarray
+    observations: np.ndarray
+    n_points: int
+    iterations: int
+    error_before_px: float
+    error_after_px: float
+
+
+def track_corners(frames: FrameSet, config: GlobalBAConfig) -> PointTracks:
+    """Follow corners through the frames in order (Lucas-Kanade, forward-backward checked), topping them up
+    to ``config.corners`` in each frame where tracks were lost."""
+    lk = dict(winSize=LK_WINDOW, maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, LK_ITERATIONS, LK_EPSILON_PX))
+    points, frame_ids, uvs = [], [], []
+    corners = np.zeros((0, 2), np.float32)
+    ids = np.zeros(0, np.int64)
+    next_id, previous = 0, None
+    for k in progress.track(range(len(frames)), "point tracks", total=len(frames)):
+        gray = cv2.cvtColor(frames.read(k), cv2.COLOR_RGB2GRAY)
+        if previous is not None and len(corners):
+            moved, ok, _ = cv2.calcOpticalFlowPyrLK(previous, gray, corners[:, None], None, **lk)
+            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(gray, previous, moved, None, **lk)
+            moved = moved[:, 0]
+            round_trip = np.linalg.norm(back[:, 0] - corners, axis=1)
+            inside = (moved[:, 0] >= 0) & (moved[:, 1] >= 0) & (moved[:, 0] <= frames.width - 1) & (moved[:, 1] <= frames.height - 1)
+            keep = (ok[:, 0] == 1) & (ok_back[:, 0] == 1) & (round_trip < config.fb_threshold_px) & inside
+            corners, ids = moved[keep], ids[keep]
+        new = _new_corners(gray, corners, config.corners - len(corners))
+        corners = np.concatenate([corners, new])
+        ids = np.concatenate([ids, np.arange(next_id, next_id + len(new))])
+        next_id += len(new)
+        points.append(ids.copy())
+        frame_ids.append(np.full(len(ids), k))
+        uvs.append(corners.astype(np.float64) + 0.5)  # OpenCV puts pixel centres at integers
+        previous = gray
+    tracks = PointTracks(np.concatenate(points), np.concatenate(frame_ids), np.concatenate(uvs), next_id)
+    return tracks.subset(np.ones(len(tracks.point), bool))  # sorted by point
+
+
+def _new_corners(gray: np.ndarray, existing: np.ndarray, wanted: int) -> np.ndarray:
+    """Up to ``wanted`` corners (OpenCV pixel coordinates) away from the ``existing`` ones."""
+    if wanted < 1:
+        return np.zeros((0, 2), np.float32)
+    mask = np.full(gray.shape, 255, np.uint8)
+    for x, y in existing:
+        cv2.circle(mask, (int(x), int(y)), CORNER_SPACING_PX, 0, -1)
+    found = cv2.goodFeaturesToTrack(gray, wanted, 0.01, CORNER_SPACING_PX, mask=mask, blockSize=5)
+    return np.zeros((0, 2), np.float32) if found is None else found[:, 0].astype(np.float32)
+
+
+def _rays(K: Intrinsics, uv: np.ndarray) -> np.ndarray:
+    return np.stack([(uv[:, 0] - K.cx) / K.fx, (uv[:, 1] - K.cy) / K.fy, np.ones(len(uv))], 1)
+
+
+def triangulate(c2w: np.ndarray, tracks: PointTracks, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Each track's point nearest to all its rays (least squares), and its parallax: the largest angle between
+    one of its rays and their mean, degrees."""
+    d = np.einsum("nij,nj->ni", c2w[tracks.frame, :3, :3], _rays(K, tracks.uv))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    centres = c2w[tracks.frame, :3, 3]
+    across = np.eye(3)[None] - d[:, :, None] * d[:, None, :]  # projects onto the plane normal to each ray
+    A = np.zeros((tracks.n_points, 3, 3))
+    b = np.zeros((tracks.n_points, 3))
+    np.add.at(A, tracks.point, across)
+    np.add.at(b, tracks.point, np.einsum("nij,nj->ni", across, centres))
+    X = np.linalg.solve(A + 1e-9 * np.eye(3), b[..., None])[..., 0]
+    mean = np.zeros((tracks.n_points, 3))
+    np.add.at(mean, tracks.point, d)
+    mean /= np.linalg.norm(mean, axis=1, keepdims=True) + 1e-12
+    angle = np.degrees(np.arccos(np.clip((d * mean[tracks.point]).sum(1), -1.0, 1.0)))
+    parallax = np.zeros(tracks.n_points)
+    np.maximum.at(parallax, tracks.point, angle)
+    return X, parallax
+
+
+def reprojection(w2c: np.ndarray, X: np.ndarray, tracks: PointTracks, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points ``[n, 3]`` and reprojection residuals ``[n, 2]`` (projection minus observation, pixels)."""
+    P = np.einsum("nij,nj->ni", w2c[tracks.frame, :3, :3], X[tracks.point]) + w2c[tracks.frame, :3, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([K.fx * P[:, 0] / P[:, 2] + K.cx, K.fy * P[:, 1] / P[:, 2] + K.cy], 1)
+    return P, uv - tracks.uv
+
+
+def _thin(tracks: PointTracks, most: int) -> PointTracks:
+    """At most ``most`` observations per track, evenly spaced from its first to its last."""
+    lengths = tracks.lengths()
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    keep = np.zeros(len(tracks.point), bool)
+    for start, length in zip(starts, lengths):
+        picks = np.unique(np.round(np.linspace(0, length - 1, most)).astype(int)) if length > most else np.arange(length)
+        keep[start + picks] = True
+    return tracks.subset(keep)
+
+
+def usable_tracks(c2w: np.ndarray, tracks: PointTracks, K: Intrinsics, config: GlobalBAConfig) -> tuple[PointTracks, np.ndarray]:
+    """The tracks worth adjusting and their triangulated points: long enough, with enough parallax, in front
+    of every camera and within ``max_error_px`` of every observation at the given poses."""
+    tracks = tracks.subset(tracks.lengths()[tracks.point] >= config.min_track)
+    X, parallax = triangulate(c2w, tracks, K)
+    P, r = reprojection(invert_pose(c2w), X, tracks, K)
+    bad_observation = ~(P[:, 2] > 0) | ~(np.linalg.norm(r, axis=1) <= config.max_error_px)
+    bad = np.zeros(tracks.n_points, bool)
+    np.logical_or.at(bad, tracks.point, bad_observation)
+    good = ~bad & (parallax >= config.min_parallax_deg)
+    X = X[good]
+    tracks = tracks.subset(good[tracks.point])
+    thinned = _thin(tracks, config.max_observations)
+    return thinned, X
+
+
+def _jacobians(w2c: np.ndarray, P: np.ndarray, tracks: PointTracks, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Residual Jacobians ``[n, 2, 6]`` for a left twist ``(rho, omega)`` of the observing camera's w2c, and
+    ``[n, 2, 3]`` for the world point."""
+    x, y, z = P[:, 0], P[:, 1], P[:, 2]
+    d_proj = np.zeros((len(z), 2, 3))
+    d_proj[:, 0, 0], d_proj[:, 0, 2] = K.fx / z, -K.fx * x / z**2
+    d_proj[:, 1, 1], d_proj[:, 1, 2] = K.fy / z, -K.fy * y / z**2
+    d_point = np.zeros((len(z), 3, 6))
+    d_point[:, :, :3] = np.eye(3)
+    d_point[:, 0, 4], d_point[:, 0, 5] = z, -y  # d(omega x P) / d omega = -[P]x
+    d_point[:, 1, 3], d_point[:, 1, 5] = -z, x
+    d_point[:, 2, 3], d_point[:, 2, 4] = y, -x
+    return d_proj @ d_point, d_proj @ w2c[tracks.frame, :3, :3]
+
+
+class _ReducedSystem:
+    """The Schur complement of the points in the damped normal equations, built from per-observation blocks.
+
+    Every pair of observations of one point couples their cameras; the pairs are fixed by the tracks, so their
+    indices are computed once.
+    """
+
+    def __init__(self, tracks: PointTracks, slot: np.ndarray):
+        self.tracks = tracks
+        self.n = int(slot.max()) + 1 if (slot >= 0).any() else 0
+        lengths = tracks.lengths()
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        first, second = [], []
+        for start, length in zip(starts, lengths):
+            o = np.arange(start, start + length)
+            a, b = np.meshgrid(o, o, indexing="ij")
+            first.append(a.ravel())
+            second.append(b.ravel())
+        first, second = np.concatenate(first), np.concatenate(second)
+        free = slot[tracks.frame] >= 0
+        both = free[first] & free[second]
+        self.first, self.second = torch.from_numpy(first[both]), torch.from_numpy(second[both])
+        cameras = torch.from_numpy(slot[tracks.frame])
+        self.free = torch.from_numpy(free)
+        self.cameras = cameras
+        self.own_block = cameras[self.free] * (self.n + 1)  # block (c, c) of the n x n grid of 6x6 blocks
+        self.pair_block = cameras[self.first] * self.n + cameras[self.second]
+
+    def solve(self, Jc, Jp, weights, residuals, damping: float) -> tuple[np.ndarray, np.ndarray]:
+        """The damped Gauss-Newton step: camera twists ``[n_free, 6]`` and point updates ``[n_points, 3]``."""
+        point = torch.from_numpy(self.tracks.point)
+        Jc, Jp = torch.from_numpy(Jc), torch.from_numpy(Jp)
+        w, r = torch.from_numpy(weights), torch.from_numpy(residuals)
+        Jc = Jc * self.free[:, None, None]
+        Jp_w = Jp * w[:, None, None]
+        H_pp = torch.zeros(self.tracks.n_points, 3, 3, dtype=torch.float64).index_add_(0, point, Jp.transpose(1, 2) @ Jp_w)
+        g_p = torch.zeros(self.tracks.n_points, 3, dtype=torch.float64).index_add_(0, point, (Jp_w.transpose(1, 2) @ r[:, :, None])[..., 0])
+        W = Jc.transpose(1, 2) @ Jp_w  # [n, 6, 3] camera-point coupling of each observation
+        g_c = (Jc.transpose(1, 2) @ (w[:, None] * r)[:, :, None])[..., 0]
+        # Marquardt damping of the full system, H + damping * diag(H), before the points are eliminated.
+        H_pp = H_pp + damping * torch.diag_embed(torch.diagonal(H_pp, dim1=1, dim2=2)) + 1e-9 * torch.eye(3, dtype=torch.float64)
+        H_pp_inv = torch.linalg.inv(H_pp)
+        WH = W @ H_pp_inv[point]  # [n, 6, 3]
+        n, size = self.n, 6 * self.n
+        blocks = torch.zeros(n * n, 36, dtype=torch.float64)
+        # The cameras' own blocks: each free observation's J_c^T w J_c; then minus W H^-1 W^T over pairs sharing a point.
+        own = (Jc.transpose(1, 2) @ (Jc * w[:, None, None]))[self.free]
+        own = own + damping * torch.diag_embed(torch.diagonal(own, dim1=1, dim2=2))  # diag(H_cc) is the sum of these
+        blocks.index_add_(0, self.own_block, own.reshape(-1, 36))
+        blocks.index_add_(0, self.pair_block, -(WH[self.first] @ W[self.second].transpose(1, 2)).reshape(-1, 36))
+        S = blocks.reshape(n, n, 6, 6).permute(0, 2, 1, 3).reshape(size, size)
+        reduced = g_c - (WH @ g_p[point][:, :, None])[..., 0]
+        g = torch.zeros(n, 6, dtype=torch.float64).index_add_(0, self.cameras[self.free], reduced[self.free]).reshape(-1)
+        S = S + 1e-9 * torch.eye(size, dtype=torch.float64)
+        d_cam = -torch.linalg.solve(S, g)
+        per_observation = torch.zeros(len(point), 6, dtype=torch.float64)
+        per_observation[self.free] = d_cam.reshape(-1, 6)[self.cameras[self.free]]
+        coupled = torch.zeros(self.tracks.n_points, 3, dtype=torch.float64).index_add_(
+            0, point, (W.transpose(1, 2) @ per_observation[:, :, None])[..., 0])
+        d_point = -(H_pp_inv @ (g_p + coupled)[:, :, None])[..., 0]
+        return d_cam.reshape(-1, 6).numpy(), d_point.numpy()
+
+
+def _robust_cost(w2c, X, tracks, K, scale, active) -> tuple[float, np.ndarray, np.ndarray]:
+    """The Cauchy cost over the active observations, the camera-frame points and the residuals."""
+    P, r = reprojection(w2c, X, tracks, K)
+    squared = np.where(P[:, 2] > 1e-6, (r**2).sum(1), np.inf)
+    squared = np.where(np.isfinite(squared), squared, 1e6)  # behind the camera: a large, finite penalty
+    return float((np.log1p(squared / scale**2) * active).sum()), P, r
+
+
+def _exploded(P: np.ndarray, r: np.ndarray, tracks: PointTracks, active: np.ndarray) -> np.ndarray:
+    """Active points that a step put behind or next to one of their cameras (a far point's depth is nearly free)."""
+    bad = (~(P[:, 2] > 1e-6) | ~((r**2).sum(1) < EXPLODED_PX**2)) & (active > 0)
+    out = np.zeros(tracks.n_points, bool)
+    out[tracks.point[bad]] = True
+    return out
+
+
+def _refine_points(w2c, X, tracks, K, scale, active, cost, r, P, steps: int = POINT_STEPS):
+    """A few Gauss-Newton steps on the points alone, the poses held (embedded point iterations): each point is
+    its own 3x3 problem, and re-centring the points lets the next joint step go further."""
+    point = torch.from_numpy(tracks.point)
+    for _ in range(steps):
+        w = torch.from_numpy(active / (1.0 + (r**2).sum(1) / scale**2))
+        Jp = torch.from_numpy(_jacobians(w2c, P, tracks, K)[1])
+        Jp_w = Jp * w[:, None, None]
+        H = torch.zeros(tracks.n_points, 3, 3, dtype=torch.float64).index_add_(0, point, Jp.transpose(1, 2) @ Jp_w)
+        g = torch.zeros(tracks.n_points, 3, dtype=torch.float64).index_add_(0, point, (Jp_w.transpose(1, 2) @ torch.from_numpy(r)[:, :, None])[..., 0])
+        step = -torch.linalg.solve(H + 1e-9 * torch.eye(3, dtype=torch.float64), g).numpy()
+        trial_cost, P_trial, r_trial = _robust_cost(w2c, X + step, tracks, K, scale, active)
+        if not trial_cost < cost:
+            break
+        X, cost, P, r = X + step, trial_cost, P_trial, r_trial
+    return X, cost, P, r
+
+
+def bundle_adjust(c2w: np.ndarray, X: np.ndarray, tracks: PointTracks, K: Intrinsics, config: GlobalBAConfig,
+                  adjusted: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Levenberg-Marquardt on poses (those where ``adjusted``) and points; returns c2w, points, iterations."""
+    w2c = invert_pose(c2w)
+    slot = np.full(len(c2w), -1)
+    slot[adjusted] = np.arange(int(adjusted.sum()))
+    system = _ReducedSystem(tracks, slot)
+    scale = config.cauchy_px
+    active = np.ones(len(tracks.point))
+    cost, P, r = _robust_cost(w2c, X, tracks, K, scale, active)
+    damping, done = 1e-3, 0
+    frames = np.nonzero(adjusted)[0]
+    for done in range(1, config.iterations + 1):
+        weights = active / (1.0 + (r**2).sum(1) / scale**2)  # Cauchy IRLS weights
+        Jc, Jp = _jacobians(w2c, P, tracks, K)
+        improved = False
+        while damping < 1e4:
+            d_cam, d_point = system.solve(Jc, Jp, weights, r, damping)
+            trial = w2c.copy()
+            trial[frames] = se3_exp(d_cam) @ w2c[frames]
+            X_trial = X + d_point
+            trial_cost, P_trial, r_trial = _robust_cost(trial, X_trial, tracks, K, scale, active)
+            exploded = _exploded(P_trial, r_trial, tracks, active)
+            if exploded.any():
+                # One such point can outweigh the whole step's gain: it leaves the adjustment, and the step is retried.
+                active = active * ~exploded[tracks.point]
+                weights = weights * active
+                cost, P, r = _robust_cost(w2c, X, tracks, K, scale, active)
+                continue
+            if trial_cost < cost:
+                X_trial, trial_cost, P_trial, r_trial = _refine_points(trial, X_trial, tracks, K, scale, active, trial_cost, r_trial, P_trial)
+                gain = (cost - trial_cost) / max(cost, 1e-12)
+                w2c, X, cost, P, r = trial, X_trial, trial_cost, P_trial, r_trial
+                damping = max(damping / 3, MIN_DAMPING)  # /10 oscillates: the next step fails and costs a solve
+                improved = True
+                break
+            damping *= 10
+        log.debug("global bundle adjustment iteration %d: cost %.6g, damping %.0e, %d points left out", done, cost, damping,
+                  int(tracks.n_points - len(np.unique(tracks.point[active > 0]))))
+        if not improved or gain < config.tolerance:
+            break
+    return orthonormalize(invert_pose(w2c)), X, done
+
+
+def _follow(c2w_before: np.ndarray, c2w_after: np.ndarray, moved: np.ndarray) -> np.ndarray:
+    """Frames not adjusted move by a blend of the corrections of the nearest adjusted frames on each side."""
+    out = c2w_after.copy()
+    anchors = np.nonzero(moved)[0]
+    correction = c2w_after @ invert_pose(c2w_before)
+    for k in np.nonzero(~moved)[0]:
+        lower, upper = anchors[anchors < k], anchors[anchors > k]
+        if not len(lower) and not len(upper):
+            continue
+        if not len(lower) or not len(upper):
+            out[k] = correction[(upper if len(upper) else lower)[0 if len(upper) else -1]] @ c2w_before[k]
+            continue
+        lo, hi = lower[-1], upper[0]
+        out[k] = blend_poses(correction[lo] @ c2w_before[k], correction[hi] @ c2w_before[k], (k - lo) / (hi - lo))
+    return out
+
+
+def _depth_ratio(c2w_before: np.ndarray, c2w_after: np.ndarray, X_before: np.ndarray, X_after: np.ndarray,
+                 tracks: PointTracks, n: int) -> np.ndarray:
+    z_before = np.einsum("nj,nj->n", invert_pose(c2w_before)[tracks.frame, 2, :3], X_before[tracks.point]) + invert_pose(c2w_before)[tracks.frame, 2, 3]
+    z_after = np.einsum("nj,nj->n", invert_pose(c2w_after)[tracks.frame, 2, :3], X_after[tracks.point]) + invert_pose(c2w_after)[tracks.frame, 2, 3]
+    ratio = np.full(n, np.nan)
+    valid = (z_before > 0) & (z_after > 0)
+    log_ratio = np.log(np.where(valid, z_after, 1.0) / np.where(valid, z_before, 1.0))
+    for k in range(n):
+        mine = valid & (tracks.frame == k)
+        if mine.any():
+            ratio[k] = np.median(log_ratio[mine])
+    known = np.isfinite(ratio)
+    if not known.any():
+        return np.ones(n)
+    ratio = np.interp(np.arange(n), np.nonzero(known)[0], ratio[known])
+    return np.exp(ratio)
+
+
+def _frames_to_adjust(c2w: np.ndarray, config: GlobalBAConfig) -> np.ndarray:
+    """Every ``stride``-th frame, and sooner once the camera has turned by ``stride_turn_deg`` since the last one
+    picked (in a fast turn two frames a stride apart share few points, and the translation between them is
+    barely observed), and the last frame."""
+    selected = np.zeros(len(c2w), bool)
+    last = 0
+    selected[0] = True
+    for k in range(1, len(c2w)):
+        turned = np.degrees(np.linalg.norm(so3_log(c2w[last, :3, :3].T @ c2w[k, :3, :3])))
+        if k - last >= config.stride or turned >= config.stride_turn_deg:
+            selected[k], last = True, k
+    selected[-1] = True
+    return selected
+
+
+def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> GlobalBAResult | None:
+    """Adjust a whole track over point tracks; ``None`` when too few points or frames can take part.
+
+    Only some frames are adjusted (:func:`_frames_to_adjust`), with their observations; the corners are still
+    tracked through every frame, and the frames between move by a blend of the corrections on either side.
+    """
+    K, n = frames.intrinsics, len(frames)
+    raw = track_corners(frames, config)
+    selected = _frames_to_adjust(c2w, config)
+    raw = raw.subset(selected[raw.frame])
+    tracks, X = usable_tracks(c2w, raw, K, config)
+    observations = np.bincount(tracks.frame, minlength=n)
+    adjusted = observations >= config.min_frame_observations
+    gauge = np.nonzero(adjusted)[0][:GAUGE_FRAMES]
+    adjusted[gauge] = False
+    if tracks.n_points < 20 or not adjusted.any():
+        log.info("global bundle adjustment skipped: %d usable point tracks, %d frames with enough of them", tracks.n_points, adjusted.sum())
+        return None
+    before = float(np.median(np.linalg.norm(reprojection(invert_pose(c2w), X, tracks, K)[1], axis=1)))
+    moved = adjusted.copy()
+    moved[gauge] = True
+    c2w_after, X_after, iterations = bundle_adjust(c2w, X, tracks, K, config, adjusted)
+    after = float(np.median(np.linalg.norm(reprojection(invert_pose(c2w_after), X_after, tracks, K)[1], axis=1)))
+    c2w_after = _follow(c2w, c2w_after, moved)
+    ratio = _depth_ratio(c2w, c2w_after, X, X_after, tracks, n)
+    log.info("global bundle adjustment: %d points, %d observations in %d frames, %d iterations, median error %.3f -> %.3f px",
+             tracks.n_points, len(tracks.point), int(moved.sum()), iterations, before, after)
+    return GlobalBAResult(c2w_after, ratio, observations, tracks.n_points, iterations, before, after)

@@ -1,0 +1,130 @@
+"""The global bundle adjustment: its Schur-reduced step against the dense normal equations, pose recovery on a
+synthetic scene, and corner tracks on frames with a known shift."""
+
+import cv2
+import numpy as np
+import pytest
+
+from stages.common.frames import FrameOptions
+from stages.common.geometry import Intrinsics, invert_pose, se3_exp, so3_exp
+from stages.track.global_ba import (GlobalBAConfig, PointTracks, _jacobians, _ReducedSystem, bundle_adjust,
+                                    reprojection, track_corners, triangulate)
+
+K = Intrinsics(80.0, 80.0, 48.0, 36.0)
+WIDTH, HEIGHT = 96, 72
+
+
+def _scene(n_frames: int, n_points: int, seed: int = 0, noise_px: float = 0.0):
+    """Cameras walking forward and turning slightly through random points; every visible point observed.
+    Returns the poses, the points seen at least twice and their tracks."""
+    rng = np.random.default_rng(seed)
+    X = np.stack([rng.uniform(-3, 3, n_points), rng.uniform(-2, 2, n_points), rng.uniform(4, 14, n_points)], 1)
+    c2w = np.tile(np.eye(4), (n_frames, 1, 1))
+    for k in range(n_frames):
+        c2w[k, :3, :3] = so3_exp(np.radians([0.0, 1.0 * k, 0.0]))
+        c2w[k, :3, 3] = [0.05 * k, 0.0, 0.2 * k]
+    point = np.repeat(np.arange(n_points), n_frames)
+    frame = np.tile(np.arange(n_frames), n_points)
+    everything = PointTracks(point, frame, np.zeros((len(point), 2)), n_points)
+    P, r = reprojection(invert_pose(c2w), X, everything, K)
+    visible = (P[:, 2] > 0.5) & (r[:, 0] >= 0) & (r[:, 0] < WIDTH) & (r[:, 1] >= 0) & (r[:, 1] < HEIGHT)
+    everything.uv = r + rng.normal(0, noise_px, r.shape) if noise_px else r
+    seen = everything.subset(visible)
+    twice = seen.lengths() >= 2
+    kept = np.unique(point[visible])[twice]
+    return c2w, X[kept], seen.subset(twice[seen.point])
+
+
+def test_jacobians_match_finite_differences():
+    c2w, X, tracks = _scene(3, 10, seed=6)
+    w2c = invert_pose(c2w)
+    P, r = reprojection(w2c, X, tracks, K)
+    Jc, Jp = _jacobians(w2c, P, tracks, K)
+    eps = 1e-6
+    for i in range(6):
+        twist = np.zeros(6)
+        twist[i] = eps
+        moved = np.stack([se3_exp(twist) @ T for T in w2c])
+        numeric = (reprojection(moved, X, tracks, K)[1] - r) / eps
+        np.testing.assert_allclose(Jc[:, :, i], numeric, rtol=1e-4, atol=1e-3)
+    for i in range(3):
+        shifted = X.copy()
+        shifted[:, i] += eps
+        numeric = (reprojection(w2c, shifted, tracks, K)[1] - r) / eps
+        np.testing.assert_allclose(Jp[:, :, i], numeric, rtol=1e-4, atol=1e-3)
+
+
+def test_reduced_step_matches_the_dense_damped_normal_equations():
+    c2w, X, tracks = _scene(5, 25, seed=1)
+    rng = np.random.default_rng(2)
+    X0 = X + rng.normal(0, 0.05, X.shape)
+    w2c = invert_pose(c2w)
+    P, r = reprojection(w2c, X0, tracks, K)
+    Jc, Jp = _jacobians(w2c, P, tracks, K)
+    weights = rng.uniform(0.3, 1.0, len(r))
+    slot = np.array([-1, -1, 0, 1, 2])  # two gauge frames
+    damping = 0.05
+    d_cam, d_point = _ReducedSystem(tracks, slot).solve(Jc, Jp, weights, r, damping)
+    # Dense reference: every residual row against every free parameter.
+    n_obs, n_cam = len(r), 3
+    J = np.zeros((2 * n_obs, 6 * n_cam + 3 * tracks.n_points))
+    for o in range(n_obs):
+        s = slot[tracks.frame[o]]
+        if s >= 0:
+            J[2 * o:2 * o + 2, 6 * s:6 * s + 6] = Jc[o]
+        J[2 * o:2 * o + 2, 6 * n_cam + 3 * tracks.point[o]:6 * n_cam + 3 * tracks.point[o] + 3] = Jp[o]
+    Wd = np.repeat(weights, 2)
+    H = J.T @ (Wd[:, None] * J)
+    g = J.T @ (Wd * r.reshape(-1))
+    step = -np.linalg.solve(H + damping * np.diag(np.diag(H)) + 1e-9 * np.eye(len(H)), g)
+    np.testing.assert_allclose(d_cam.reshape(-1), step[:6 * n_cam], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(d_point.reshape(-1), step[6 * n_cam:], rtol=1e-6, atol=1e-9)
+
+
+def test_bundle_adjustment_undoes_a_scale_walk():
+    c2w, X, tracks = _scene(14, 200, seed=3, noise_px=0.05)
+    rng = np.random.default_rng(4)
+    start = c2w.copy()
+    for k in range(2, len(c2w)):  # the first two frames are the gauge
+        start[k, :3, 3] = c2w[k, :3, 3] * (1 + 0.03 * k)
+        start[k, :3, :3] = so3_exp(rng.normal(0, np.radians(0.3), 3)) @ c2w[k, :3, :3]
+    X0, _ = triangulate(start, tracks, K)
+    adjusted = np.ones(len(c2w), bool)
+    adjusted[:2] = False
+    config = GlobalBAConfig(iterations=30, tolerance=1e-9)
+    refined, X1, iterations = bundle_adjust(start, X0, tracks, K, config, adjusted)
+    error_before = np.linalg.norm(start[:, :3, 3] - c2w[:, :3, 3], axis=1).max()
+    error_after = np.linalg.norm(refined[:, :3, 3] - c2w[:, :3, 3], axis=1).max()
+    assert error_before > 0.2
+    assert error_after < 0.02, (error_before, error_after, iterations)
+    np.testing.assert_allclose(refined[:2], c2w[:2], atol=1e-12)
+    assert np.median(np.linalg.norm(reprojection(invert_pose(refined), X1, tracks, K)[1], axis=1)) < 0.1
+
+
+def test_corner_tracks_follow_a_known_shift(tmp_path):
+    rng = np.random.default_rng(5)
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (HEIGHT + 40, WIDTH + 40)).astype(np.float32), (0, 0), 1.5)
+    shift = np.array([0.7, -0.4])
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for k in range(6):
+        M = np.float32([[1, 0, -20 + shift[0] * k], [0, 1, -20 + shift[1] * k]])
+        image = cv2.warpAffine(texture, M, (WIDTH, HEIGHT), flags=cv2.INTER_CUBIC)
+        cv2.imwrite(str(folder / f"{k:03d}.png"), np.repeat(np.clip(image, 0, 255).astype(np.uint8)[..., None], 3, 2))
+    frames = FrameOptions(max_side=0, fov=60.0).load(folder)
+    tracks = track_corners(frames, GlobalBAConfig(corners=60))
+    first = {p: uv for p, f, uv in zip(tracks.point, tracks.frame, tracks.uv) if f == 0}
+    last = {p: uv for p, f, uv in zip(tracks.point, tracks.frame, tracks.uv) if f == 5}
+    through = sorted(set(first) & set(last))
+    assert len(through) >= 20
+    moved = np.array([last[p] - first[p] for p in through])
+    np.testing.assert_allclose(np.median(moved, axis=0), 5 * shift, atol=0.1)
+    assert np.all(np.diff(tracks.point) >= 0)  # sorted by point, as the solver expects
+
+
+def test_a_negative_corner_count_is_refused(tmp_path):
+    from stages.common.errors import DpsrInputError
+    from stages.track.run import TrackConfig, run
+
+    with pytest.raises(DpsrInputError, match="corners"):
+        run(TrackConfig(global_ba=GlobalBAConfig(corners=-1)), tmp_path, tmp_path / "track.h5", depth=tmp_path / "depth.h5")
