@@ -280,7 +280,7 @@ def track(
 
     fba = FBAConfig(points=points, shape_gate=shape_gate, window=WindowConfig(keyframes=window))
     config = TrackConfig(method=method, frames=_frame_options(size, max_side, intrinsics, fov), features=features,
-                         weights=weights, fba=fba, global_ba=GlobalBAConfig(corners=GlobalBAConfig.corners if global_ba else 0),
+                         weights=weights, fba=fba, global_ba=GlobalBAConfig() if global_ba else GlobalBAConfig(corners=0),
                          overlap=overlap, seed=seed)
     typer.echo(str(run(config, frames, out, depth=depth, export_tum=export_tum)))
 

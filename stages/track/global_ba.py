@@ -22,7 +22,7 @@ import torch
 
 from ..common import progress
 from ..common.frames import FrameSet
-from ..common.geometry import Intrinsics, blend_poses, invert_pose, orthonormalize, se3_exp, so3_log
+from ..common.geometry import Intrinsics, backproject, blend_poses, invert_pose, orthonormalize, se3_exp, so3_log
 
 log = logging.getLogger("dpsr")
 
@@ -101,6 +101,11 @@ class PointTracks:
         """Observations per point."""
         return np.bincount(self.point, minlength=self.n_points)
 
+    def spans(self) -> list[tuple[int, int]]:
+        """Each point's first observation and number of observations."""
+        lengths = self.lengths()
+        return list(zip(np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths))
+
 
 @dataclass
 class GlobalBAResult:
@@ -166,14 +171,10 @@ def _new_corners(gray: np.ndarray, existing: np.ndarray, wanted: int) -> np.ndar
     return np.zeros((0, 2), np.float32) if found is None else found[:, 0].astype(np.float32)
 
 
-def _rays(K: Intrinsics, uv: np.ndarray) -> np.ndarray:
-    return np.stack([(uv[:, 0] - K.cx) / K.fx, (uv[:, 1] - K.cy) / K.fy, np.ones(len(uv))], 1)
-
-
 def triangulate(c2w: np.ndarray, tracks: PointTracks, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Each track's point nearest to all its rays (least squares), and its parallax: the largest angle between
     one of its rays and their mean, degrees."""
-    d = np.einsum("nij,nj->ni", c2w[tracks.frame, :3, :3], _rays(K, tracks.uv))
+    d = np.einsum("nij,nj->ni", c2w[tracks.frame, :3, :3], backproject(tracks.uv, np.ones(len(tracks.uv)), K))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     centres = c2w[tracks.frame, :3, 3]
     across = np.eye(3)[None] - d[:, :, None] * d[:, None, :]  # projects onto the plane normal to each ray
@@ -201,10 +202,8 @@ def reprojection(w2c: np.ndarray, X: np.ndarray, tracks: PointTracks, K: Intrins
 
 def _thin(tracks: PointTracks, most: int) -> PointTracks:
     """At most ``most`` observations per track, evenly spaced from its first to its last."""
-    lengths = tracks.lengths()
-    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
     keep = np.zeros(len(tracks.point), bool)
-    for start, length in zip(starts, lengths):
+    for start, length in tracks.spans():
         picks = np.unique(np.round(np.linspace(0, length - 1, most)).astype(int)) if length > most else np.arange(length)
         keep[start + picks] = True
     return tracks.subset(keep)
@@ -226,13 +225,20 @@ def usable_tracks(c2w: np.ndarray, tracks: PointTracks, K: Intrinsics, config: G
     return thinned, X
 
 
-def _jacobians(w2c: np.ndarray, P: np.ndarray, tracks: PointTracks, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """Residual Jacobians ``[n, 2, 6]`` for a left twist ``(rho, omega)`` of the observing camera's w2c, and
-    ``[n, 2, 3]`` for the world point."""
+def _projection_jacobian(P: np.ndarray, K: Intrinsics) -> np.ndarray:
+    """``[n, 2, 3]``: the pixel's derivative with respect to the camera-frame point."""
     x, y, z = P[:, 0], P[:, 1], P[:, 2]
     d_proj = np.zeros((len(z), 2, 3))
     d_proj[:, 0, 0], d_proj[:, 0, 2] = K.fx / z, -K.fx * x / z**2
     d_proj[:, 1, 1], d_proj[:, 1, 2] = K.fy / z, -K.fy * y / z**2
+    return d_proj
+
+
+def _jacobians(w2c: np.ndarray, P: np.ndarray, tracks: PointTracks, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Residual Jacobians ``[n, 2, 6]`` for a left twist ``(rho, omega)`` of the observing camera's w2c, and
+    ``[n, 2, 3]`` for the world point."""
+    x, y, z = P[:, 0], P[:, 1], P[:, 2]
+    d_proj = _projection_jacobian(P, K)
     d_point = np.zeros((len(z), 3, 6))
     d_point[:, :, :3] = np.eye(3)
     d_point[:, 0, 4], d_point[:, 0, 5] = z, -y  # d(omega x P) / d omega = -[P]x
@@ -251,10 +257,8 @@ class _ReducedSystem:
     def __init__(self, tracks: PointTracks, slot: np.ndarray):
         self.tracks = tracks
         self.n = int(slot.max()) + 1 if (slot >= 0).any() else 0
-        lengths = tracks.lengths()
-        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
         first, second = [], []
-        for start, length in zip(starts, lengths):
+        for start, length in tracks.spans():
             o = np.arange(start, start + length)
             a, b = np.meshgrid(o, o, indexing="ij")
             first.append(a.ravel())
@@ -326,7 +330,7 @@ def _refine_points(w2c, X, tracks, K, scale, active, cost, r, P, steps: int = PO
     point = torch.from_numpy(tracks.point)
     for _ in range(steps):
         w = torch.from_numpy(active / (1.0 + (r**2).sum(1) / scale**2))
-        Jp = torch.from_numpy(_jacobians(w2c, P, tracks, K)[1])
+        Jp = torch.from_numpy(_projection_jacobian(P, K) @ w2c[tracks.frame, :3, :3])
         Jp_w = Jp * w[:, None, None]
         H = torch.zeros(tracks.n_points, 3, 3, dtype=torch.float64).index_add_(0, point, Jp.transpose(1, 2) @ Jp_w)
         g = torch.zeros(tracks.n_points, 3, dtype=torch.float64).index_add_(0, point, (Jp_w.transpose(1, 2) @ torch.from_numpy(r)[:, :, None])[..., 0])
@@ -375,8 +379,9 @@ def bundle_adjust(c2w: np.ndarray, X: np.ndarray, tracks: PointTracks, K: Intrin
                 improved = True
                 break
             damping *= 10
-        log.debug("global bundle adjustment iteration %d: cost %.6g, damping %.0e, %d points left out", done, cost, damping,
-                  int(tracks.n_points - len(np.unique(tracks.point[active > 0]))))
+        if log.isEnabledFor(logging.DEBUG):
+            log.debug("global bundle adjustment iteration %d: cost %.6g, damping %.0e, %d points left out", done, cost, damping,
+                      int(tracks.n_points - len(np.unique(tracks.point[active > 0]))))
         if not improved or gain < config.tolerance:
             break
     return orthonormalize(invert_pose(w2c)), X, done
@@ -400,9 +405,9 @@ def _follow(c2w_before: np.ndarray, c2w_after: np.ndarray, moved: np.ndarray) ->
 
 
 def _depth_ratio(c2w_before: np.ndarray, c2w_after: np.ndarray, X_before: np.ndarray, X_after: np.ndarray,
-                 tracks: PointTracks, n: int) -> np.ndarray:
-    z_before = np.einsum("nj,nj->n", invert_pose(c2w_before)[tracks.frame, 2, :3], X_before[tracks.point]) + invert_pose(c2w_before)[tracks.frame, 2, 3]
-    z_after = np.einsum("nj,nj->n", invert_pose(c2w_after)[tracks.frame, 2, :3], X_after[tracks.point]) + invert_pose(c2w_after)[tracks.frame, 2, 3]
+                 tracks: PointTracks, K: Intrinsics, n: int) -> np.ndarray:
+    z_before = reprojection(invert_pose(c2w_before), X_before, tracks, K)[0][:, 2]
+    z_after = reprojection(invert_pose(c2w_after), X_after, tracks, K)[0][:, 2]
     ratio = np.full(n, np.nan)
     valid = (z_before > 0) & (z_after > 0)
     log_ratio = np.log(np.where(valid, z_after, 1.0) / np.where(valid, z_before, 1.0))
@@ -456,7 +461,7 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
     c2w_after, X_after, iterations = bundle_adjust(c2w, X, tracks, K, config, adjusted)
     after = float(np.median(np.linalg.norm(reprojection(invert_pose(c2w_after), X_after, tracks, K)[1], axis=1)))
     c2w_after = _follow(c2w, c2w_after, moved)
-    ratio = _depth_ratio(c2w, c2w_after, X, X_after, tracks, n)
+    ratio = _depth_ratio(c2w, c2w_after, X, X_after, tracks, K, n)
     log.info("global bundle adjustment: %d points, %d observations in %d frames, %d iterations, median error %.3f -> %.3f px",
              tracks.n_points, len(tracks.point), int(moved.sum()), iterations, before, after)
     return GlobalBAResult(c2w_after, ratio, observations, tracks.n_points, iterations, before, after)
