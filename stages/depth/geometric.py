@@ -6,7 +6,10 @@ For each frame:
    ways (pre-warped by the rotation's homography in a fast turn), keep forward-backward consistent pixels,
    and estimate the relative pose from the essential matrix (USAC_ACCURATE, known intrinsics);
 2. skip a neighbour when a rotation alone (fitted to the flow's bearings) explains most of the flow, or when the
-   flow left after removing the pose's rotation (the parallax) is too small;
+   flow left after removing the pose's rotation (the parallax) is too small; when the near neighbours are
+   mostly rotations (a camera turning in place), search farther frames (``search_offsets``, nearest first,
+   both sides) until ``min_views`` of them have parallax: a hand-held camera that turns about a point off its
+   centre gathers a baseline over a second or two;
 3. triangulate every consistent, textured pixel in closed form along its ray, rejecting pixels far from their
    epipolar line or behind either camera;
 4. let the views vote for a reference (a pair with a wrong pose disagrees with the others), bring every
@@ -19,6 +22,7 @@ For each frame:
 
 The scale is arbitrary but consistent within a frame. A frame without any neighbour of enough parallax is
 flagged ``low_parallax`` and gets a flat inverse depth with zero confidence, never a triangulation of noise.
+Each frame records the farthest neighbour its depth came from (``offset``).
 """
 
 from __future__ import annotations
@@ -32,12 +36,14 @@ import numpy as np
 from ..common.flow import DenseFlow, forward_backward_error, normalised_rays, triangulate_along_rays
 from ..common.frames import FrameSet
 from ..common.geometry import pixel_centres
+from ..common.matching import OrbMatcher, best_rotation, homography_inliers
 
 GOOD_PARALLAX_PX = 4.0  # parallax beyond which more does not help a neighbour's score
 MIN_SUPPORT = 0.5  # a view must agree with the reference on this share of their common pixels
 ROTATION_EXPLAINS_PX = 1.5  # a pair is a pure rotation when a rotation alone moves most pixels this close
 AGREEMENT = 0.2  # relative inverse-depth difference beyond which a view's pixel is an outlier
 PREWARP_PX = 4.0  # a pair whose rotation alone moves pixels this far (median) gets its flow pre-warped
+FLOW_CACHE = 128  # flows kept for a later frame of their pair (a far search computes many)
 
 
 @dataclass
@@ -46,6 +52,11 @@ class GeometricConfig:
 
     Attributes:
         max_offset: farthest neighbour tried on each side, in frames.
+        search_offsets: farther offsets tried, nearest first, when the near neighbours are mostly rotations
+            (empty: no search).
+        min_views: the search stops once this many views have parallax.
+        search_parallax_px: median rotation-free flow a searched neighbour needs, pixels (a far neighbour has
+            turned farther, and its two-view rotation, with it the parallax it leaves, is less certain).
         min_parallax_px: median rotation-free flow a neighbour needs, pixels.
         fb_threshold_px: forward-backward flow disagreement above which a pixel is dropped, pixels.
         epipolar_threshold_px: distance from the epipolar line above which a pixel is dropped, pixels.
@@ -59,6 +70,9 @@ class GeometricConfig:
     """
 
     max_offset: int = 3
+    search_offsets: tuple[int, ...] = (5, 8, 12, 18, 27, 40)
+    min_views: int = 2
+    search_parallax_px: float = 4.0
     min_parallax_px: float = 1.0
     fb_threshold_px: float = 1.0
     epipolar_threshold_px: float = 1.5
@@ -85,25 +99,6 @@ def _agreement(a: TwoView, b: TwoView, both: np.ndarray) -> float:
     """Share of jointly valid pixels whose depths agree within :data:`AGREEMENT` after one median scale."""
     ratio = a.depth[both] / b.depth[both]
     return float((np.abs(ratio / np.median(ratio) - 1.0) < AGREEMENT).mean())
-
-
-def _best_rotation(p1: np.ndarray, p2: np.ndarray, K: np.ndarray, rounds: int = 3) -> np.ndarray:
-    """The rotation that best maps the bearings of ``p1`` onto those of ``p2`` (Kabsch, trimmed to the best
-    80 % each round so that outliers and parallax do not pull it)."""
-    Kinv = np.linalg.inv(K)
-
-    def bearings(p: np.ndarray) -> np.ndarray:
-        b = np.c_[p, np.ones(len(p))] @ Kinv.T
-        return b / np.linalg.norm(b, axis=1, keepdims=True)
-
-    b1, b2 = bearings(p1), bearings(p2)
-    keep = np.ones(len(b1), bool)
-    for _ in range(rounds):
-        u, _, vt = np.linalg.svd(b2[keep].T @ b1[keep])
-        R = u @ np.diag([1.0, 1.0, np.linalg.det(u @ vt)]) @ vt
-        err = np.linalg.norm(b2 - b1 @ R.T, axis=1)
-        keep = err <= np.quantile(err, 0.8)
-    return R
 
 
 def _fuse(inv_views: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -156,8 +151,7 @@ class GeometricDepth:
         self._gray: dict[int, np.ndarray] = {}
         self._texture: dict[int, np.ndarray] = {}
         self._flow: dict[tuple[int, int], np.ndarray] = {}
-        self._orb = cv2.ORB_create(nfeatures=1000)
-        self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True)
+        self._orb = OrbMatcher()
         self._keypoints: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
         self._uv = pixel_centres(frames.width, frames.height).astype(np.float32)
         self._rays = normalised_rays(self._uv, self.K)
@@ -198,41 +192,36 @@ class GeometricDepth:
     def _features(self, i: int) -> tuple[np.ndarray, np.ndarray | None]:
         """ORB keypoints (working-resolution pixel coordinates, centres at +0.5) and descriptors of frame ``i``."""
         if i not in self._keypoints:
-            keypoints, descriptors = self._orb.detectAndCompute(self._image(i), None)
-            s = self._flow_of.upsample
-            points = np.array([k.pt for k in keypoints], np.float64).reshape(-1, 2)
-            self._keypoints[i] = ((points + 0.5) / s, descriptors)
+            self._keypoints[i] = self._orb.detect(self._image(i), self._flow_of.upsample)
         return self._keypoints[i]
 
     def _rotation_homography(self, i: int, j: int) -> np.ndarray | None:
         """The homography of the rotation from ``i`` to ``j`` (fitted to ORB matches), where that rotation
         moves pixels by more than :data:`PREWARP_PX`; ``None`` otherwise or without enough matches."""
-        (p_i, d_i), (p_j, d_j) = self._features(i), self._features(j)
-        if d_i is None or d_j is None or len(d_i) < 30 or len(d_j) < 30:
+        matched = self._orb.match(self._features(i), self._features(j))
+        if matched is None:
             return None
-        matches = self._matcher.match(d_i, d_j)
-        if len(matches) < 30:
+        keep = homography_inliers(*matched)
+        if keep is None:
             return None
-        p1 = p_i[[m.queryIdx for m in matches]]
-        p2 = p_j[[m.trainIdx for m in matches]]
-        _, inliers = cv2.findHomography(p1, p2, cv2.RANSAC, 3.0)
-        if inliers is None or inliers.sum() < 20:
-            return None
-        keep = inliers[:, 0].astype(bool)
+        p1, p2 = matched[0][keep], matched[1][keep]
         K = self.K.matrix()
-        H = K @ _best_rotation(p1[keep], p2[keep], K) @ np.linalg.inv(K)
-        moved = np.c_[p1[keep], np.ones(int(keep.sum()))] @ H.T
-        shift = np.linalg.norm(moved[:, :2] / moved[:, 2:] - p1[keep], axis=1)
+        H = K @ best_rotation(p1, p2, K) @ np.linalg.inv(K)
+        moved = np.c_[p1, np.ones(len(p1))] @ H.T
+        shift = np.linalg.norm(moved[:, :2] / moved[:, 2:] - p1, axis=1)
         return H if float(np.median(shift)) > PREWARP_PX else None
 
     def _forget_before(self, i: int) -> None:
-        """Drop cached images and flows no later frame will need (bounded memory on long videos)."""
-        low = i - self.config.max_offset
+        """Drop cached images no later frame can pair with, and flows both of whose frames are done (bounded
+        memory on long videos)."""
+        low = i - max(self.config.max_offset, *self.config.search_offsets, 0)
         for cache in (self._gray, self._texture, self._keypoints):
             for key in [k for k in cache if k < low]:
                 del cache[key]
-        for key in [k for k in self._flow if min(k) < low]:
+        for key in [k for k in self._flow if max(k) < i]:
             del self._flow[key]
+        while len(self._flow) > FLOW_CACHE:
+            del self._flow[next(iter(self._flow))]
 
     def two_view(self, i: int, j: int) -> TwoView | None | bool:
         """Triangulate frame ``i`` against frame ``j``.
@@ -263,7 +252,7 @@ class GeometricDepth:
         t = t[:, 0]
         # A pair that a rotation alone explains (most pixels within ROTATION_EXPLAINS_PX) has no usable parallax:
         # it is skipped instead of triangulated. Otherwise parallax is the flow the pose's rotation leaves.
-        R_only = _best_rotation(p1, p2, Kcv)
+        R_only = best_rotation(p1, p2, Kcv)
         if (self._residuals(R_only, target)[consistent] < ROTATION_EXPLAINS_PX).mean() > 0.6:
             return False
         parallax = float(np.median(self._residuals(R, target)[consistent]))
@@ -309,23 +298,37 @@ class GeometricDepth:
             others.append(_agreement(view, other, both) if both.sum() >= 50 else 0.0)
         return float(np.mean(others)) if others else 1.0
 
-    def predict(self, i: int) -> tuple[np.ndarray, np.ndarray, bool]:
-        """Inverse depth ``[H, W]`` (median 1), confidence ``[H, W]`` and the low-parallax flag of frame ``i``."""
-        n = len(self.frames)
-        self._forget_before(i)
-        views: list[TwoView] = []
-        rotations = tried = 0
-        for j in range(max(0, i - self.config.max_offset), min(n, i + self.config.max_offset + 1)):
-            if j != i:
+    def _views(self, i: int, offsets: list[int]) -> tuple[list[tuple[int, TwoView]], int]:
+        """Frame i triangulated against each in-range neighbour ``i + offset``; also how many were rotations."""
+        views, rotations = [], 0
+        for j in (i + o for o in offsets):
+            if 0 <= j < len(self.frames) and j != i:
                 view = self.two_view(i, j)
-                tried += 1
                 rotations += view is False
                 if isinstance(view, TwoView):
-                    views.append(view)
+                    views.append((j, view))
+        return views, rotations
+
+    def predict(self, i: int) -> tuple[np.ndarray, np.ndarray, bool, int]:
+        """Inverse depth ``[H, W]`` (median 1), confidence ``[H, W]``, the low-parallax flag and the farthest
+        neighbour used (frames; 0 when none) of frame ``i``."""
+        n, cfg = len(self.frames), self.config
+        self._forget_before(i)
+        near = [o for o in range(-cfg.max_offset, cfg.max_offset + 1) if o and 0 <= i + o < n]
+        found, rotations = self._views(i, near)
         shape = (self.frames.height, self.frames.width)
-        # A camera turning in place: most pairs are rotations, and what remains is flow error, not parallax.
-        if not views or rotations > tried / 2:
-            return np.ones(shape, np.float32), np.zeros(shape, np.float32), True
+        # A camera turning in place: most near pairs are rotations, and what remains is flow error, not parallax.
+        # Farther frames may have the baseline the near ones lack.
+        if not found or rotations > len(near) / 2:
+            found = []
+            for o in cfg.search_offsets:
+                if len(found) >= cfg.min_views:
+                    break
+                found += [(j, v) for j, v in self._views(i, [-o, o])[0] if v.parallax_px >= cfg.search_parallax_px]
+        if not found:
+            return np.ones(shape, np.float32), np.zeros(shape, np.float32), True, 0
+        views = [v for _, v in found]
+        offset = max(abs(j - i) for j, _ in found)
         # The reference fixes the scale. A pair with a wrong relative pose can look as good as any on its own,
         # so views vote: each scores by the share of pixels on which the others agree with it.
         scored = [(v, self._support(v, views)) for v in views]
@@ -361,9 +364,9 @@ class GeometricDepth:
         confidence = _confidence(total)
         good = confidence > 0.1
         if good.mean() < 0.01:
-            return np.ones(shape, np.float32), np.zeros(shape, np.float32), True
+            return np.ones(shape, np.float32), np.zeros(shape, np.float32), True, 0
         inv = np.where(good, fused, 0.0).astype(np.float32)
         inv = np.maximum(fill_holes(inv, good.astype(np.float32)), 0.0)
         inv /= max(float(np.median(inv)), 1e-12)
         # Filled pixels are interpolations: they keep a little confidence.
-        return inv.astype(np.float32), np.where(good, confidence, 0.05).astype(np.float32), False
+        return inv.astype(np.float32), np.where(good, confidence, 0.05).astype(np.float32), False, offset

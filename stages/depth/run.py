@@ -124,6 +124,8 @@ def run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool = Fal
             conf.attrs["units"] = "[0, 1]; filled or unmeasured pixels get little or none"
             g.create_dataset("done", (n,), bool)
             g.create_dataset("low_parallax", (n,), bool)
+            offsets = g.create_dataset("neighbour_offset", (n,), np.int16)
+            offsets.attrs["units"] = "frames: the farthest neighbour the geometric prior triangulated against (0: none, or a network prior)"
             g.attrs["model"] = config.model
             g.attrs["weights_sha256"] = weights_sha
             g.attrs["scale"] = "relative"
@@ -154,12 +156,13 @@ def _up_to_date(out: Path, config: DepthConfig, frames: FrameSet, inputs: list[I
     )
 
 
-def _store(g, k: int, inv: np.ndarray, conf: np.ndarray, low_parallax: bool) -> None:
+def _store(g, k: int, inv: np.ndarray, conf: np.ndarray, low_parallax: bool, offset: int = 0) -> None:
     if not np.isfinite(inv).all():
         raise RuntimeError(f"depth of frame {k} is not finite")
     g["inv_depth"][k] = inv.astype(np.float16)
     g["confidence"][k] = conf.astype(np.float16)
     g["low_parallax"][k] = low_parallax
+    g["neighbour_offset"][k] = offset
     g["done"][k] = True
     g.file.flush()  # what is done survives an interruption
 
@@ -167,11 +170,15 @@ def _store(g, k: int, inv: np.ndarray, conf: np.ndarray, low_parallax: bool) -> 
 def _geometric(config: DepthConfig, frames: FrameSet, g, todo: np.ndarray) -> None:
     prior = GeometricDepth(frames, config.geometric)
     g.attrs["input_size"] = (frames.height, frames.width)
-    flagged = 0
+    flagged = searched = 0
     for k in progress.track(todo.tolist(), "geometric depth"):
-        inv, conf, low = prior.predict(k)
+        inv, conf, low, offset = prior.predict(k)
         flagged += low
-        _store(g, k, inv, conf, low)
+        searched += offset > config.geometric.max_offset
+        _store(g, k, inv, conf, low, offset)
+    if searched:
+        log.info("%d frames took their depth from neighbours more than %d frames away (the near ones gave no parallax)",
+                 searched, config.geometric.max_offset)
     if flagged:
         log.warning("%d frames had no neighbour with enough parallax (near-pure rotation): flat depth, zero confidence", flagged)
 

@@ -6,6 +6,10 @@ feature gradient x the projection Jacobian x the SE(3) generator, ``J = dF/du * 
 the left update ``T <- exp(delta) T``. Each step solves ``delta = -(H + lambda diag H)^-1 J^T W r`` with
 ``W`` = confidences x Cauchy weights; lambda adapts (down on success, up on failure) and iterations stop on
 convergence. The same code, with a fixed number of always-accepted steps, is differentiable for training.
+
+Without depth (``rotation_only``) the points are bearings ``P = (x, y, 1)`` and the pose a rotation: a
+rotation moves a pixel by the homography ``K R K^-1`` whatever its depth, so the three rotational columns of
+the same Jacobian solve it exactly, and no parallax is needed.
 """
 
 from __future__ import annotations
@@ -196,9 +200,15 @@ def align(
     T_init: torch.Tensor,
     config: LMConfig,
     differentiable: bool = False,
+    rotation_only: bool = False,
 ) -> AlignResult:
     """Align points of frame a (with their features ``refs`` per level) to frame b's prepared ``levels``,
-    coarse to fine."""
+    coarse to fine. With ``rotation_only``, ``points`` are bearings (z = 1), ``T_init`` a rotation (its
+    translation is ignored) and only the rotation is solved."""
+    if rotation_only:
+        T_init = T_init.clone()
+        T_init[:3, 3] = 0
+    dof = slice(3, 6) if rotation_only else slice(0, 6)
     T = T_init
     c2 = config.cauchy**2
     per_level, total_iters = [], 0
@@ -220,10 +230,10 @@ def align(
         for _ in range(iters):
             if normal is None:
                 normal = normal_equations(w / (1 + s / c2), found.r, *found.factors(level, K, size))
-            H, g = normal
-            damped = H + lam * torch.diag(torch.diagonal(H)) + 1e-9 * torch.eye(6, dtype=H.dtype)
+            H, g = normal[0][dof, dof], normal[1][dof]
+            damped = H + lam * torch.diag(torch.diagonal(H)) + 1e-9 * torch.eye(len(g), dtype=H.dtype)
             delta = -torch.linalg.solve(damped, g)
-            T_new = se3_exp(delta) @ T
+            T_new = se3_exp(torch.cat([delta.new_zeros(3), delta]) if rotation_only else delta) @ T
             total_iters += 1
             if differentiable:
                 T = T_new

@@ -21,7 +21,7 @@ from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
 from ..common.geometry import invert_pose
 from .global_ba import GlobalBAConfig, GlobalBAResult, refine_track
-from .tracker import FBAConfig
+from .tracker import FRAME_STATES, LOST, FBAConfig
 
 log = logging.getLogger("dpsr")
 
@@ -156,8 +156,15 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
     fba = replace(config.fba, fit_shift=prior_model != "geometric")
     result = Tracker(frames, inv, conf, features, fba).run()
     fba_wall = time.perf_counter() - start
-    failed = int((~result.converged[1:]).sum())
-    log.info("FBA (%s features) tracked %d frames at %.1f frames/s; %d pairs flagged", config.features, len(frames), len(frames) / fba_wall, failed)
+    counts = {name: int((result.state == k).sum()) for k, name in enumerate(FRAME_STATES)}
+    failed = counts["lost"]
+    log.info("FBA (%s features) at %.1f frames/s: %s", config.features, len(frames) / fba_wall,
+             ", ".join(f"{count} {name}" for name, count in counts.items()))
+    if len(frames) > 1 and counts["tracked"] <= 1:
+        raise DpsrInputError(
+            f"no frame of {frames.source} could be tracked with depth ({counts['rotation-only']} rotation-only, {failed} lost): "
+            "the camera must translate (a static camera or a pure rotation has no depth), and the frames need texture"
+        )
     c2w, relative, depth_scale = result.c2w, result.relative, result.depth_scale
     refined = refine_track(frames, c2w, config.global_ba) if config.global_ba.corners > 0 else None
     if refined is not None:
@@ -167,14 +174,20 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
         depth_scale = depth_scale / refined.depth_ratio[:, None]
     wall = time.perf_counter() - start
     with create_artifact(out, STAGE, config, frames=frames, inputs=inputs, schema_version=SCHEMA_VERSION) as f:
-        _write_poses(f, c2w, np.ones(len(frames), bool))
+        _write_poses(f, c2w, result.state != LOST)
         rel = f["poses"].create_dataset("relative", data=relative)
         rel.attrs["convention"] = "T_{k-1 -> k}: maps camera k-1 points to camera k; identity for frame 0"
-        track = _track_group(f, config.method, wall, len(frames), len(frames))
+        track = _track_group(f, config.method, wall, len(frames) - failed, len(frames))
         track.attrs["features"] = config.features
         track.attrs["weights_sha256"] = weights_sha
         track.attrs["frames_per_s"] = len(frames) / wall
         track.attrs["n_failed"] = failed
+        for name, count in counts.items():
+            track.attrs[f"n_{name.replace('-', '_')}"] = count
+        ds = track.create_dataset("state", data=result.state)
+        ds.attrs["meaning"] = ("per frame: 0 tracked (pose from its depth and features), 1 rotation-only (no depth to "
+                               "solve the translation: the rotation is measured, the translation a fading motion model), "
+                               "2 lost (no solve converged: the pose is a motion-model guess, /poses/registered false)")
         track.attrs["fba_wall_s"] = fba_wall
         for name in ("converged", "cost", "iterations", "inlier_ratio", "keyframe"):
             track.create_dataset(name, data=getattr(result, name))
@@ -211,7 +224,7 @@ def _write_poses(f, c2w: np.ndarray, registered: np.ndarray) -> None:
     ds = poses.create_dataset("c2w", data=c2w)
     ds.attrs["convention"] = "camera-to-world, OpenCV camera axes (x right, y down, z forward)"
     ds.attrs["units"] = "scene units (arbitrary scale for monocular methods)"
-    ds.attrs["unregistered"] = "identity; see /poses/registered"
+    ds.attrs["unregistered"] = "identity (COLMAP) or a motion-model guess (FBA); see /poses/registered"
     poses.create_dataset("registered", data=registered)
 
 

@@ -48,12 +48,14 @@ import logging
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
+import cv2
 import numpy as np
 import torch
 
 from ..common import progress
 from ..common.frames import FrameSet
 from ..common.geometry import backproject, blend_poses, invert_pose, motion, orthonormalize, pixel_centres, project, transform_points
+from ..common.matching import OrbMatcher, best_rotation, homography_inliers
 from .fba import AlignResult, LMConfig, Prepared, align, prepare, sample, select_points, shared_costs
 from .features import Level
 from .window import WindowConfig, WindowFrame, bundle_adjust
@@ -61,6 +63,10 @@ from .window import WindowConfig, WindowFrame, bundle_adjust
 log = logging.getLogger("dpsr")
 
 SAME_START_PX = 0.5  # starts closer than this (pixels) end in the same minimum at the finest level
+TRACKED, ROTATION_ONLY, LOST = 0, 1, 2  # a frame's state (/track/state)
+FRAME_STATES = ("tracked", "rotation-only", "lost")
+TRANSLATION_DECAY = 0.9  # per frame posed without depth, the motion model's translation shrinks by this
+RELOCALISE_KEYFRAMES = 3  # keyframes a lost frame is tried against, newest first
 
 
 @dataclass
@@ -113,6 +119,7 @@ class TrackResult:
     prior_slope: np.ndarray  # [N] slope of log(prior) against the log inverse depths the map predicts in the frame
     prior_carried: np.ndarray  # [N] the prior's shape disagreed with the map: the frame carries the map's points on
     keyframe: np.ndarray
+    state: np.ndarray  # [N] uint8: TRACKED, ROTATION_ONLY or LOST (see FRAME_STATES)
 
 
 def _as_pose(T: torch.Tensor) -> np.ndarray:
@@ -120,14 +127,30 @@ def _as_pose(T: torch.Tensor) -> np.ndarray:
     return orthonormalize(T.double().numpy())
 
 
-def motion_jumps(T_ab: np.ndarray, recent: list[tuple[float, float]], median_depth: float, config: FBAConfig) -> bool:
+def motion_jumps(T_ab: np.ndarray, recent: list[tuple[float, float]], median_depth: float, config: FBAConfig,
+                 rotation_only: bool = False) -> bool:
     """Whether a pair's motion (translation, or rotation in degrees) jumps far beyond the median of the
-    ``recent`` good pairs' motions; the margins keep a start from rest from being flagged."""
+    ``recent`` good pairs' motions; the margins keep a start from rest from being flagged. A rotation-only
+    pair is tested on its rotation alone."""
     if not recent:
         return False
     step, turn = np.median(np.array(recent[-5:]), axis=0)
     moved, turned = motion(T_ab)
-    return moved > config.jump_factor * step + 0.02 * median_depth or turned > config.jump_factor * turn + config.jump_rotation_deg
+    jumped = not rotation_only and moved > config.jump_factor * step + 0.02 * median_depth
+    return jumped or turned > config.jump_factor * turn + config.jump_rotation_deg
+
+
+def _decayed(T: np.ndarray) -> np.ndarray:
+    """A motion whose translation fades by :data:`TRANSLATION_DECAY` (a frame posed without depth)."""
+    T = T.copy()
+    T[:3, 3] *= TRANSLATION_DECAY
+    return T
+
+
+def _rotation_part(T: np.ndarray) -> np.ndarray:
+    R = np.eye(4)
+    R[:3, :3] = T[:3, :3]
+    return R
 
 
 @dataclass
@@ -140,6 +163,7 @@ class _Anchor:
     confs: list[torch.Tensor]
     median_depth: float
     exponent: float = 1.0  # the exponent of the prior the points were back-projected with
+    has_depth: bool = True  # False: ``points`` are bearings (z = 1) and only a rotation can be solved from them
 
 
 def _huber_lstsq(A: np.ndarray, y: np.ndarray, solution: np.ndarray, iterations: int = 5) -> np.ndarray:
@@ -172,6 +196,9 @@ class Tracker:
         self._uv = pixel_centres(frames.width, frames.height)
         self.exponent = 1.0  # applied to every prior; calibrated by the windowed adjustment
         self._exponent_estimates: list[float] = []
+        self._scale = np.tile([1.0, 0.0], (len(frames), 1))  # alpha, beta of each frame's prior
+        self._matcher = OrbMatcher()
+        self._keypoints: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
 
     def _extract(self, k: int) -> tuple[np.ndarray, list[Level], list[Prepared]]:
         """Frame k's image, feature levels and prepared maps (pure: safe in the worker thread)."""
@@ -207,6 +234,8 @@ class Tracker:
         return self.prior[k] if self.exponent == 1.0 else np.power(np.maximum(self.prior[k], 0.0), self.exponent)
 
     def anchor(self, k: int, alpha: float, beta: float) -> _Anchor | None:
+        """Frame k's gradient-rich points with a confident prior, at the prior's depth brought to the map's
+        scale; ``None`` with fewer than 20."""
         inv = alpha * self.shaped_prior(k) + beta
         valid = (self.conf[k] > self.config.min_confidence) & (inv > 1e-6)
         rc = select_points(self.image(k), valid, self.config.points)
@@ -218,6 +247,21 @@ class Tracker:
         refs, confs = self._references(k, uv)
         return _Anchor(k, points, refs, confs, float(np.median(depth)), self.exponent)
 
+    def bearing_anchor(self, k: int, median_depth: float) -> _Anchor | None:
+        """Frame k's gradient-rich points as bearings, whatever their prior: enough to solve a rotation.
+        ``median_depth`` (the map's) only sizes motions in pixels. ``None`` with fewer than 20 points."""
+        rc = select_points(self.image(k), np.ones((self.frames.height, self.frames.width), bool), self.config.points)
+        if len(rc) < 20:
+            return None
+        uv = self._uv[rc[:, 0], rc[:, 1]]
+        points = torch.tensor(backproject(uv, np.ones(len(uv)), self.frames.intrinsics), dtype=torch.float32)
+        refs, confs = self._references(k, uv)
+        return _Anchor(k, points, refs, confs, median_depth, self.exponent, has_depth=False)
+
+    def anchor_or_bearings(self, k: int, scale: np.ndarray, median_depth: float) -> _Anchor | None:
+        """Frame k's depth anchor, else its bearings (its prior has too few confident points)."""
+        return self.anchor(k, *scale) or self.bearing_anchor(k, median_depth)
+
     def _references(self, k: int, uv: np.ndarray) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """Frame k's features and confidences at pixels ``uv``, per level: an anchor's reference values."""
         uvt = torch.tensor(uv, dtype=torch.float32)
@@ -228,7 +272,7 @@ class Tracker:
     def _align(self, anchor: _Anchor, target: int, T0: np.ndarray, lm: LMConfig) -> AlignResult:
         with torch.no_grad():
             return align(anchor.points, anchor.refs, anchor.confs, self.prepared(target), self.K, self.size,
-                         torch.tensor(T0, dtype=torch.float32), lm)
+                         torch.tensor(T0, dtype=torch.float32), lm, rotation_only=not anchor.has_depth)
 
     def _solve_pair(self, anchor: _Anchor, b: int, velocity: np.ndarray, lm: LMConfig, fine_only: LMConfig,
                     accelerated: np.ndarray | None = None) -> AlignResult:
@@ -240,7 +284,12 @@ class Tracker:
         the finer levels, unless it is within :data:`SAME_START_PX` of the velocity guess. Results and starts
         are ranked by their finest-level cost on the points all of them keep in view. The middle level can pull
         even a start that was already right away; when a start ranks first it is solved at the finest level
-        alone. Unless the best converged cleanly, the identity (a stop) is tried as well."""
+        alone. Unless the best converged cleanly, the identity (a stop) is tried as well, and then a start
+        from ORB matches (:meth:`_feature_start`: a wide baseline, as between an orbit's keyframes).
+        A bearing anchor's starts and solutions are rotations."""
+        if not anchor.has_depth:
+            velocity = _rotation_part(velocity)
+            accelerated = None if accelerated is None else _rotation_part(accelerated)
         starts = [velocity]
         if accelerated is not None and self._pixels_apart(accelerated, velocity, anchor.median_depth) > SAME_START_PX:
             starts.append(accelerated)
@@ -253,11 +302,54 @@ class Tracker:
         else:
             finest_only = replace(lm, iterations=(0,) * (len(lm.iterations) - 1) + lm.iterations[-1:])
             best = self._align(anchor, b, starts[first - len(results)], finest_only)
-        if not (self._good(best) and best.inlier_ratio > 0.5):
-            stopped = self._align(anchor, b, np.eye(4), lm)
-            kept, stop = self._shared_costs(anchor, b, [best.T, stopped.T])
-            best = stopped if stop < kept else best
+        for fallback in (lambda: np.eye(4), lambda: self._feature_start(anchor, b)):
+            if self._good(best) and best.inlier_ratio > 0.5:
+                break
+            T0 = fallback()
+            if T0 is None:
+                continue
+            other = self._align(anchor, b, T0, lm)
+            kept, cost = self._shared_costs(anchor, b, [best.T, other.T])
+            best = other if cost < kept else best
         return best
+
+    def _orb(self, k: int) -> tuple[np.ndarray, np.ndarray | None]:
+        if k not in self._keypoints:
+            gray = cv2.cvtColor(self.frames.read(k), cv2.COLOR_RGB2GRAY)
+            self._keypoints = {j: v for j, v in self._keypoints.items() if j > k - 64}
+            self._keypoints[k] = self._matcher.detect(gray)
+        return self._keypoints[k]
+
+    def _feature_start(self, anchor: _Anchor, b: int) -> np.ndarray | None:
+        """A start for aligning the anchor into b from ORB matches: PnP (RANSAC) on the anchor's aligned prior
+        where it is confident, else the rotation that the matches' homography inliers give; ``None`` without
+        enough matches."""
+        matched = self._matcher.match(self._orb(anchor.index), self._orb(b))
+        if matched is None:
+            return None
+        p_a, p_b = matched
+        K = self.frames.intrinsics.matrix()
+        if anchor.has_depth:
+            alpha, beta = self._scale[anchor.index]
+            inv = alpha * self.shaped_prior(anchor.index) + beta
+            r, c = np.clip(p_a[:, 1].astype(int), 0, self.frames.height - 1), np.clip(p_a[:, 0].astype(int), 0, self.frames.width - 1)
+            usable = (self.conf[anchor.index][r, c] > self.config.min_confidence) & (inv[r, c] > 1e-6)
+            if usable.sum() >= 20:
+                points = backproject(p_a[usable], 1.0 / inv[r, c][usable], self.frames.intrinsics)
+                Kcv = K.copy()
+                Kcv[:2, 2] -= 0.5  # OpenCV: pixel centres at integers
+                ok, rvec, tvec, inliers = cv2.solvePnPRansac(points, p_b[usable] - 0.5, Kcv, None, reprojectionError=2.0,
+                                                             iterationsCount=200, flags=cv2.SOLVEPNP_EPNP)
+                if ok and inliers is not None and len(inliers) >= 20 and np.isfinite(tvec).all():
+                    T = np.eye(4)
+                    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec[:, 0]
+                    return T
+        keep = homography_inliers(p_a, p_b)
+        if keep is None:
+            return None
+        T = np.eye(4)
+        T[:3, :3] = best_rotation(p_a[keep], p_b[keep], K)
+        return T
 
     def _shared_costs(self, anchor: _Anchor, b: int, poses: list[torch.Tensor]) -> np.ndarray:
         """Finest-level costs of the anchor's points in b at each pose, over the points every pose keeps in view."""
@@ -302,63 +394,137 @@ class Tracker:
         c2w = np.tile(np.eye(4), (n, 1, 1))
         relative = np.tile(np.eye(4), (n, 1, 1))
         converged = np.ones(n, bool)
+        state = np.full(n, TRACKED, np.uint8)
         cost, iters, inliers = np.zeros(n), np.zeros(n, np.int64), np.ones(n)
-        scale = np.tile([1.0, 0.0], (n, 1))
+        scale = self._scale
         exponent = np.ones(n)
         slope, carried = np.ones(n), np.zeros(n, bool)
         keyframe = np.zeros(n, bool)
-        keyframe[0] = True
         self._extract_ahead(pool, 1)
-        prev = self.anchor(0, *scale[0])
-        keys: list[_Anchor] = [prev] if prev is not None else []
+        prev = self.anchor_or_bearings(0, scale[0], 1.0)
+        keys: list[_Anchor] = [prev] if prev is not None and prev.has_depth else []
+        keyframe[0] = bool(keys)
+        state[0] = LOST if prev is None else TRACKED  # frame 0 defines the world frame
         steps: list[tuple[float, float]] = []  # recent good motions: translation, rotation (degrees)
         window: list[tuple[_Anchor, WindowFrame]] = []
-        if prev is not None and cfg.window.keyframes:
+        if keys and cfg.window.keyframes:
             window = self._adjust(window, prev, 0, c2w)
         lm = cfg.lm
         fine_only = replace(lm, iterations=(0,) + tuple(lm.iterations[1:]))
+        median_depth = prev.median_depth if keys else 1.0  # the map's, in scene units
         for b in progress.track(range(1, n), "tracking (FBA)", total=n - 1):
             a = b - 1
             self._extract_ahead(pool, b + 1)
             velocity = relative[a]
-            if prev is None:  # no usable points in a: keep moving as before
-                relative[b], converged[b] = velocity, False
-                c2w[b] = orthonormalize(c2w[a] @ invert_pose(relative[b]))
-                prev = self.anchor(b, *scale[a])
-                continue
-            # Constant acceleration: the velocity changed once more by its last change (two good pairs needed).
-            accelerated = velocity @ velocity @ invert_pose(relative[a - 1]) if a >= 2 and converged[a] and converged[a - 1] else None
-            best = self._solve_pair(prev, b, velocity, lm, fine_only, accelerated)
-            T_ab = _as_pose(best.T)
-            ok = self._good(best) and not motion_jumps(T_ab, steps, prev.median_depth, cfg)
-            if not ok:
-                T_ab = velocity  # a flagged pair falls back to constant velocity
-            # Refine against the local map: a's points and the recent keyframes', at the two finer levels.
-            others = [k for k in keys[-cfg.map_keyframes:] if k.index != a] if cfg.map_keyframes else []
-            if ok and others:
-                refined = self._align(self._local_map([prev] + others, c2w, a), b, T_ab, fine_only)
-                T_ref = _as_pose(refined.T)
-                if self._good(refined) and refined.inlier_ratio >= 0.8 * best.inlier_ratio and not motion_jumps(T_ref, steps, prev.median_depth, cfg):
-                    T_ab = T_ref
-            c2w[b] = orthonormalize(c2w[a] @ invert_pose(T_ab))
+            guess = velocity if state[a] == TRACKED else _decayed(velocity)
+            located = None  # (depth anchor, its pose to b) when b was tracked with depth
+            best = None
+            if prev is not None:
+                # Constant acceleration: the velocity changed once more by its last change (two good pairs needed).
+                accelerated = velocity @ velocity @ invert_pose(relative[a - 1]) if a >= 2 and state[a] == state[a - 1] == TRACKED else None
+                best = self._solve_pair(prev, b, guess, lm, fine_only, accelerated)
+                T_ab = _as_pose(best.T)
+                ok = self._good(best) and not motion_jumps(T_ab, steps, median_depth, cfg, not prev.has_depth)
+                if ok and prev.has_depth:
+                    T_ab = self._refine_on_map(prev, keys, c2w, b, T_ab, best, steps, fine_only)
+                    located = (prev, T_ab)
+                elif ok:
+                    # Only the rotation is known: the translation keeps the motion model's, fading.
+                    T_ab[:3, 3] = guess[:3, 3]
+                    located = self._locate_on_keyframe(keys, c2w, a, b, T_ab, steps, median_depth, fine_only)
+            if located is None and (best is None or not ok):
+                located = self._relocalise(keys, c2w, a, b, guess, lm)
+                ok = located is not None
+                T_ab = guess
+            if located is not None:
+                key, T_kb = located
+                c2w[b] = orthonormalize(c2w[key.index] @ invert_pose(T_kb))
+                state[b] = TRACKED
+            else:
+                c2w[b] = orthonormalize(c2w[a] @ invert_pose(T_ab))
+                state[b] = ROTATION_ONLY if ok else LOST
             relative[b] = orthonormalize(invert_pose(c2w[b]) @ c2w[a])
-            converged[b], cost[b], iters[b], inliers[b] = ok, best.cost, best.iterations, best.inlier_ratio
-            if ok:
+            converged[b] = state[b] != LOST
+            if best is not None:
+                cost[b], iters[b], inliers[b] = best.cost, best.iterations, best.inlier_ratio
+            if state[b] == TRACKED and prev is not None and prev.has_depth:
                 steps.append(motion(relative[b]))
-            (scale[b], slope[b]), exponent[b] = self._fit_scale(prev, relative[b], b, scale[a]), self.exponent
-            moved_on = self._carried(prev, relative[b], b) if ok and cfg.shape_gate and slope[b] < cfg.shape_gate else None
+            # b's prior to the map's scale, from the depth anchor that located b, else from the last keyframe.
+            if located is not None and located[0] is prev:
+                reference = (prev, relative[b])
+            elif located is not None or not keys:
+                reference = located
+            else:
+                reference = (keys[-1], invert_pose(c2w[b]) @ c2w[keys[-1].index])
+            if reference is not None:
+                (scale[b], slope[b]) = self._fit_scale(reference[0], reference[1], b, scale[a])
+            else:
+                scale[b] = scale[a]
+            exponent[b] = self.exponent
+            gated = state[b] == TRACKED and located[0] is prev and cfg.shape_gate and slope[b] < cfg.shape_gate
+            moved_on = self._carried(prev, relative[b], b) if gated else None
             carried[b] = moved_on is not None
-            prev = moved_on if moved_on is not None else self.anchor(b, *scale[b])
-            if prev is not None and (not keys or self._new_keyframe(keys[-1], c2w[keys[-1].index], c2w[b])):
+            prev = moved_on if moved_on is not None else self.anchor_or_bearings(b, scale[b], median_depth)
+            if prev is not None and prev.has_depth and state[b] == TRACKED and (not keys or self._new_keyframe(keys[-1], c2w[keys[-1].index], c2w[b])):
                 keys.append(prev)
                 keyframe[b] = True
-                keys = keys[-max(cfg.map_keyframes, 1):]
+                median_depth = prev.median_depth
+                keys = keys[-max(cfg.map_keyframes, 1, RELOCALISE_KEYFRAMES):]
                 if cfg.window.keyframes:
                     window = self._adjust(window, prev, b, c2w)
                     first = max(window[0][1].index, 1)  # frames before the window did not move
                     relative[first:b + 1] = np.linalg.inv(c2w[first:b + 1]) @ c2w[first - 1:b]
             self._forget({b})  # anchors keep their own samples; only b's maps are needed next
-        return TrackResult(c2w, relative, converged, cost, iters, inliers, scale, exponent, slope, carried, keyframe)
+        return TrackResult(c2w, relative, converged, cost, iters, inliers, scale, exponent, slope, carried, keyframe, state)
+
+    def _refine_on_map(self, prev: _Anchor, keys: list[_Anchor], c2w: np.ndarray, b: int, T_ab: np.ndarray,
+                       best: AlignResult, steps: list[tuple[float, float]], fine_only: LMConfig) -> np.ndarray:
+        """The pair's pose refined against the local map (a's points and the recent keyframes', at the two finer
+        levels), where that converges with at least 80 % of the pair's inlier share."""
+        cfg = self.config
+        others = [k for k in keys[-cfg.map_keyframes:] if k.index != prev.index] if cfg.map_keyframes else []
+        if not others:
+            return T_ab
+        refined = self._align(self._local_map([prev] + others, c2w, prev.index), b, T_ab, fine_only)
+        T_ref = _as_pose(refined.T)
+        if self._good(refined) and refined.inlier_ratio >= 0.8 * best.inlier_ratio and not motion_jumps(T_ref, steps, prev.median_depth, cfg):
+            return T_ref
+        return T_ab
+
+    def _locate_on_keyframe(self, keys: list[_Anchor], c2w: np.ndarray, a: int, b: int, T_ab: np.ndarray,
+                            steps: list[tuple[float, float]], median_depth: float, fine_only: LMConfig) -> tuple[_Anchor, np.ndarray] | None:
+        """A frame posed by its rotation alone, tracked with depth against the newest keyframe that it sees
+        (its translation then comes from the keyframe's points); ``None`` where that does not converge."""
+        if not keys:
+            return None
+        key = keys[-1]
+        T_kb = T_ab @ invert_pose(c2w[a]) @ c2w[key.index]
+        if self._project(key, T_kb)[2].mean() < 0.3:
+            return None
+        found = self._align(key, b, T_kb, fine_only)
+        T = _as_pose(found.T)
+        if self._good(found) and found.inlier_ratio >= self.config.min_inliers and not self._jumped_from(T, T_kb, median_depth):
+            return key, T
+        return None
+
+    def _relocalise(self, keys: list[_Anchor], c2w: np.ndarray, a: int, b: int, guess: np.ndarray,
+                    lm: LMConfig) -> tuple[_Anchor, np.ndarray] | None:
+        """After a failed pair: the recent keyframes, newest first, aligned into b from the motion model's pose
+        and from ORB matches; the first that converges locates b."""
+        predicted = invert_pose(c2w[a] @ invert_pose(guess))  # b's world-to-camera
+        for key in reversed(keys[-RELOCALISE_KEYFRAMES:]):
+            for T0 in (predicted @ c2w[key.index], self._feature_start(key, b)):
+                if T0 is None:
+                    continue
+                found = self._align(key, b, T0, lm)
+                if self._good(found) and found.inlier_ratio >= 0.5:
+                    return key, _as_pose(found.T)
+        return None
+
+    def _jumped_from(self, T: np.ndarray, start: np.ndarray, median_depth: float) -> bool:
+        """Whether a solve moved far from its start: more than a frame's rotation margin, or a tenth of the depth."""
+        moved, turned = motion(T @ invert_pose(start))
+        return turned > self.config.jump_rotation_deg or moved > 0.1 * median_depth
 
     def _adjust(self, window: list[tuple[_Anchor, WindowFrame]], anchor: _Anchor, b: int, c2w: np.ndarray) -> list[tuple[_Anchor, WindowFrame]]:
         """Add keyframe b to the window and bundle-adjust it. Each adjusted keyframe moves by its correction and

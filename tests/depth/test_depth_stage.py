@@ -33,8 +33,8 @@ def test_geometric_prior_beats_constant_depth(tiny_scene):
     frames = load_frames(tiny_scene)
     prior = GeometricDepth(frames)
     out = [prior.predict(k) for k in range(len(frames))]
-    assert not any(low for _, _, low in out)
-    for inv, conf, _ in out:
+    assert not any(low for _, _, low, _ in out)
+    for inv, conf, _, _ in out:
         assert inv.shape == (72, 96) and np.isfinite(inv).all() and (inv >= 0).all()
         assert np.median(inv) == pytest.approx(1.0, rel=0.05) and 0 <= conf.min() and conf.max() <= 1
     ours = abs_rel(frames, [o[0] for o in out], tiny_scene)
@@ -48,7 +48,7 @@ def test_multi_view_pose_refinement_sharpens_the_prior(tiny_scene):
     for rounds in (0, 5):
         prior = GeometricDepth(frames, GeometricConfig(pose_rounds=rounds))
         out = [prior.predict(k) for k in range(len(frames))]
-        for inv, conf, _ in out:
+        for inv, conf, _, _ in out:
             assert np.isfinite(inv).all() and (inv >= 0).all() and np.median(inv) == pytest.approx(1.0, rel=0.05)
         scores[rounds] = abs_rel(frames, [o[0] for o in out], tiny_scene)
     assert scores[5] < scores[0], scores
@@ -78,8 +78,8 @@ def test_pure_rotation_is_flagged_not_triangulated(tmp_path):
     frames, _, _ = _corridor_views(tmp_path / "spin", [(0.0, 4.0 * k) for k in range(5)])
     prior = GeometricDepth(frames)
     flags = [prior.predict(k) for k in range(5)]
-    assert all(low for _, _, low in flags)
-    assert all(conf.max() == 0 for _, conf, _ in flags)
+    assert all(low for _, _, low, _ in flags)
+    assert all(conf.max() == 0 for _, conf, _, _ in flags)
 
 
 def test_fast_turn_flow_is_found_against_the_rotation_prewarp(tmp_path):

@@ -87,7 +87,8 @@ def test_a_pair_keeps_the_best_pose_seen_and_tries_the_identity_only_when_needed
     acceleration at the finer levels, a start at the finest level alone, the identity) returns its own pose at
     a given inlier share, and each pose, solved or not, has a given cost on the shared points. The lowest cost
     wins; a start that ranks first is solved at the finest level alone; the accelerated start is solved only
-    when it differs from the velocity guess, and the identity only when the best did not converge cleanly."""
+    when it differs from the velocity guess, the identity only when the best did not converge cleanly, and the
+    ORB start only when the identity did not either."""
     frames = load_frames(tiny_scene)
     inv = np.ones((len(frames), frames.height, frames.width), np.float32)
     tracker = Tracker(frames, inv, np.ones_like(inv), load_unet(), FBAConfig())
@@ -97,11 +98,14 @@ def test_a_pair_keeps_the_best_pose_seen_and_tries_the_identity_only_when_needed
     velocity[2, 3] = 0.1
     turned = velocity.copy()
     turned[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(2.0), 0.0]))[0]
-    kinds = ["full", "fine", "accelerated", "finest", "identity"]
+    kinds = ["full", "fine", "accelerated", "finest", "identity", "feature"]
     solved = {kind: np.eye(4) for kind in kinds}
     for n, kind in enumerate(kinds):
         solved[kind][0, 3] = n + 1.0  # each solve ends at a pose of its own
-    anchor = SimpleNamespace(median_depth=2.0)
+    anchor = SimpleNamespace(median_depth=2.0, has_depth=True, index=0)
+    feature_start = np.eye(4)
+    feature_start[1, 3] = 0.5
+    tracker._feature_start = lambda anchor, b: feature_start
 
     def kind_of(T: np.ndarray) -> str:
         named = {**{f"{k} solved": v for k, v in solved.items()}, "velocity start": velocity, "accelerated start": turned}
@@ -109,7 +113,8 @@ def test_a_pair_keeps_the_best_pose_seen_and_tries_the_identity_only_when_needed
 
     def scripted(costs: dict[str, float], inliers: dict[str, float], tried: list[str]):
         def align(anchor, b, T0, config):
-            kind = ("identity" if np.allclose(T0, np.eye(4)) else "finest" if config.iterations[1] == 0
+            kind = ("identity" if np.allclose(T0, np.eye(4)) else "feature" if np.allclose(T0, feature_start)
+                    else "finest" if config.iterations[1] == 0
                     else "accelerated" if np.allclose(T0, turned) else "fine" if config.iterations[0] == 0 else "full")
             tried.append(kind)
             return AlignResult(torch.tensor(solved[kind], dtype=torch.float32), costs[f"{kind} solved"], 1.0, 10,
@@ -120,7 +125,7 @@ def test_a_pair_keeps_the_best_pose_seen_and_tries_the_identity_only_when_needed
         return align, shared
 
     costs = {"full solved": 0.02, "fine solved": 0.01, "accelerated solved": 0.005, "finest solved": 0.004,
-             "identity solved": 0.001, "velocity start": 0.03, "accelerated start": 0.03}
+             "identity solved": 0.001, "feature solved": 0.0005, "velocity start": 0.03, "accelerated start": 0.03}
     cases = [  # (costs, inlier shares, the accelerated guess) -> the pose kept, the solves tried
         (costs, {}, None, "fine", ["full", "fine"]),
         (costs, {}, turned, "accelerated", ["full", "fine", "accelerated"]),
@@ -129,7 +134,9 @@ def test_a_pair_keeps_the_best_pose_seen_and_tries_the_identity_only_when_needed
         ({**costs, "accelerated start": 0.003}, {}, turned, "finest", ["full", "fine", "accelerated", "finest"]),
         ({**costs, "velocity start": 0.002}, {}, None, "finest", ["full", "fine", "finest"]),
         (costs, {"fine": 0.2}, None, "identity", ["full", "fine", "identity"]),
-        ({**costs, "identity solved": 0.05}, {"fine": 0.2}, None, "fine", ["full", "fine", "identity"]),
+        ({**costs, "identity solved": 0.05, "feature solved": 0.06}, {"fine": 0.2}, None, "fine", ["full", "fine", "identity", "feature"]),
+        ({**costs, "identity solved": 0.05}, {"fine": 0.2}, None, "feature", ["full", "fine", "identity", "feature"]),
+        ({**costs, "identity solved": 0.05}, {"fine": 0.2, "identity": 0.2}, None, "feature", ["full", "fine", "identity", "feature"]),
     ]
     for costs_, inliers, accelerated, kept, starts in cases:
         tried: list[str] = []
