@@ -114,6 +114,7 @@ def _root(
 def synth(
     out: Path = typer.Argument(..., help="Folder to write the scene into."),
     scene: str = typer.Option("corridor", help="corridor | rooms | outdoor."),
+    motion: str = typer.Option("walk", help="walk (along the path) | handheld (turning in place, 30 Hz) | orbit (round an object)."),
     frames: int = typer.Option(200, help="Number of frames."),
     size: str = typer.Option("320x240", help="Image size WxH in pixels."),
     seed: int = typer.Option(0, help="Seed of layout, textures and walk."),
@@ -130,7 +131,8 @@ def synth(
     from stages.synth.run import SynthConfig, run
 
     width, height = parse_size(size)  # type: ignore[misc]
-    config = SynthConfig(scene, frames, width, height, seed, length, distance, fov, supersample, exposure_drift, workers)
+    config = SynthConfig(scene=scene, motion=motion, frames=frames, width=width, height=height, seed=seed, length=length,
+                         distance=distance, fov=fov, supersample=supersample, exposure_drift=exposure_drift, workers=workers)
     path = run(config, out, overwrite=overwrite)
     typer.echo(str(path))
 

@@ -72,7 +72,7 @@ class GeometricConfig:
     max_offset: int = 3
     search_offsets: tuple[int, ...] = (5, 8, 12, 18, 27, 40)
     min_views: int = 2
-    search_parallax_px: float = 4.0
+    search_parallax_px: float = 6.0
     min_parallax_px: float = 1.0
     fb_threshold_px: float = 1.0
     epipolar_threshold_px: float = 1.5

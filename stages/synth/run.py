@@ -27,11 +27,10 @@ from ..common.datasets import write_intrinsics_json, write_transforms_json, writ
 from ..common.errors import DpsrInputError
 from ..common.geometry import Calibration, Intrinsics
 from .raycast import Renderer
-from .scenes import SCENES, build_scene
-from .trajectory import path_length, walk
+from .scenes import SCENES, build_scene, with_object
+from .trajectory import FRAME_RATES_HZ, MOTIONS, handheld, orbit, orbit_site, path_length, walk
 
 log = logging.getLogger("dpsr")
-FRAME_RATE_HZ = 10.0  # timestamps in rgb.txt / groundtruth.txt
 
 
 @dataclass
@@ -40,11 +39,13 @@ class SynthConfig:
 
     Attributes:
         scene: ``corridor`` (>= 100 m with side rooms), ``rooms`` (a grid of rooms) or ``outdoor`` (streets).
+        motion: ``walk`` (along the path, 10 Hz), ``handheld`` (held at one point and turned in bursts about all
+            three axes, at most 60 degrees/s, 30 Hz) or ``orbit`` (round an object at 1-3 m, 5-15 degrees a frame).
         frames: number of frames.
         width, height: image size in pixels.
         seed: seeds the layout, textures and walk; the same seed gives the same files.
         length: metres of path to lay out (default: the scene's own, 120 m indoors, 150 m outdoors).
-        distance: metres the camera walks (default: the whole path).
+        distance: metres the camera walks (default: the whole path; ``walk`` only).
         fov: horizontal field of view in degrees.
         supersample: rays per pixel side for colour (2 means 2x2).
         exposure_drift: amplitude of a slow sinusoidal exposure change (0.05 = +-5 %); 0 turns it off.
@@ -52,6 +53,7 @@ class SynthConfig:
     """
 
     scene: str = "corridor"
+    motion: str = "walk"
     frames: int = 200
     width: int = 320
     height: int = 240
@@ -66,6 +68,10 @@ class SynthConfig:
     def validate(self) -> None:
         if self.scene not in SCENES:
             raise DpsrInputError(f"--scene must be one of {', '.join(SCENES)}, got {self.scene!r}")
+        if self.motion not in MOTIONS:
+            raise DpsrInputError(f"--motion must be one of {', '.join(MOTIONS)}, got {self.motion!r}")
+        if self.distance is not None and self.motion != "walk":
+            raise DpsrInputError(f"--distance applies to --motion walk, not {self.motion}")
         if self.frames < 2:
             raise DpsrInputError(f"--frames must be at least 2, got {self.frames}")
         if self.width < 8 or self.height < 8:
@@ -102,7 +108,20 @@ def run(config: SynthConfig, out: Path, overwrite: bool = False) -> Path:
         raise DpsrInputError(f"{out} exists and is not empty (pass --overwrite to replace it)")
     rng = np.random.default_rng(config.seed)
     scene = build_scene(config.scene, rng, config.length)
-    poses = walk(scene, config.frames, rng, config.distance)
+    extra: dict = {}  # what scene.json says of the motion
+    if config.motion == "walk":
+        poses = walk(scene, config.frames, rng, config.distance)
+    elif config.motion == "handheld":
+        poses = handheld(scene, config.frames, rng)
+    else:
+        try:
+            centre, radius = orbit_site(scene, rng)
+        except ValueError as error:
+            raise DpsrInputError(f"--motion orbit: {error}; try --scene rooms or outdoor") from None
+        size, height = rng.uniform(0.5, 0.8), rng.uniform(0.8, 1.2)
+        scene = with_object(scene, centre, size, height, radius + 0.5, rng)
+        poses = orbit(centre, radius, height / 2, config.frames, rng)
+        extra = {"orbit_centre_m": [float(c) for c in centre], "orbit_radius_m": radius}
     K = Intrinsics.from_fov(config.width, config.height, config.fov)
     phase = rng.uniform(0, 2 * np.pi)
     exposure = 1.0 + config.exposure_drift * np.sin(2 * np.pi * np.arange(config.frames) / 60.0 + phase)
@@ -126,7 +145,7 @@ def run(config: SynthConfig, out: Path, overwrite: bool = False) -> Path:
             for job in progress.track(jobs, f"rendering {config.scene}"):
                 k, rgb, depth = _render_one(job)
                 _save_frame(tmp, names[k], rgb, depth)
-        _write_metadata(tmp, config, scene, names, poses, K, exposure)
+        _write_metadata(tmp, config, scene, names, poses, K, exposure, extra)
         if out.exists():
             shutil.rmtree(out)
         os.replace(tmp, out)
@@ -142,8 +161,8 @@ def _save_frame(folder: Path, name: str, rgb: np.ndarray, depth: np.ndarray) -> 
     np.save(folder / "depth" / f"{name}.npy", depth)
 
 
-def _write_metadata(folder, config, scene, names, poses, K, exposure) -> None:
-    stamps = np.arange(len(names)) / FRAME_RATE_HZ
+def _write_metadata(folder, config, scene, names, poses, K, exposure, extra: dict) -> None:
+    stamps = np.arange(len(names)) / FRAME_RATES_HZ[config.motion]
     write_tum_trajectory(folder / "groundtruth.txt", stamps, poses)
     header = "# timestamp filename\n"
     (folder / "rgb.txt").write_text(header + "".join(f"{t:.6f} images/{n}.png\n" for t, n in zip(stamps, names)))
@@ -159,5 +178,7 @@ def _write_metadata(folder, config, scene, names, poses, K, exposure) -> None:
         "path_length_m": path_length(scene),
         "walked_m": travelled,
         "exposure": [round(float(e), 6) for e in exposure],
+        "frame_rate_hz": FRAME_RATES_HZ[config.motion],
+        **extra,
     }
     (folder / "scene.json").write_text(json.dumps(meta, indent=1) + "\n")

@@ -8,7 +8,7 @@ free space.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -242,28 +242,61 @@ def _place_boxes(plan: Plan, path: np.ndarray, rng: np.random.Generator, count: 
     return np.array(lo_list).reshape(-1, 3), np.array(hi_list).reshape(-1, 3)
 
 
+def _with_box_faces(walls: Walls, box_lo: np.ndarray, box_hi: np.ndarray, material: int, first_index: int,
+                    rng: np.random.Generator) -> Walls:
+    """``walls`` with the four faces of each box appended (box indices from ``first_index``)."""
+    faces = [f for b, (lo, hi) in enumerate(zip(box_lo, box_hi)) for f in _box_faces(lo, hi, first_index + b, _tint(rng, 0.25), rng)]
+    if not faces:
+        return walls
+    m = len(faces)
+    return Walls(
+        p0=np.concatenate([walls.p0, [f[0] for f in faces]]),
+        p1=np.concatenate([walls.p1, [f[1] for f in faces]]),
+        z0=np.concatenate([walls.z0, np.zeros(m)]),
+        z1=np.concatenate([walls.z1, [f[2] for f in faces]]),
+        normal=np.concatenate([walls.normal, [f[3] for f in faces]]),
+        material=np.concatenate([walls.material, np.full(m, material)]),
+        tint=np.concatenate([walls.tint, [f[5] for f in faces]]),
+        u0=np.concatenate([walls.u0, [f[6] for f in faces]]),
+        box=np.concatenate([walls.box, [f[4] for f in faces]]),
+        poster=np.concatenate([walls.poster, np.full(m, -1)]),
+        poster_rect=np.concatenate([walls.poster_rect, np.zeros((m, 4))]),
+    )
+
+
+def with_object(scene: Scene, centre: np.ndarray, size: float, height: float, clear_radius: float,
+                rng: np.random.Generator) -> Scene:
+    """The scene with a brick-textured box of ``size`` x ``size`` x ``height`` metres standing at ``centre``
+    (xy), and no other box within ``clear_radius`` of it: something for an orbit to circle, in plain view."""
+    middle = (scene.box_lo[:, :2] + scene.box_hi[:, :2]) / 2
+    kept = np.linalg.norm(middle - centre, axis=1) > clear_radius
+    renumber = np.full(len(kept) + 1, -1)  # index -1 (plan walls) stays -1
+    renumber[:-1][kept] = np.arange(int(kept.sum()))
+    faces = (scene.walls.box < 0) | kept[np.maximum(scene.walls.box, 0)]
+    walls = Walls(**{name: getattr(scene.walls, name)[faces] for name in Walls.__dataclass_fields__})
+    walls.box = renumber[walls.box]
+    lo = np.array([[centre[0] - size / 2, centre[1] - size / 2, 0.0]])
+    hi = np.array([[centre[0] + size / 2, centre[1] + size / 2, height]])
+    walls = _with_box_faces(walls, lo, hi, tx.BRICK, int(kept.sum()), rng)
+    return replace(scene, walls=walls, box_lo=np.concatenate([scene.box_lo[kept], lo]), box_hi=np.concatenate([scene.box_hi[kept], hi]))
+
+
+def wall_clearance(scene: Scene, points: np.ndarray, min_height: float = 1.2) -> np.ndarray:
+    """Horizontal distance (metres) from each point ``[M, 2]`` to the nearest wall taller than ``min_height``."""
+    tall = scene.walls.z1 > min_height
+    best = np.full(len(points), np.inf)
+    for a, b in zip(scene.walls.p0[tall], scene.walls.p1[tall]):
+        best = np.minimum(best, _distance_to_path(points, np.stack([a, b])))
+    return best
+
+
 def _finish(name: str, plan: Plan, path: np.ndarray, rng: np.random.Generator, *, ceiling: float | None,
             n_boxes: int, clearance: float, doors, poster_prob: float) -> Scene:
     textures = tx.make_textures(rng)
     posters = tx.make_posters(rng)
     walls = plan.walls(rng, len(posters), poster_prob, patch_prob=0.12)
     box_lo, box_hi = _place_boxes(plan, path, rng, n_boxes, clearance)
-    faces = [f for b, (lo, hi) in enumerate(zip(box_lo, box_hi)) for f in _box_faces(lo, hi, b, _tint(rng, 0.25), rng)]
-    if faces:
-        m = len(faces)
-        walls = Walls(
-            p0=np.concatenate([walls.p0, [f[0] for f in faces]]),
-            p1=np.concatenate([walls.p1, [f[1] for f in faces]]),
-            z0=np.concatenate([walls.z0, np.zeros(m)]),
-            z1=np.concatenate([walls.z1, [f[2] for f in faces]]),
-            normal=np.concatenate([walls.normal, [f[3] for f in faces]]),
-            material=np.concatenate([walls.material, np.full(m, tx.CARDBOARD)]),
-            tint=np.concatenate([walls.tint, [f[5] for f in faces]]),
-            u0=np.concatenate([walls.u0, [f[6] for f in faces]]),
-            box=np.concatenate([walls.box, [f[4] for f in faces]]),
-            poster=np.concatenate([walls.poster, np.full(m, -1)]),
-            poster_rect=np.concatenate([walls.poster_rect, np.zeros((m, 4))]),
-        )
+    walls = _with_box_faces(walls, box_lo, box_hi, tx.CARDBOARD, 0, rng)
     # Solid cells have region -1, which picks the appended last entry.
     floor_material = np.array(plan.region_floor + [tx.CONCRETE])[plan.region]
     floor_tint = np.concatenate([np.array(plan.region_tint).reshape(-1, 3), np.ones((1, 3))])[plan.region]

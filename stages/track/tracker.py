@@ -341,6 +341,8 @@ class Tracker:
                 ok, rvec, tvec, inliers = cv2.solvePnPRansac(points, p_b[usable] - 0.5, Kcv, None, reprojectionError=2.0,
                                                              iterationsCount=200, flags=cv2.SOLVEPNP_EPNP)
                 if ok and inliers is not None and len(inliers) >= 20 and np.isfinite(tvec).all():
+                    kept = inliers[:, 0]
+                    rvec, tvec = cv2.solvePnPRefineLM(points[kept], p_b[usable][kept] - 0.5, Kcv, None, rvec, tvec)
                     T = np.eye(4)
                     T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], tvec[:, 0]
                     return T
