@@ -9,7 +9,7 @@ consecutive frames (translation x100 in ground-truth units, rotation in degrees)
 rotation-only / lost; COLMAP: registered / not), frames/s of the track stage, and the depth prior's Abs Rel
 (median scaling) against the ground-truth depth (Kinect for TUM) beside a constant depth's, with the share of
 frames whose prior has any confidence.
-Run: `.venv/bin/python benchmarks/real_footage.py [--seeds 0,1,2] [--skip-colmap]`.
+Run: `.venv/bin/python benchmarks/real_footage.py [--seeds 0,1,2] [--skip-colmap] [--only NAME,...] [--work DIR]`.
 """
 
 from __future__ import annotations
@@ -41,15 +41,19 @@ SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
 def depth_scores(frames_path: Path, artifact: Path) -> str:
-    """``Abs Rel prior / constant (share of frames with confidence)``."""
+    """``Abs Rel prior / constant (share of frames with confidence)`` on the frames with ground-truth depth."""
     gt = load_ground_truth(frames_path)
     with open_artifact(artifact, "depth") as (f, header):
         inv = f["depth/inv_depth"][()].astype(np.float32)
         confident = float((f["depth/confidence"][()].reshape(len(inv), -1).max(1) > 0).mean())
-    names = header.frame_names
-    truths = [gt.depth_m(k) for k in range(len(names))]
-    prior = evaluate_depth("prior", names, [inverse_to_depth(x, t.shape) for x, t in zip(inv, truths)], truths, "median")
-    constant = evaluate_depth("constant", names, [np.ones_like(t) for t in truths], truths, "median")
+    index = gt.match(header.frame_names)
+    scored = [(name, x, gt.depth_m(int(i))) for name, x, i in zip(header.frame_names, inv, index) if i >= 0]
+    scored = [(name, x, t) for name, x, t in scored if t is not None]
+    if not scored:
+        return f"no ground-truth depth ({100 * confident:.0f} %)"
+    names, priors, truths = zip(*scored)
+    prior = evaluate_depth("prior", list(names), [inverse_to_depth(x, t.shape) for x, t in zip(priors, truths)], list(truths), "median")
+    constant = evaluate_depth("constant", list(names), [np.ones_like(t) for t in truths], list(truths), "median")
     return f"{prior.mean('abs_rel'):.3f} / {constant.mean('abs_rel'):.3f} ({100 * confident:.0f} %)"
 
 
@@ -99,6 +103,7 @@ def main() -> None:
     parser.add_argument("--seeds", default="0,1,2", help="comma-separated seeds of the synthetic motions")
     parser.add_argument("--skip-colmap", action="store_true", help="FBA rows only")
     parser.add_argument("--only", default="", help="comma-separated dataset names to run (default: all)")
+    parser.add_argument("--work", type=Path, default=None, help="keep the scenes and artifacts in this folder (default: a temporary one)")
     args = parser.parse_args()
     progress.set_enabled(False)
     print(f"cores: {os.cpu_count()}; Sim(3) alignment; states: tracked / rotation-only / lost (COLMAP: registered / - / not)\n")
@@ -107,7 +112,8 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     wanted = set(filter(None, args.only.split(",")))
     with tempfile.TemporaryDirectory() as tmp:
-        work = Path(tmp)
+        work = args.work or Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
         datasets: list[tuple[str, Path | SynthConfig, FrameOptions]] = [
             ("tum_fr1_rpy", SHARED / "tum_fr1_rpy", FrameOptions(max_side=320)),
             ("tum_fr2_desk", SHARED / "tum_fr2_desk", FrameOptions(max_side=320)),
@@ -121,7 +127,7 @@ def main() -> None:
             if wanted and name not in wanted:
                 continue
             if isinstance(source, SynthConfig):
-                source = synth(source, work / name)
+                source = work / name if (work / name).is_dir() else synth(source, work / name)
             elif not source.is_dir():
                 print(f"| {name} | - | missing: {source} | | | | | | | | |")
                 continue
