@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import os
 import sys
 import traceback
 from pathlib import Path
@@ -19,6 +20,7 @@ from rich.console import Console
 
 from stages import __version__
 from stages.common import progress
+from stages.common.artifacts import hdf5_broken, is_disk_full
 from stages.common.errors import DpsrInputError
 
 F = TypeVar("F", bound=Callable[..., Any])
@@ -85,7 +87,15 @@ def handle_errors(func: F) -> F:
         except Exception as exc:
             if _state["verbose"]:
                 traceback.print_exc()
-            _stderr().print(f"[red]internal error:[/red] {type(exc).__name__}: {exc} (rerun with -v for the traceback)")
+            if is_disk_full(exc):
+                _stderr().print("[red]error:[/red] no space left on device; free some and rerun (a resumable stage continues where it stopped)")
+                if hdf5_broken():
+                    sys.stdout.flush()
+                    sys.stderr.flush()
+                    os._exit(1)  # what was written is flushed or checksummed; HDF5's own exit would crash
+            else:
+                first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+                _stderr().print(f"[red]internal error:[/red] {type(exc).__name__}: {first} (rerun with -v for the traceback)")
             raise typer.Exit(1) from None
 
     return wrapper  # type: ignore[return-value]

@@ -7,18 +7,26 @@ full options), ``inputs`` (JSON list of ``{path, sha256, stage}``), ``frames_fin
 ``frames_source``; and, when the stage worked on frames, a ``/frames`` group with their names, content
 hashes and intrinsics.
 
-Writes go to ``<name>.tmp`` beside the output and are renamed into place only once complete, so an
-interrupted run never leaves a file at the output path. Readers refuse, with one line naming the file,
-anything that is not an artifact, of another stage, of a newer schema, or computed from other frames.
+Every writer goes one way (:func:`reserve_output`, then :func:`create_artifact` or :func:`resumable_artifact`):
+the output is checked before any work (not a folder, its folder creatable and writable) and locked
+(``<name>.lock`` beside it, an advisory lock that dies with its process, so a second run on the same output is
+refused, naming the first's pid); the data goes to ``<name>.tmp``; a stage that writes frame by frame marks
+each frame complete only after its data is flushed, with a checksum that a resumed run verifies
+(:func:`write_frame`, :func:`completed_frames`); the file is fsynced, renamed into place and the folder
+fsynced. An interrupted run never leaves a file at the output path. Readers refuse, with one line naming the
+file, anything that is not an artifact, of another stage, of a newer schema, or computed from other frames.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import enum
+import errno
+import fcntl
 import hashlib
 import json
 import os
+import zlib
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -35,6 +43,98 @@ from .frames import FrameSet
 
 DEFAULT_SCHEMA_VERSION = 1
 _STR = h5py.string_dtype()
+_LOCKS: dict[Path, int] = {}  # outputs this process holds: resolved path -> open lock file
+_hdf5_state = {"broken": False}  # a file could not be closed after a failed write (see hdf5_broken)
+
+
+def reserve_output(path: Path) -> Path:
+    """Check that ``path`` can be written, and lock it for this process, before any work.
+
+    Creates missing parent folders. Refuses (``DpsrInputError``, one line) an existing folder at ``path``, a
+    parent that cannot be created or written (a read-only file system), and an output that another process
+    is writing. Holding the lock already is fine; :func:`release_output` (or the process's end) frees it.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise DpsrInputError(f"{path} is a folder; give the file to write, such as {path / 'out.h5'}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DpsrInputError(f"cannot create the folder {path.parent} for {path}: {exc.strerror or exc}") from None
+    key = path.resolve()
+    if key in _LOCKS:
+        return path
+    lock = path.with_name(path.name + ".lock")
+    while True:
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise DpsrInputError(f"cannot write {path}: {exc.strerror or exc}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            raise DpsrInputError(f"{path} is being written by another process (pid {owner}); wait for it, or write elsewhere") from None
+        # The lock file may have been removed by the process that held it just before we locked it.
+        try:
+            same = os.stat(lock).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    _LOCKS[key] = fd
+    return path
+
+
+@contextmanager
+def reserved(path: Path) -> Iterator[Path]:
+    """:func:`reserve_output` for the length of a block (a stage's whole run); a lock held before is kept."""
+    held = Path(path).resolve() in _LOCKS
+    reserve_output(path)
+    try:
+        yield Path(path)
+    finally:
+        if not held:
+            release_output(path)
+
+
+def release_output(path: Path) -> None:
+    """Free the lock :func:`reserve_output` took (and remove the lock file)."""
+    path = Path(path)
+    fd = _LOCKS.pop(path.resolve(), None)
+    if fd is not None:
+        path.with_name(path.name + ".lock").unlink(missing_ok=True)
+        os.close(fd)
+
+
+def _commit(tmp: Path, path: Path) -> None:
+    """fsync the finished temporary file, rename it into place, and fsync the folder (durable on power loss)."""
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """Whether an exception (or one it arose from) reports a full disk; HDF5 puts errno 28 in its message."""
+    while exc is not None:
+        if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+            return True
+        if "No space left on device" in str(exc) or "errno = 28" in str(exc):
+            return True
+        exc = exc.__cause__ or exc.__context__  # type: ignore[assignment]
+    return False
 
 
 @dataclass(frozen=True)
@@ -127,17 +227,38 @@ def create_artifact(
 
     On any exception the temporary file is removed and ``path`` is left as it was.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path = reserve_output(path)
     tmp = path.with_name(path.name + ".tmp")
     try:
-        with h5py.File(tmp, "w") as f:
+        f = h5py.File(tmp, "w")
+        try:
             _write_provenance(f, stage, config, frames, inputs, schema_version)
             yield f
-        os.replace(tmp, path)
+        except BaseException:
+            _close_after_failure(f)
+            raise
+        f.close()
+        _commit(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    finally:
+        release_output(path)
+
+
+def _close_after_failure(f: h5py.File) -> None:
+    """Close after a failed write (a full disk): HDF5's close may then fail too, and the first error is the one
+    to report."""
+    try:
+        f.close()
+    except Exception:
+        _hdf5_state["broken"] = True
+
+
+def hdf5_broken() -> bool:
+    """Whether a file failed to close after a failed write. HDF5 then holds it open in a state its own exit
+    handler crashes on (a segfault after the error line), so the CLI ends such a process at once."""
+    return _hdf5_state["broken"]
 
 
 @contextmanager
@@ -156,36 +277,73 @@ def resumable_artifact(
     Yields:
         ``(file, resumed)``: the stage records its own progress in the file and skips what is done.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path = reserve_output(path)
     tmp = path.with_name(path.name + ".tmp")
     f, resumed = None, False
-    if tmp.exists():
-        try:
-            f = h5py.File(tmp, "a")
-            same = (
-                f.attrs.get("dpsr_stage") == stage
-                and f.attrs.get("schema_version") == schema_version
-                and f.attrs.get("config") == config_to_json(config)
-                and f.attrs.get("inputs") == json.dumps([dataclasses.asdict(i) for i in inputs])
-                and f.attrs.get("frames_fingerprint") == frames.fingerprint
-            )
-            if not same:
-                f.close()
-                f = None
-        except OSError:  # a partial file too damaged to open: start again
-            f = None
-        resumed = f is not None
-    if f is None:
-        f = h5py.File(tmp, "w")
-        _write_provenance(f, stage, config, frames, inputs, schema_version)
     try:
-        yield f, resumed
+        if tmp.exists():
+            try:
+                f = h5py.File(tmp, "a")
+                same = (
+                    f.attrs.get("dpsr_stage") == stage
+                    and f.attrs.get("schema_version") == schema_version
+                    and f.attrs.get("config") == config_to_json(config)
+                    and f.attrs.get("inputs") == json.dumps([dataclasses.asdict(i) for i in inputs])
+                    and f.attrs.get("frames_fingerprint") == frames.fingerprint
+                )
+                if not same:
+                    f.close()
+                    f = None
+            except (OSError, RuntimeError, KeyError):  # a partial file too damaged to open: start again
+                f = None
+            resumed = f is not None
+        if f is None:
+            f = h5py.File(tmp, "w")
+            _write_provenance(f, stage, config, frames, inputs, schema_version)
+        try:
+            yield f, resumed
+        except BaseException:
+            _close_after_failure(f)  # the .tmp is kept: not at the output path, it cannot pass for a finished artifact
+            raise
         f.close()
-        os.replace(tmp, path)
-    except BaseException:
-        f.close()  # kept: not at the output path, so it cannot pass for a finished artifact
-        raise
+        _commit(tmp, path)
+    finally:
+        release_output(path)
+
+
+def frame_checksum(*arrays: np.ndarray) -> int:
+    """CRC-32 of arrays' bytes: a frame's data as written, to be checked when a run resumes."""
+    crc = 0
+    for a in arrays:
+        crc = zlib.crc32(np.ascontiguousarray(a).tobytes(), crc)
+    return crc
+
+
+def write_frame(group: h5py.Group, k: int, **data: np.ndarray) -> None:
+    """Write frame ``k`` of each named dataset of ``group``, flush, and only then mark it complete (``done``,
+    ``checksum`` of the data as stored): a failure before the mark leaves the frame to be redone."""
+    stored = []
+    for name, value in data.items():
+        dataset = group[name]
+        value = np.asarray(value, dtype=dataset.dtype)
+        dataset[k] = value
+        stored.append(value)
+    group.file.flush()
+    group["checksum"][k] = frame_checksum(*stored)
+    group["done"][k] = True
+    group.file.flush()
+
+
+def completed_frames(group: h5py.Group, names: Sequence[str]) -> np.ndarray:
+    """``[N]`` bool: frames marked done whose data (datasets ``names``) still match their checksum."""
+    done = group["done"][()].copy()
+    checksums = group["checksum"][()]
+    for k in np.flatnonzero(done):
+        try:
+            done[k] = frame_checksum(*(group[name][k] for name in names)) == checksums[k]
+        except (OSError, RuntimeError):
+            done[k] = False
+    return done
 
 
 def write_frames_group(f: h5py.File, frames: FrameSet) -> None:

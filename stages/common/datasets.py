@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -115,12 +116,33 @@ def read_depth_m(path: Path) -> np.ndarray:
 def read_intrinsics_json(path: Path) -> Calibration:
     """Read dpsr's ``intrinsics.json``: ``width, height, fx, fy, cx, cy`` and optional ``k1 k2 p1 p2 k3``."""
     data = _load_json(path)
+    values = {key: _number(path, data, key) for key in ("width", "height", "fx", "fy", "cx", "cy")}
+    return checked_calibration(path, values["width"], values["height"], values["fx"], values["fy"], values["cx"],
+                               values["cy"], _distortion_from(data, path))
+
+
+def _number(path: Path, data: dict, key: str) -> float:
+    if key not in data:
+        raise DpsrInputError(f"{path}: field {key!r} is missing")
     try:
-        K = Intrinsics(float(data["fx"]), float(data["fy"]), float(data["cx"]), float(data["cy"]))
-        width, height = int(data["width"]), int(data["height"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise DpsrInputError(f"{path} needs numeric width, height, fx, fy, cx, cy ({exc})") from None
-    return Calibration(width, height, K, _distortion_from(data))
+        return float(data[key])
+    except (TypeError, ValueError):
+        raise DpsrInputError(f"{path}: field {key!r} must be a number, got {data[key]!r}") from None
+
+
+def checked_calibration(source: Path | str, width: float, height: float, fx: float, fy: float, cx: float, cy: float,
+                        distortion: tuple[float, float, float, float, float] | None = None) -> Calibration:
+    """A :class:`Calibration` from a file's values, refusing (one line naming ``source`` and the field) a size
+    or focal length that is not positive, and any value that is not finite."""
+    for name, value in (("width", width), ("height", height), ("fx", fx), ("fy", fy)):
+        if not (math.isfinite(value) and value > 0):
+            raise DpsrInputError(f"{source}: {name} must be a positive number of pixels, got {value}")
+    for name, value in (("cx", cx), ("cy", cy)):
+        if not math.isfinite(value):
+            raise DpsrInputError(f"{source}: {name} must be a finite number of pixels, got {value}")
+    if width != int(width) or height != int(height):
+        raise DpsrInputError(f"{source}: width and height must be whole pixels, got {width} x {height}")
+    return Calibration(int(width), int(height), Intrinsics(fx, fy, cx, cy), distortion)
 
 
 def write_intrinsics_json(path: Path, calib: Calibration) -> None:
@@ -133,8 +155,11 @@ def write_intrinsics_json(path: Path, calib: Calibration) -> None:
     Path(path).write_text(json.dumps(data, indent=1) + "\n")
 
 
-def _distortion_from(data: dict) -> tuple[float, float, float, float, float] | None:
-    coeffs = tuple(float(data.get(k, 0.0)) for k in _DISTORTION_KEYS)
+def _distortion_from(data: dict, source: Path | str) -> tuple[float, float, float, float, float] | None:
+    coeffs = tuple(_number(Path(source), data, k) if k in data else 0.0 for k in _DISTORTION_KEYS)
+    for name, value in zip(_DISTORTION_KEYS, coeffs):
+        if not math.isfinite(value):
+            raise DpsrInputError(f"{source}: distortion {name} must be finite, got {value}")
     return coeffs if any(c != 0.0 for c in coeffs) else None  # type: ignore[return-value]
 
 
@@ -149,6 +174,9 @@ def _load_json(path: Path) -> dict:
 
 
 # ---------------------------------------------------------------------------------------- TUM trajectories
+_TUM_FIELDS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
+
+
 def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Read ``timestamp tx ty tz qx qy qz qw`` lines (``#`` comments allowed).
 
@@ -168,8 +196,11 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
             values = [float(p) for p in parts]
         except ValueError:
             values = []
-        if len(values) != 8 or not all(math.isfinite(v) for v in values):
-            raise DpsrInputError(f"{path}:{lineno}: expected 'timestamp tx ty tz qx qy qz qw', got {line[:60]!r}")
+        if len(values) != 8:
+            raise DpsrInputError(f"{path}:{lineno}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {line[:60]!r}")
+        bad = [name for name, v in zip(_TUM_FIELDS, values) if not math.isfinite(v)]
+        if bad:
+            raise DpsrInputError(f"{path}:{lineno}: {bad[0]} is {values[_TUM_FIELDS.index(bad[0])]:g}, not a finite number")
         rows.append(values)
     if not rows:
         raise DpsrInputError(f"trajectory file {path} holds no poses")
@@ -182,7 +213,10 @@ def write_tum_trajectory(path: Path, timestamps: np.ndarray, c2w: np.ndarray) ->
     rows = pose_to_tum(np.asarray(c2w))
     lines = ["# timestamp tx ty tz qx qy qz qw  (camera-to-world, OpenCV camera axes)"]
     lines += [f"{t:.6f} " + " ".join(f"{v:.9f}" for v in row) for t, row in zip(timestamps, rows)]
-    Path(path).write_text("\n".join(lines) + "\n")
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")  # renamed into place whole, like the artifacts
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, path)
 
 
 def _read_tum_list(path: Path) -> tuple[np.ndarray, list[str]]:
@@ -262,17 +296,18 @@ def read_transforms_json(path: Path) -> GroundTruth:
             raise DpsrInputError(f"{path}: frame {k} needs 'file_path' and a 4x4 'transform_matrix'") from None
     calib = None
     if "w" in data and "h" in data:
-        w, h = int(data["w"]), int(data["h"])
+        w, h = _number(path, data, "w"), _number(path, data, "h")
         if "fl_x" in data:
-            fx = float(data["fl_x"])
-            fy = float(data.get("fl_y", fx))
+            fx = _number(path, data, "fl_x")
+            fy = _number(path, data, "fl_y") if "fl_y" in data else fx
         elif "camera_angle_x" in data:
-            fx = fy = 0.5 * w / math.tan(float(data["camera_angle_x"]) / 2)
+            fx = fy = 0.5 * w / math.tan(_number(path, data, "camera_angle_x") / 2)
         else:
             fx = fy = 0.0
-        if fx > 0:
-            K = Intrinsics(fx, fy, float(data.get("cx", w / 2)), float(data.get("cy", h / 2)))
-            calib = Calibration(w, h, K, _distortion_from(data))
+        if fx != 0.0:
+            cx = _number(path, data, "cx") if "cx" in data else w / 2
+            cy = _number(path, data, "cy") if "cy" in data else h / 2
+            calib = checked_calibration(path, w, h, fx, fy, cx, cy, _distortion_from(data, path))
     return GroundTruth(names=names, c2w=np.stack(poses), calibration=calib, source=str(path))
 
 

@@ -11,15 +11,16 @@ from .errors import DpsrInputError
 DEVICE_CHOICES = ("auto", "cpu", "cuda")
 
 
-def resolve_device(name: str) -> str:
-    """Map ``auto|cpu|cuda`` to a torch device string, refusing ``cuda`` where there is none."""
+def resolve_device(name: str, required: bool = True) -> str:
+    """Map ``auto|cpu|cuda`` to a torch device string, refusing ``cuda`` where there is none (with
+    ``required=False``, for a stage with no device work, the name asked for is returned unchecked)."""
     import torch
 
     if name not in DEVICE_CHOICES:
         raise DpsrInputError(f"--device must be one of {', '.join(DEVICE_CHOICES)}, got {name!r}")
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and not torch.cuda.is_available():
+    if name == "cuda" and required and not torch.cuda.is_available():
         raise DpsrInputError("--device cuda was asked for, but torch sees no CUDA device")
     return name
 

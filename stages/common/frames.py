@@ -16,7 +16,10 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
+import os
 import re
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -147,7 +150,7 @@ def parse_intrinsics(text: str | None) -> Intrinsics | None:
         values = [float(v) for v in text.split(",")]
     except ValueError:
         values = []
-    if len(values) != 4 or values[0] <= 0 or values[1] <= 0:
+    if len(values) != 4 or not all(math.isfinite(v) for v in values) or values[0] <= 0 or values[1] <= 0:
         raise DpsrInputError(f"--intrinsics must be fx,fy,cx,cy in pixels with positive focal lengths, got {text!r}")
     return Intrinsics(*values)
 
@@ -170,6 +173,10 @@ def load_frames(
         DpsrInputError: missing path, no images, fewer than 2 frames, an unreadable image, mixed resolutions.
     """
     path = Path(path)
+    if max_side is not None and max_side < 8:
+        raise DpsrInputError(f"--max-side must be at least 8 pixels (or 0 to keep the original size), got {max_side}")
+    if fov is not None and not 1.0 < fov < 179.0:
+        raise DpsrInputError(f"--fov must be within (1, 179) degrees, got {fov}")
     if not path.exists():
         raise DpsrInputError(f"frames folder {path} does not exist")
     if path.is_file():
@@ -220,15 +227,30 @@ def _image_files(folder: Path) -> list[Path]:
     return sorted(files, key=lambda p: natural_key(p.name))
 
 
+@contextmanager
+def _quiet_stderr():
+    """Silence the process's stderr (file descriptor 2) for a block: FFmpeg, inside OpenCV, prints its own
+    complaints about a broken video there, beside dpsr's one-line error."""
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def _load_video(path, size, max_side, intrinsics, fov) -> FrameSet:
-    cap = cv2.VideoCapture(str(path))
     raw: list[np.ndarray] = []
-    while cap.isOpened():
-        ok, bgr = cap.read()
-        if not ok:
-            break
-        raw.append(bgr)
-    cap.release()
+    with _quiet_stderr():
+        cap = cv2.VideoCapture(str(path))
+        while cap.isOpened():
+            ok, bgr = cap.read()
+            if not ok:
+                break
+            raw.append(bgr)
+        cap.release()
     if len(raw) < 2:
         raise DpsrInputError(f"need at least 2 frames, could decode {len(raw)} from video {path}")
     height, width = raw[0].shape[:2]

@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from ..common import progress
-from ..common.artifacts import InputRef, config_to_json, file_sha256, read_header, resumable_artifact
+from ..common.artifacts import (InputRef, completed_frames, config_to_json, file_sha256, read_header, reserved,
+                                resumable_artifact, write_frame)
 from ..common.device import resolve_device
 from ..common.errors import ArtifactError, DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
@@ -32,6 +33,7 @@ STAGE = "depth"
 SCHEMA_VERSION = 1
 WEIGHTS_ENV = "DPSR_WEIGHTS_DIR"
 GEOMETRIC = "geometric"
+FRAME_DATASETS = ("inv_depth", "confidence", "low_parallax", "neighbour_offset")  # written per frame, checksummed
 
 
 @dataclass
@@ -86,13 +88,22 @@ def _check(config: DepthConfig) -> None:
         raise DpsrInputError(f"--batch-size must be at least 1, got {config.batch_size}")
     if config.geometric.pose_rounds < 0:
         raise DpsrInputError(f"--pose-rounds must be 0 or more, got {config.geometric.pose_rounds}")
+    if config.model == GEOMETRIC:
+        if resolve_device(config.device, required=False) == "cuda" and config.device == "cuda":
+            log.warning("--device cuda has no effect on the geometric prior, which runs on the CPU")
+    else:
+        resolve_device(config.device)  # refused here, before any work, when it cannot be had
 
 
 def run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool = False) -> Path:
     """Compute the depth prior of the frames in ``frames_path`` into ``out``; return ``out``."""
     _check(config)
+    with reserved(Path(out)):
+        return _run(config, frames_path, Path(out), overwrite)
+
+
+def _run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool) -> Path:
     frames = config.frames.load(frames_path)
-    out = Path(out)
     inputs: list[InputRef] = []
     weights_sha = ""
     if config.model != GEOMETRIC:
@@ -123,6 +134,7 @@ def run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool = Fal
             conf = g.create_dataset("confidence", (n, h, w), np.float16, chunks=chunk, compression="gzip", compression_opts=4, shuffle=True)
             conf.attrs["units"] = "[0, 1]; filled or unmeasured pixels get little or none"
             g.create_dataset("done", (n,), bool)
+            g.create_dataset("checksum", (n,), np.uint32).attrs["meaning"] = "CRC-32 of each done frame's stored data (checked on resume)"
             g.create_dataset("low_parallax", (n,), bool)
             offsets = g.create_dataset("neighbour_offset", (n,), np.int16)
             offsets.attrs["units"] = "frames: the farthest neighbour the geometric prior triangulated against (0: none, or a network prior)"
@@ -130,7 +142,7 @@ def run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool = Fal
             g.attrs["weights_sha256"] = weights_sha
             g.attrs["scale"] = "relative"
         g = f["depth"]
-        todo = np.flatnonzero(~g["done"][()])
+        todo = np.flatnonzero(~completed_frames(g, FRAME_DATASETS))
         if resumed:
             log.info("resuming %s: %d of %d frames left", out.name, len(todo), n)
         if config.model == GEOMETRIC:
@@ -159,12 +171,8 @@ def _up_to_date(out: Path, config: DepthConfig, frames: FrameSet, inputs: list[I
 def _store(g, k: int, inv: np.ndarray, conf: np.ndarray, low_parallax: bool, offset: int = 0) -> None:
     if not np.isfinite(inv).all():
         raise RuntimeError(f"depth of frame {k} is not finite")
-    g["inv_depth"][k] = inv.astype(np.float16)
-    g["confidence"][k] = conf.astype(np.float16)
-    g["low_parallax"][k] = low_parallax
-    g["neighbour_offset"][k] = offset
-    g["done"][k] = True
-    g.file.flush()  # what is done survives an interruption
+    # What is done survives an interruption; what was being written when it came is redone.
+    write_frame(g, k, inv_depth=inv, confidence=conf, low_parallax=low_parallax, neighbour_offset=offset)
 
 
 def _geometric(config: DepthConfig, frames: FrameSet, g, todo: np.ndarray) -> None:

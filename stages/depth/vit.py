@@ -489,7 +489,9 @@ def load_model(spec: VitSpec, weights: Path) -> nn.Module:
     try:
         state = torch.load(weights, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for a bad file
-        raise DpsrInputError(f"cannot read weights {weights}: {type(exc).__name__}: {str(exc).splitlines()[0][:200]}") from None
+        # torch's own messages run to paragraphs of advice on weights_only; the type says enough.
+        raise DpsrInputError(f"cannot read weights {weights}: not a PyTorch checkpoint of tensors ({type(exc).__name__}); "
+                             f"expected the official {spec.weights_file}") from None
     if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
         state = state["state_dict"]
     if not isinstance(state, dict):

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from ..common import progress
-from ..common.artifacts import InputRef, create_artifact, open_artifact, read_array, resumable_artifact
+from ..common.artifacts import InputRef, create_artifact, open_artifact, read_array, reserved, resumable_artifact
 from ..common.datasets import load_ground_truth
 from ..common.device import resolve_device, seed_everything, trim_memory
 from ..common.errors import DpsrInputError
@@ -102,6 +102,12 @@ def run(config: FitConfig, frames_path: Path, out: Path, poses: Path | str | Non
     """
     if (poses is None) == (track is None):
         raise DpsrInputError("give either --track track.h5 (incremental, poses refined) or --poses (fixed poses), not both or neither")
+    with reserved(Path(out)):
+        return _run(config, frames_path, Path(out), poses, depth, track, resume)
+
+
+def _run(config: FitConfig, frames_path: Path, out: Path, poses: Path | str | None, depth: Path | None,
+         track: Path | None, resume: bool) -> Path:
     if track is not None:
         return _run_incremental(config, Path(frames_path), Path(out), Path(track), depth, resume)
     _check(config)

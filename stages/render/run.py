@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from ..common import progress
-from ..common.artifacts import InputRef, create_artifact, open_artifact, read_array
+from ..common.artifacts import InputRef, create_artifact, open_artifact, read_array, reserved
 from ..common.datasets import load_ground_truth
 from ..common.device import resolve_device
 from ..common.errors import DpsrInputError
@@ -129,6 +129,14 @@ def run(config: RenderConfig, fit: Path, out: Path, poses: Path | None = None, v
         raise DpsrInputError(f"--frames must be one of {', '.join(SELECTIONS)}, got {config.frames!r}")
     if config.chunk < 1:
         raise DpsrInputError(f"--chunk must be at least 1, got {config.chunk}")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise DpsrInputError(f"-o {out} is a file; dpsr render writes a folder (render.h5, rgb/, depth/)")
+    with reserved(out / "render.h5"):
+        return _run(config, fit, out, poses, video)
+
+
+def _run(config: RenderConfig, fit: Path, out: Path, poses: Path | None, video: Path | None) -> Path:
     device = resolve_device(config.device)
     scene = read_scene(fit, device)
     if config.path not in (None, "smooth"):
@@ -159,8 +167,6 @@ def run(config: RenderConfig, fit: Path, out: Path, poses: Path | None = None, v
     wall = time.perf_counter() - start
     log.info("rendered %d views at %dx%d in %.1f s", n, width, height, wall)
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     path = out / "render.h5"
     with create_artifact(path, STAGE, config, inputs=[InputRef.of(Path(fit))], schema_version=SCHEMA_VERSION) as f:
         g = f.create_group("render")

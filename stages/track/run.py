@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import logging
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from ..common.artifacts import InputRef, create_artifact, file_sha256, open_artifact, read_array
+from ..common.artifacts import InputRef, create_artifact, file_sha256, open_artifact, read_array, reserved
 from ..common.datasets import write_tum_trajectory
 from ..common.device import seed_everything
 from ..common.errors import DpsrInputError
@@ -80,8 +81,12 @@ def run(config: TrackConfig, frames_path: Path, out: Path, depth: Path | None = 
         raise DpsrInputError(f"--features must be one of {', '.join(FEATURES)}, got {config.features!r}")
     if config.method == "fba" and depth is None:
         raise DpsrInputError("--method fba needs --depth depth.h5 (from dpsr depth on the same frames)")
+    with reserved(Path(out)), (reserved(Path(export_tum)) if export_tum is not None else nullcontext()):
+        return _run(config, frames_path, Path(out), depth, export_tum)
+
+
+def _run(config: TrackConfig, frames_path: Path, out: Path, depth: Path | None, export_tum: Path | None) -> Path:
     frames = config.frames.load(frames_path)
-    out = Path(out)
     if config.method == "colmap":
         _run_colmap(config, frames, out)
     else:

@@ -59,10 +59,10 @@ def test_plain_trajectory_matches_by_timestamp(tmp_path):
 def test_trajectory_errors(tmp_path):
     bad = tmp_path / "t.txt"
     bad.write_text("1 2 3\n")
-    with pytest.raises(DpsrInputError, match="expected 'timestamp tx ty tz qx qy qz qw'"):
+    with pytest.raises(DpsrInputError, match="expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got '1 2 3'"):
         load_ground_truth(bad)
     bad.write_text("1 0 0 0 0 0 0 nan\n")
-    with pytest.raises(DpsrInputError):
+    with pytest.raises(DpsrInputError, match="qw is nan, not a finite number"):
         load_ground_truth(bad)
     with pytest.raises(DpsrInputError, match="does not exist"):
         load_ground_truth(tmp_path / "missing.txt")

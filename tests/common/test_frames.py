@@ -140,7 +140,7 @@ def test_bad_intrinsics_and_size_options(tmp_path):
     write_images(tmp_path, 2)
     assert_input_error(cli("info", tmp_path, "--intrinsics", "1,2,3"), "fx,fy,cx,cy")
     assert_input_error(cli("info", tmp_path, "--size", "big"), "320x240")
-    assert_input_error(cli("info", tmp_path, "--fov", "200"), "field of view")
+    assert_input_error(cli("info", tmp_path, "--fov", "200"), "--fov must be within (1, 179) degrees")
 
 
 def test_not_a_video(tmp_path):

@@ -155,7 +155,8 @@ def test_torch_se3_exp_of_one_twist_matches_the_batched_path_and_numpy(scale):
             assert one.dtype == dtype
             torch.testing.assert_close(one, se3_exp_torch(t[None])[0], rtol=0, atol=tolerance * max(1.0, scale))
             with_grad = t.clone().requires_grad_(True)
-            torch.testing.assert_close(se3_exp_torch(with_grad).detach(), se3_exp_torch(t[None])[0], rtol=0, atol=0)
+            # Same formulas; only the matmul kernel for [3, 3] against [1, 3, 3] may differ, by an ulp on some CPUs.
+            torch.testing.assert_close(se3_exp_torch(with_grad).detach(), se3_exp_torch(t[None])[0], rtol=0, atol=tolerance * max(1.0, scale))
         np.testing.assert_allclose(se3_exp_torch(torch.tensor(xi)).numpy(), se3_exp(xi), atol=1e-12)
     t = torch.tensor(rng.normal(0, 1, 6) * scale, requires_grad=True)
     se3_exp_torch(t).sum().backward()
