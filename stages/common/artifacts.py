@@ -38,6 +38,7 @@ import h5py
 import numpy as np
 
 from .. import __version__
+from .atomic import commit_tmp
 from .errors import ArtifactError, DpsrInputError
 from .frames import FrameSet
 
@@ -47,16 +48,17 @@ _LOCKS: dict[Path, int] = {}  # outputs this process holds: resolved path -> ope
 _hdf5_state = {"broken": False}  # a file could not be closed after a failed write (see hdf5_broken)
 
 
-def reserve_output(path: Path) -> Path:
+def reserve_output(path: Path, example_name: str = "out.h5") -> Path:
     """Check that ``path`` can be written, and lock it for this process, before any work.
 
     Creates missing parent folders. Refuses (``DpsrInputError``, one line) an existing folder at ``path``, a
     parent that cannot be created or written (a read-only file system), and an output that another process
     is writing. Holding the lock already is fine; :func:`release_output` (or the process's end) frees it.
+    ``example_name`` is the file the refusal of a folder suggests.
     """
     path = Path(path)
     if path.is_dir():
-        raise DpsrInputError(f"{path} is a folder; give the file to write, such as {path / 'out.h5'}")
+        raise DpsrInputError(f"{path} is a folder; give the file to write, such as {path / example_name}")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -91,10 +93,10 @@ def reserve_output(path: Path) -> Path:
 
 
 @contextmanager
-def reserved(path: Path) -> Iterator[Path]:
+def reserved(path: Path, example_name: str = "out.h5") -> Iterator[Path]:
     """:func:`reserve_output` for the length of a block (a stage's whole run); a lock held before is kept."""
     held = Path(path).resolve() in _LOCKS
-    reserve_output(path)
+    reserve_output(path, example_name)
     try:
         yield Path(path)
     finally:
@@ -108,21 +110,6 @@ def release_output(path: Path) -> None:
     fd = _LOCKS.pop(path.resolve(), None)
     if fd is not None:
         path.with_name(path.name + ".lock").unlink(missing_ok=True)
-        os.close(fd)
-
-
-def _commit(tmp: Path, path: Path) -> None:
-    """fsync the finished temporary file, rename it into place, and fsync the folder (durable on power loss)."""
-    fd = os.open(tmp, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    os.replace(tmp, path)
-    fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
         os.close(fd)
 
 
@@ -238,7 +225,7 @@ def create_artifact(
             _close_after_failure(f)
             raise
         f.close()
-        _commit(tmp, path)
+        commit_tmp(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -306,7 +293,7 @@ def resumable_artifact(
             _close_after_failure(f)  # the .tmp is kept: not at the output path, it cannot pass for a finished artifact
             raise
         f.close()
-        _commit(tmp, path)
+        commit_tmp(tmp, path)
     finally:
         release_output(path)
 

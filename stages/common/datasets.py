@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_text_atomic
 from .errors import DpsrInputError
 from .geometry import (
     Calibration,
@@ -213,10 +213,7 @@ def write_tum_trajectory(path: Path, timestamps: np.ndarray, c2w: np.ndarray) ->
     rows = pose_to_tum(np.asarray(c2w))
     lines = ["# timestamp tx ty tz qx qy qz qw  (camera-to-world, OpenCV camera axes)"]
     lines += [f"{t:.6f} " + " ".join(f"{v:.9f}" for v in row) for t, row in zip(timestamps, rows)]
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")  # renamed into place whole, like the artifacts
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(Path(path), "\n".join(lines) + "\n")
 
 
 def _read_tum_list(path: Path) -> tuple[np.ndarray, list[str]]:

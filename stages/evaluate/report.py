@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
+from ..common.atomic import write_text_atomic
 from .depth import DepthEvaluation
 from .poses import PoseEvaluation
 
@@ -93,8 +94,9 @@ def write_report(out: Path, reports: list[MethodReport], ground_truth: str) -> P
         "conventions": CONVENTIONS,
         "methods": methods,
     }
-    (out / "metrics.json").write_text(json.dumps(_clean(doc), indent=1) + "\n")
-    (out / "report.md").write_text(_markdown(methods, ground_truth))
+    # Whole files or none: a Makefile reading metrics.json never sees half a report.
+    write_text_atomic(out / "metrics.json", json.dumps(_clean(doc), indent=1) + "\n")
+    write_text_atomic(out / "report.md", _markdown(methods, ground_truth))
     if any(r.poses is not None for r in reports):
         _plot_trajectories(out / "trajectory.png", reports)
     if any(r.views is not None for r in reports):
@@ -111,7 +113,7 @@ def _fmt(value: Any, digits: int = 4, scale: float = 1.0) -> str:
 
 
 def _markdown(methods: list[dict], ground_truth: str) -> str:
-    lines = [f"# dpsr evaluation\n", f"Ground truth: `{ground_truth}`\n"]
+    lines = ["# dpsr evaluation\n", f"Ground truth: `{ground_truth}`\n"]
     pose_rows = [m for m in methods if "ate" in m["results"]]
     if pose_rows:
         align = pose_rows[0]["results"]["align"]

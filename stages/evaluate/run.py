@@ -8,7 +8,6 @@ report folder), and otherwise runs the track stage's public ``run`` with ``metho
 from __future__ import annotations
 
 import logging
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..common.artifacts import read_header
+from ..common.atomic import output_folder
 from ..common.datasets import GroundTruth, associate_timestamps, load_ground_truth
 from ..common.errors import ArtifactError, DpsrInputError
 from ..common.frames import FrameOptions
@@ -79,7 +79,14 @@ def run(
     if poses is None and not depths and render is None and not config.against:
         raise DpsrInputError("nothing to evaluate: give --poses, --depth, --render or --against colmap")
     out = Path(out)
-    check_report_folder(out)
+    if out.exists() and not out.is_dir():
+        raise DpsrInputError(f"-o {out} is a file; dpsr evaluate writes a report folder")
+    with output_folder(out, "report folder"):
+        return _run(config, out, gt, poses, depths, colmap, frames, render)
+
+
+def _run(config: EvaluateConfig, out: Path, gt: Path, poses: Path | None, depths: list[Path], colmap: Path | None,
+         frames: Path | None, render: Path | None) -> Path:
     truth = load_ground_truth(gt)
     reports: list[MethodReport] = []
     estimate = read_poses(poses) if poses is not None else None
@@ -98,18 +105,6 @@ def run(
         reports.append(_views_report(render, Path(frames or gt), config))
     write_report(out, reports, str(gt))
     return out
-
-
-def check_report_folder(out: Path) -> None:
-    """Refuse, before any work, a report folder that is a file or cannot be created or written."""
-    if out.exists() and not out.is_dir():
-        raise DpsrInputError(f"-o {out} is a file; dpsr evaluate writes a report folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise DpsrInputError(f"cannot create the report folder {out}: {exc.strerror or exc}") from None
-    if not os.access(out, os.W_OK):
-        raise DpsrInputError(f"cannot write into the report folder {out}")
 
 
 def _match(estimate: EstimatedPoses, truth: GroundTruth) -> tuple[list[str], np.ndarray]:

@@ -24,6 +24,7 @@ import torch
 
 from ..common import progress
 from ..common.artifacts import InputRef, create_artifact, open_artifact, read_array, reserved
+from ..common.atomic import output_folder
 from ..common.datasets import load_ground_truth
 from ..common.device import resolve_device
 from ..common.errors import DpsrInputError
@@ -132,7 +133,7 @@ def run(config: RenderConfig, fit: Path, out: Path, poses: Path | None = None, v
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise DpsrInputError(f"-o {out} is a file; dpsr render writes a folder (render.h5, rgb/, depth/)")
-    with reserved(out / "render.h5"):
+    with output_folder(out, "render folder"), reserved(out / "render.h5"):
         return _run(config, fit, out, poses, video)
 
 

@@ -81,7 +81,7 @@ def run(config: TrackConfig, frames_path: Path, out: Path, depth: Path | None = 
         raise DpsrInputError(f"--features must be one of {', '.join(FEATURES)}, got {config.features!r}")
     if config.method == "fba" and depth is None:
         raise DpsrInputError("--method fba needs --depth depth.h5 (from dpsr depth on the same frames)")
-    with reserved(Path(out)), (reserved(Path(export_tum)) if export_tum is not None else nullcontext()):
+    with reserved(Path(out)), (reserved(Path(export_tum), "poses.txt") if export_tum is not None else nullcontext()):
         return _run(config, frames_path, Path(out), depth, export_tum)
 
 

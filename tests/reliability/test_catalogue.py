@@ -1,7 +1,7 @@
 """The catalogue of bad inputs and faults (docs/reliability.md), each through the real CLI.
 
 Every case asserts three things: the exit code, one line on stderr and no traceback, and nothing left that
-could pass for an artifact (no output, no ``.tmp`` for a run refused before any work, no lock file).
+could pass for an artifact (no output, no ``.tmp`` for a run refused before any work, no lock file, no empty folder).
 """
 
 from __future__ import annotations
@@ -239,9 +239,9 @@ def test_bad_input_is_refused_with_one_line(world, case):
     out = world.root / "outputs" / name / ("report" if name.startswith(("evaluate", "render")) else "out.h5")
     result = runner.invoke(app, ["-q", *argv(world, out)])
     assert_refused(result, code, fragment)
-    if name.startswith("render"):
-        assert_nothing_left(out / "render.h5")
-    elif not name.startswith("evaluate"):
+    if name.startswith(("evaluate", "render")):
+        assert not out.exists(), sorted(out.rglob("*"))  # not even an empty report folder
+    else:
         assert_nothing_left(out)
 
 
