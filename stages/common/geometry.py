@@ -31,14 +31,14 @@ class Intrinsics:
     cy: float
 
     @classmethod
-    def from_fov(cls, width: int, height: int, fov_x_deg: float) -> "Intrinsics":
+    def from_fov(cls, width: int, height: int, fov_x_deg: float) -> Intrinsics:
         """Square pixels and a centred principal point from a horizontal field of view."""
         if not 1.0 < fov_x_deg < 179.0:
             raise ValueError(f"horizontal field of view must be in (1, 179) degrees, got {fov_x_deg}")
         f = float(0.5 * width / np.tan(np.deg2rad(fov_x_deg) / 2))
         return cls(f, f, width / 2, height / 2)
 
-    def scaled(self, sx: float, sy: float | None = None) -> "Intrinsics":
+    def scaled(self, sx: float, sy: float | None = None) -> Intrinsics:
         """Intrinsics of the image resized by ``sx`` horizontally and ``sy`` (default ``sx``) vertically."""
         sy = sx if sy is None else sy
         return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy)
@@ -258,26 +258,6 @@ def pixel_centres(width: int, height: int) -> np.ndarray:
     return np.stack([u, v], -1)
 
 
-def backproject(uv: np.ndarray, depth: np.ndarray, K: Intrinsics) -> np.ndarray:
-    """Pixels ``[..., 2]`` with z-depth ``[...]`` to camera-frame points ``[..., 3]``."""
-    x = (uv[..., 0] - K.cx) / K.fx * depth
-    y = (uv[..., 1] - K.cy) / K.fy * depth
-    return np.stack([x, y, depth], -1)
-
-
-def project(points_cam: np.ndarray, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """Camera-frame points ``[..., 3]`` to pixels ``[..., 2]`` and their z-depth ``[...]``.
-
-    Points at or behind the camera get ``nan`` pixel coordinates.
-    """
-    z = points_cam[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        safe = np.where(z > _SMALL_ANGLE, z, np.nan)
-        u = K.fx * points_cam[..., 0] / safe + K.cx
-        v = K.fy * points_cam[..., 1] / safe + K.cy
-    return np.stack([u, v], -1), z
-
-
 @dataclass(frozen=True)
 class Calibration:
     """A camera as a calibration file describes it: image size, pinhole intrinsics and OpenCV distortion.
@@ -290,7 +270,7 @@ class Calibration:
     intrinsics: Intrinsics
     distortion: tuple[float, float, float, float, float] | None = None
 
-    def resized(self, width: int, height: int) -> "Calibration":
+    def resized(self, width: int, height: int) -> Calibration:
         """The same camera at another image size (distortion coefficients are resolution-free)."""
         K = self.intrinsics.scaled(width / self.width, height / self.height)
         return Calibration(width, height, K, self.distortion)

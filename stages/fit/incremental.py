@@ -26,12 +26,13 @@ import numpy as np
 import torch
 
 from ..common import progress
+from ..common.camera import backproject
 from ..common.device import trim_memory
 from ..common.flow import DenseFlow, forward_backward_error
 from ..common.geometry import Intrinsics, invert_pose, pixel_centres
 from ..common.radiance.field import FieldSpec, VMField
 from ..common.radiance.volume import SamplingSpec, render_image
-from .losses import backproject, fba_consistency_loss, induced_flow_loss, photometric_loss
+from .losses import fba_consistency_loss, induced_flow_loss, photometric_loss
 from .trainer import DepthAlignment, FieldTrainer, FrameStore, PoseSet, TrainSpec
 
 log = logging.getLogger("dpsr")
@@ -108,10 +109,26 @@ class IncrementalFit:
         test: held-out frames.
     """
 
-    def __init__(self, n_frames: int, width: int, height: int, K: Intrinsics, read_frame, prior, confidence,
-                 track_relative: np.ndarray, alignment: DepthAlignment, test: np.ndarray, scene_depth: float,
-                 spec: IncrementalSpec, train: TrainSpec, sampling: SamplingSpec, field_spec: FieldSpec,
-                 device: str, seed: int) -> None:
+    def __init__(
+        self,
+        n_frames: int,
+        width: int,
+        height: int,
+        K: Intrinsics,
+        read_frame,
+        prior,
+        confidence,
+        track_relative: np.ndarray,
+        alignment: DepthAlignment,
+        test: np.ndarray,
+        scene_depth: float,
+        spec: IncrementalSpec,
+        train: TrainSpec,
+        sampling: SamplingSpec,
+        field_spec: FieldSpec,
+        device: str,
+        seed: int,
+    ) -> None:
         self.n, self.width, self.height, self.K = n_frames, width, height, K
         self.read_frame, self.prior, self.confidence = read_frame, prior, confidence
         self.relative = track_relative
@@ -136,7 +153,12 @@ class IncrementalFit:
         if k in self.store:
             return
         rgb = self.read_frame(k)
-        self.store.add(k, rgb, None if self.prior is None else self.prior(k), None if self.confidence is None else self.confidence(k))
+        self.store.add(
+            k,
+            rgb,
+            None if self.prior is None else self.prior(k),
+            None if self.confidence is None else self.confidence(k),
+        )
         self._grey[k] = self.flow.prepare(rgb)
         if k - 1 in self.store:
             self._add_flow(k - 1, k)
@@ -173,11 +195,18 @@ class IncrementalFit:
         self.posed[k] = True
 
     def _pose_optimizer(self) -> torch.optim.Optimizer:
-        return torch.optim.Adam([{"params": [self.poses.rho], "lr": self.spec.lr_translation},
-                                 {"params": [self.poses.omega], "lr": self.spec.lr_rotation}], betas=(0.9, 0.999))
+        return torch.optim.Adam(
+            [
+                {"params": [self.poses.rho], "lr": self.spec.lr_translation},
+                {"params": [self.poses.omega], "lr": self.spec.lr_rotation},
+            ],
+            betas=(0.9, 0.999),
+        )
 
     # ------------------------------------------------------------------------------------------- losses
-    def _joint_loss(self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], losses: dict[str, float], window: list[int]) -> torch.Tensor:
+    def _joint_loss(
+        self, batch: dict[str, torch.Tensor], out: dict[str, torch.Tensor], losses: dict[str, float], window: list[int]
+    ) -> torch.Tensor:
         spec = self.spec
         total = out["depth"].sum() * 0.0
         scale = float(max(self.width, self.height))
@@ -199,7 +228,9 @@ class IncrementalFit:
                     continue
                 rows_t, target_t = torch.cat(rows), torch.cat(targets)
                 a_to_b = torch.linalg.inv(self.poses(target_t)) @ self.poses(index[rows_t])
-                term = induced_flow_loss(self.Kt, uv[rows_t], depth[rows_t], a_to_b, torch.cat(flows), torch.cat(valids), scale)
+                term = induced_flow_loss(
+                    self.Kt, uv[rows_t], depth[rows_t], a_to_b, torch.cat(flows), torch.cat(valids), scale
+                )
                 total = total + spec.flow_weight * term
                 losses[name] = float(term.detach())
         if spec.fba_weight > 0 and self.prior is not None:
@@ -217,9 +248,11 @@ class IncrementalFit:
         for k in pairs:
             depth = torch.full((len(pix),), self.scene_depth, device=self.device)
             if k - 1 in self.store.prior:
-                inv = self.alignment.aligned_inverse(torch.full((len(pix),), k - 1, device=self.device), self.store.prior[k - 1][pix])
+                inv = self.alignment.aligned_inverse(
+                    torch.full((len(pix),), k - 1, device=self.device), self.store.prior[k - 1][pix]
+                )
                 depth = torch.where(inv > 0, 1 / inv.clamp_min(1e-9), depth)
-            points.append(backproject(self.Kt, uv, depth))
+            points.append(backproject(uv, depth, self.Kt))
         index = torch.tensor(pairs, device=self.device)
         refined = torch.linalg.inv(self.poses(index)) @ self.poses(index - 1)
         tracked = torch.as_tensor(self.relative[pairs], dtype=torch.float32, device=self.device)
@@ -234,7 +267,9 @@ class IncrementalFit:
         centre = self.poses.matrices_of([centre_frame])[0][:3, 3]
         radius = self.spec.radius_scale * self.scene_depth
         generator = torch.Generator().manual_seed(self.seed * 1000 + index)
-        field = VMField(self.field_spec, min(self.train.start_res, self.train.final_res), centre, radius, generator).to(self.device)
+        field = VMField(self.field_spec, min(self.train.start_res, self.train.final_res), centre, radius, generator).to(
+            self.device
+        )
         life = self.spec.init_iters + self.spec.iters_per_frame * self.spec.max_window + self.spec.refine_iters
         train = TrainSpec(**{**self.train.__dict__, "iters": life})
         return FieldTrainer(field, self.poses, self.K.as_array(), self.store, self.alignment, train, self.sampling, rng)
@@ -254,7 +289,11 @@ class IncrementalFit:
             pose_opt.param_groups[0]["lr"] = self.spec.lr_translation * scale
             pose_opt.param_groups[1]["lr"] = self.spec.lr_rotation * scale
             pose_opt.zero_grad(set_to_none=True)
-            trainer.step(train_frames, extra_loss=lambda b, o, l: self._joint_loss(b, o, l, window), recent=[k for k in recent if not self.test[k]])
+            trainer.step(
+                train_frames,
+                extra_loss=lambda batch, outputs, loss: self._joint_loss(batch, outputs, loss, window),
+                recent=[k for k in recent if not self.test[k]],
+            )
             for p in (self.poses.rho, self.poses.omega):
                 if p.grad is not None:
                     p.grad[fixed] = 0
@@ -312,10 +351,14 @@ class IncrementalFit:
         out = {}
         for k in frames:
             c2w = self.poses(torch.tensor([k], device=self.device))[0]
-            out[k] = render_image(trainer.field, self.Kt, c2w, self.width, self.height, self.sampling)["depth"].cpu().numpy()
+            out[k] = (
+                render_image(trainer.field, self.Kt, c2w, self.width, self.height, self.sampling)["depth"].cpu().numpy()
+            )
         return out
 
-    def _close(self, trainer: FieldTrainer, field_index: int, window: list[int], field_frames: list[int], last: bool, on_close) -> list[int]:
+    def _close(
+        self, trainer: FieldTrainer, field_index: int, window: list[int], field_frames: list[int], last: bool, on_close
+    ) -> list[int]:
         """Refine the window, freeze the field and its poses, report it; return the next window."""
         self._steps(trainer, window, self.spec.refine_iters, window[-2:])
         self._optimise_test_poses(trainer, field_frames)
@@ -324,7 +367,13 @@ class IncrementalFit:
         self.alignment.forget()
         next_window = [] if last else window[-self.spec.overlap :]
         names = ("step", "total", "photometric", "depth", "psnr")
-        closed = ClosedField(field_index, trainer.field, list(field_frames), list(next_window), {n: list(getattr(trainer.log, n)) for n in names})
+        closed = ClosedField(
+            field_index,
+            trainer.field,
+            list(field_frames),
+            list(next_window),
+            {n: list(getattr(trainer.log, n)) for n in names},
+        )
         if on_close is not None:
             on_close(closed, self, trainer)
         self._release(set(next_window))

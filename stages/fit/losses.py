@@ -6,6 +6,8 @@ import math
 
 import torch
 
+from ..common.camera import backproject, in_front, project
+
 
 def psnr_from_mse(mse: float) -> float:
     """PSNR in dB of colours in [0, 1] with mean squared error ``mse``."""
@@ -25,7 +27,9 @@ def _normalise(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (values - mean) / spread.clamp_min(1e-6)
 
 
-def normalised_depth_loss(rendered_inv: torch.Tensor, prior_inv: torch.Tensor, mask: torch.Tensor, min_rays: int = 8) -> torch.Tensor:
+def normalised_depth_loss(
+    rendered_inv: torch.Tensor, prior_inv: torch.Tensor, mask: torch.Tensor, min_rays: int = 8
+) -> torch.Tensor:
     """``L_d = |D_hat* - D*|``: inverse depths normalised by mean and mean absolute deviation, per frame.
 
     Args:
@@ -42,19 +46,16 @@ def normalised_depth_loss(rendered_inv: torch.Tensor, prior_inv: torch.Tensor, m
     return diff.sum() / m.sum()
 
 
-def project(K: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """Camera points ``[B, 3]`` to pixels ``[B, 2]`` (``K = fx, fy, cx, cy``)."""
-    z = points[:, 2:3].clamp_min(1e-6)
-    return torch.cat([K[0] * points[:, :1] / z + K[2], K[1] * points[:, 1:2] / z + K[3]], -1)
-
-
-def backproject(K: torch.Tensor, uv: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
-    """Pixels ``[B, 2]`` at z-depth ``[B]`` to camera points ``[B, 3]``."""
-    return torch.stack([(uv[:, 0] - K[2]) / K[0] * depth, (uv[:, 1] - K[3]) / K[1] * depth, depth], -1)
-
-
-def induced_flow_loss(K: torch.Tensor, uv: torch.Tensor, depth: torch.Tensor, a_to_b: torch.Tensor, flow: torch.Tensor,
-                      valid: torch.Tensor, scale: float, outlier: float = 0.05) -> torch.Tensor:
+def induced_flow_loss(
+    K: torch.Tensor,
+    uv: torch.Tensor,
+    depth: torch.Tensor,
+    a_to_b: torch.Tensor,
+    flow: torch.Tensor,
+    valid: torch.Tensor,
+    scale: float,
+    outlier: float = 0.05,
+) -> torch.Tensor:
     """``L_fa`` / ``L_fb``: L1 between the flow that depth and relative pose induce and the measured flow.
 
     The induced flow of pixel ``p`` is ``pi(T_{a->b} pi^-1(p, D_hat)) - p``; the measured one is DIS flow.
@@ -66,15 +67,22 @@ def induced_flow_loss(K: torch.Tensor, uv: torch.Tensor, depth: torch.Tensor, a_
         scale: pixels per unit of loss (the image's longer side, so the loss does not depend on resolution).
         outlier: residuals beyond this (in loss units) are dropped as outliers (occlusions, flow failures).
     """
-    points = (a_to_b[:, :3, :3] @ backproject(K, uv, depth)[..., None])[..., 0] + a_to_b[:, :3, 3]
-    residual = (project(K, points) - (uv + flow)).abs().sum(-1) / scale
-    keep = valid & (points[:, 2] > 1e-6) & (residual.detach() < outlier)
+    points = (a_to_b[:, :3, :3] @ backproject(uv, depth, K)[..., None])[..., 0] + a_to_b[:, :3, 3]
+    residual = (project(points, K)[0] - (uv + flow)).abs().sum(-1) / scale
+    keep = valid & in_front(points[:, 2]) & (residual.detach() < outlier)
     if not keep.any():
         return residual.sum() * 0.0
     return residual[keep].mean()
 
 
-def fba_consistency_loss(K: torch.Tensor, points: torch.Tensor, refined: torch.Tensor, tracked: torch.Tensor, scale: float, delta: float = 0.01) -> torch.Tensor:
+def fba_consistency_loss(
+    K: torch.Tensor,
+    points: torch.Tensor,
+    refined: torch.Tensor,
+    tracked: torch.Tensor,
+    scale: float,
+    delta: float = 0.01,
+) -> torch.Tensor:
     """``L_FBA``: Huber distance between the reprojections of a frame's points under two relative poses.
 
     Args:
@@ -85,8 +93,8 @@ def fba_consistency_loss(K: torch.Tensor, points: torch.Tensor, refined: torch.T
     """
     a = torch.einsum("fij,fpj->fpi", refined[:, :3, :3], points) + refined[:, None, :3, 3]
     b = torch.einsum("fij,fpj->fpi", tracked[:, :3, :3], points) + tracked[:, None, :3, 3]
-    front = (a[..., 2] > 1e-6) & (b[..., 2] > 1e-6)
-    pa, pb = project(K, a.reshape(-1, 3)), project(K, b.reshape(-1, 3))
+    front = in_front(a[..., 2]) & in_front(b[..., 2])
+    pa, pb = project(a.reshape(-1, 3), K)[0], project(b.reshape(-1, 3), K)[0]
     distance = (pa - pb).norm(dim=-1) / scale
     huber = torch.where(distance < delta, 0.5 * distance.square() / delta, distance - 0.5 * delta)
     mask = front.reshape(-1)

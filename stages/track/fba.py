@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..common.camera import project
 from ..common.lie_torch import se3_exp
 from .features import Level
 
@@ -33,11 +34,9 @@ class LMConfig:
         cauchy: scale of the Cauchy robust cost, in feature-residual units (features are unit vectors).
         lambda_init: initial damping.
         lambda_reject: a rejected step raises the damping to at least this. The damping is relative to
-            ``diag H``, so a step retried at a smaller one is almost the step just rejected (after a run of
-            accepted steps the damping sits at 1e-6, and raising it tenfold took five retries to matter).
+            ``diag H``, so a step retried at a smaller one is almost the step just rejected.
         tolerance: stop when the update's norm falls below this (twist units: 1e-4 rad is about 0.01 px at
-            160 px wide). With these two, the pair solver needs 39 % fewer LM evaluations on a benchmark
-            corridor than with 1e-5 and no floor, and its poses move by at most 0.1 px (README, dpsr track).
+            160 px wide).
     """
 
     iterations: tuple[int, ...] = (12, 12, 12)
@@ -63,7 +62,9 @@ def sample(maps: torch.Tensor, uv: torch.Tensor, width: int, height: int) -> tor
     Every level covers the whole image, so normalised coordinates are the same at every resolution.
     """
     grid = uv * uv.new_tensor([2.0 / width, 2.0 / height]) - 1
-    return F.grid_sample(maps[None], grid[None, None], mode="bilinear", padding_mode="border", align_corners=False)[0, :, 0].T
+    return F.grid_sample(maps[None], grid[None, None], mode="bilinear", padding_mode="border", align_corners=False)[
+        0, :, 0
+    ].T
 
 
 def gradients(features: torch.Tensor) -> torch.Tensor:
@@ -87,18 +88,19 @@ class Prepared:
 def prepare(levels: list[Level]) -> list[Prepared]:
     """Stack each level's maps once per frame (not once per LM step), channels last in memory: ``grid_sample``
     then reads each point's channels from one place (bit-identical, and 1.2-1.6x faster here)."""
-    return [Prepared(_channels_last(torch.cat([l.features[0], l.confidence[0]], 0)), _channels_last(gradients(l.features[0])), l.features.shape[1])
-            for l in levels]
+    return [
+        Prepared(
+            _channels_last(torch.cat([level.features[0], level.confidence[0]], 0)),
+            _channels_last(gradients(level.features[0])),
+            level.features.shape[1],
+        )
+        for level in levels
+    ]
 
 
 def _channels_last(maps: torch.Tensor) -> torch.Tensor:
     """``[C, h, w]`` with the channels innermost in memory (same shape and values)."""
     return maps.permute(1, 2, 0).contiguous().permute(2, 0, 1)
-
-
-def project(points: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Camera points ``[N, 3]`` to pixels ``[N, 2]`` with ``K = (fx, fy, cx, cy)``; also returns z."""
-    return points[:, :2] / points[:, 2:].clamp_min(1e-6) * K[:2] + K[2:], points[:, 2]
 
 
 def in_view(uv: torch.Tensor, z: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -116,16 +118,6 @@ def feature_gradients(uv: torch.Tensor, level: Prepared, size: tuple[int, int]) 
     return torch.stack([sampled[:, :d] * (w_l / width), sampled[:, d:] * (h_l / height)], -1)
 
 
-def projection_jacobian(points: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-    """``du/dP [N, 2, 3]`` of camera points."""
-    z = points[:, 2].clamp_min(1e-6)
-    x, y = points[:, 0], points[:, 1]
-    zero = torch.zeros_like(z)
-    return torch.stack(
-        [torch.stack([K[0] / z, zero, -K[0] * x / z**2], -1), torch.stack([zero, K[1] / z, -K[1] * y / z**2], -1)], -2
-    )
-
-
 def pose_jacobian(points: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """``du/d delta [N, 2, 6]`` of camera points ``P`` for a left twist ``delta = (rho, omega)``: the projection
     Jacobian times ``d(exp(delta) P)/d delta = [I | -[P]x]``, multiplied out."""
@@ -134,12 +126,17 @@ def pose_jacobian(points: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     fx, fy = K[0], K[1]
     zero, ab = torch.zeros_like(z), a * b
     return torch.stack(
-        [torch.stack([fx * inverse_z, zero, -fx * a * inverse_z, -fx * ab, fx * (1 + a * a), -fx * b], -1),
-         torch.stack([zero, fy * inverse_z, -fy * b * inverse_z, -fy * (1 + b * b), fy * ab, fy * a], -1)], -2
+        [
+            torch.stack([fx * inverse_z, zero, -fx * a * inverse_z, -fx * ab, fx * (1 + a * a), -fx * b], -1),
+            torch.stack([zero, fy * inverse_z, -fy * b * inverse_z, -fy * (1 + b * b), fy * ab, fy * a], -1),
+        ],
+        -2,
     )
 
 
-def normal_equations(weight: torch.Tensor, r: torch.Tensor, J_uv: torch.Tensor, J_geo: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def normal_equations(
+    weight: torch.Tensor, r: torch.Tensor, J_uv: torch.Tensor, J_geo: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``H = sum_n w_n J_n^T J_n`` and ``g = sum_n w_n J_n^T r_n`` for ``J_n = J_uv_n J_geo_n``, without forming J.
 
     ``J_uv [N, D, 2]`` is the feature gradient, ``J_geo [N, 2, k]`` the pixel's Jacobian w.r.t. the k parameters.
@@ -171,7 +168,9 @@ class Lookup:
         return feature_gradients(self.uv, level, size), pose_jacobian(self.moved, K)
 
 
-def look_up(T: torch.Tensor, points: torch.Tensor, ref: torch.Tensor, level: Prepared, K: torch.Tensor, size: tuple[int, int]) -> Lookup:
+def look_up(
+    T: torch.Tensor, points: torch.Tensor, ref: torch.Tensor, level: Prepared, K: torch.Tensor, size: tuple[int, int]
+) -> Lookup:
     """Points of a (reference features ``ref``) moved by ``T`` and looked up in one of b's levels."""
     moved = points @ T[:3, :3].T + T[:3, 3]
     uv, z = project(moved, K)
@@ -219,8 +218,8 @@ def align(
 
         def evaluate(T_: torch.Tensor):
             # A trial pose needs only its cost; its Jacobian is built if the step is accepted.
-            found = look_up(T_, points, ref, level, K, size)
-            return found, (found.r * found.r).sum(-1), conf_a * found.conf * found.valid
+            found = look_up(T_, points, ref, level, K, size)  # noqa: B023 (called within this iteration only)
+            return found, (found.r * found.r).sum(-1), conf_a * found.conf * found.valid  # noqa: B023
 
         def cost_of(s: torch.Tensor, w: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
             return robust_cost(s, w * mask, c2)
@@ -267,8 +266,16 @@ def robust_cost(squared: torch.Tensor, weight: torch.Tensor, c2: float) -> torch
     return (weight * c2 * torch.log1p(squared / c2)).sum() / weight.sum().clamp_min(1e-9)
 
 
-def shared_costs(points: torch.Tensor, ref: torch.Tensor, ref_conf: torch.Tensor, level: Prepared, K: torch.Tensor,
-                 size: tuple[int, int], poses: list[torch.Tensor], cauchy: float) -> torch.Tensor:
+def shared_costs(
+    points: torch.Tensor,
+    ref: torch.Tensor,
+    ref_conf: torch.Tensor,
+    level: Prepared,
+    K: torch.Tensor,
+    size: tuple[int, int],
+    poses: list[torch.Tensor],
+    cauchy: float,
+) -> torch.Tensor:
     """The robust cost of each pose at one level, over the points that every pose keeps in view: poses that
     come from different starts can then be ranked on the same residuals."""
     found = [look_up(T, points, ref, level, K, size) for T in poses]

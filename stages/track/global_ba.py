@@ -21,15 +21,15 @@ import numpy as np
 import torch
 
 from ..common import progress
+from ..common.camera import backproject, projection_jacobian
 from ..common.frames import FrameSet
-from ..common.geometry import Intrinsics, backproject, blend_poses, invert_pose, orthonormalize, se3_exp, so3_log
+from ..common.geometry import Intrinsics, blend_poses, invert_pose, orthonormalize, se3_exp, so3_log
 
 log = logging.getLogger("dpsr")
 
 CORNER_SPACING_PX = 6  # minimum distance between tracked corners
-# Lucas-Kanade window: walking forward magnifies a patch; with 15x15 windows the tracks lagged the true image
-# motion by 0.4-2.5 % of their displacement (corridor seed 2, against the truth), with 9x9 by 0.01-0.2 %, and
-# that lag shrank the adjusted trajectory steadily.
+# Lucas-Kanade window: walking forward magnifies a patch, and large windows make the tracks lag the true image
+# motion, which shrinks the adjusted trajectory (measured: docs/track.md).
 LK_WINDOW = (9, 9)
 LK_ITERATIONS = 30
 LK_EPSILON_PX = 0.01
@@ -45,8 +45,7 @@ class GlobalBAConfig:
 
     Attributes:
         corners: corners tracked at a time; new ones are detected where tracks were lost (0: no global pass).
-        stride: every this many frames one is adjusted (the cost grows with the square of the frames adjusted;
-            on the benchmark corridors every third frame did as well as every frame).
+        stride: every this many frames one is adjusted (the cost grows with the square of the frames adjusted).
         stride_turn_deg: a frame is adjusted sooner once the camera turned this much since the last one, degrees.
         fb_threshold_px: a corner whose forward-backward Lucas-Kanade round trip misses by more ends its track, pixels.
         min_track: frames a track needs to be triangulated.
@@ -89,7 +88,7 @@ class PointTracks:
     uv: np.ndarray
     n_points: int
 
-    def subset(self, observations: np.ndarray) -> "PointTracks":
+    def subset(self, observations: np.ndarray) -> PointTracks:
         """The tracks with only the observations where ``observations`` (a boolean mask) is set, points
         renumbered and those left without an observation dropped."""
         point, frame, uv = self.point[observations], self.frame[observations], self.uv[observations]
@@ -133,7 +132,11 @@ class GlobalBAResult:
 def track_corners(frames: FrameSet, config: GlobalBAConfig) -> PointTracks:
     """Follow corners through the frames in order (Lucas-Kanade, forward-backward checked), topping them up
     to ``config.corners`` in each frame where tracks were lost."""
-    lk = dict(winSize=LK_WINDOW, maxLevel=3, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, LK_ITERATIONS, LK_EPSILON_PX))
+    lk = dict(
+        winSize=LK_WINDOW,
+        maxLevel=3,
+        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, LK_ITERATIONS, LK_EPSILON_PX),
+    )
     points, frame_ids, uvs = [], [], []
     corners = np.zeros((0, 2), np.float32)
     ids = np.zeros(0, np.int64)
@@ -145,7 +148,12 @@ def track_corners(frames: FrameSet, config: GlobalBAConfig) -> PointTracks:
             back, ok_back, _ = cv2.calcOpticalFlowPyrLK(gray, previous, moved, None, **lk)
             moved = moved[:, 0]
             round_trip = np.linalg.norm(back[:, 0] - corners, axis=1)
-            inside = (moved[:, 0] >= 0) & (moved[:, 1] >= 0) & (moved[:, 0] <= frames.width - 1) & (moved[:, 1] <= frames.height - 1)
+            inside = (
+                (moved[:, 0] >= 0)
+                & (moved[:, 1] >= 0)
+                & (moved[:, 0] <= frames.width - 1)
+                & (moved[:, 1] <= frames.height - 1)
+            )
             keep = (ok[:, 0] == 1) & (ok_back[:, 0] == 1) & (round_trip < config.fb_threshold_px) & inside
             corners, ids = moved[keep], ids[keep]
         new = _new_corners(gray, corners, config.corners - len(corners))
@@ -204,12 +212,16 @@ def _thin(tracks: PointTracks, most: int) -> PointTracks:
     """At most ``most`` observations per track, evenly spaced from its first to its last."""
     keep = np.zeros(len(tracks.point), bool)
     for start, length in tracks.spans():
-        picks = np.unique(np.round(np.linspace(0, length - 1, most)).astype(int)) if length > most else np.arange(length)
+        picks = (
+            np.unique(np.round(np.linspace(0, length - 1, most)).astype(int)) if length > most else np.arange(length)
+        )
         keep[start + picks] = True
     return tracks.subset(keep)
 
 
-def usable_tracks(c2w: np.ndarray, tracks: PointTracks, K: Intrinsics, config: GlobalBAConfig) -> tuple[PointTracks, np.ndarray]:
+def usable_tracks(
+    c2w: np.ndarray, tracks: PointTracks, K: Intrinsics, config: GlobalBAConfig
+) -> tuple[PointTracks, np.ndarray]:
     """The tracks worth adjusting and their triangulated points: long enough, with enough parallax, in front
     of every camera and within ``max_error_px`` of every observation at the given poses."""
     tracks = tracks.subset(tracks.lengths()[tracks.point] >= config.min_track)
@@ -225,20 +237,11 @@ def usable_tracks(c2w: np.ndarray, tracks: PointTracks, K: Intrinsics, config: G
     return thinned, X
 
 
-def _projection_jacobian(P: np.ndarray, K: Intrinsics) -> np.ndarray:
-    """``[n, 2, 3]``: the pixel's derivative with respect to the camera-frame point."""
-    x, y, z = P[:, 0], P[:, 1], P[:, 2]
-    d_proj = np.zeros((len(z), 2, 3))
-    d_proj[:, 0, 0], d_proj[:, 0, 2] = K.fx / z, -K.fx * x / z**2
-    d_proj[:, 1, 1], d_proj[:, 1, 2] = K.fy / z, -K.fy * y / z**2
-    return d_proj
-
-
 def _jacobians(w2c: np.ndarray, P: np.ndarray, tracks: PointTracks, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Residual Jacobians ``[n, 2, 6]`` for a left twist ``(rho, omega)`` of the observing camera's w2c, and
     ``[n, 2, 3]`` for the world point."""
     x, y, z = P[:, 0], P[:, 1], P[:, 2]
-    d_proj = _projection_jacobian(P, K)
+    d_proj = projection_jacobian(P, K)
     d_point = np.zeros((len(z), 3, 6))
     d_point[:, :, :3] = np.eye(3)
     d_point[:, 0, 4], d_point[:, 0, 5] = z, -y  # d(omega x P) / d omega = -[P]x
@@ -280,30 +283,44 @@ class _ReducedSystem:
         w, r = torch.from_numpy(weights), torch.from_numpy(residuals)
         Jc = Jc * self.free[:, None, None]
         Jp_w = Jp * w[:, None, None]
-        H_pp = torch.zeros(self.tracks.n_points, 3, 3, dtype=torch.float64).index_add_(0, point, Jp.transpose(1, 2) @ Jp_w)
-        g_p = torch.zeros(self.tracks.n_points, 3, dtype=torch.float64).index_add_(0, point, (Jp_w.transpose(1, 2) @ r[:, :, None])[..., 0])
+        H_pp = torch.zeros(self.tracks.n_points, 3, 3, dtype=torch.float64).index_add_(
+            0, point, Jp.transpose(1, 2) @ Jp_w
+        )
+        g_p = torch.zeros(self.tracks.n_points, 3, dtype=torch.float64).index_add_(
+            0, point, (Jp_w.transpose(1, 2) @ r[:, :, None])[..., 0]
+        )
         W = Jc.transpose(1, 2) @ Jp_w  # [n, 6, 3] camera-point coupling of each observation
         g_c = (Jc.transpose(1, 2) @ (w[:, None] * r)[:, :, None])[..., 0]
         # Marquardt damping of the full system, H + damping * diag(H), before the points are eliminated.
-        H_pp = H_pp + damping * torch.diag_embed(torch.diagonal(H_pp, dim1=1, dim2=2)) + 1e-9 * torch.eye(3, dtype=torch.float64)
+        H_pp = (
+            H_pp
+            + damping * torch.diag_embed(torch.diagonal(H_pp, dim1=1, dim2=2))
+            + 1e-9 * torch.eye(3, dtype=torch.float64)
+        )
         H_pp_inv = torch.linalg.inv(H_pp)
         WH = W @ H_pp_inv[point]  # [n, 6, 3]
         n, size = self.n, 6 * self.n
         blocks = torch.zeros(n * n, 36, dtype=torch.float64)
-        # The cameras' own blocks: each free observation's J_c^T w J_c; then minus W H^-1 W^T over pairs sharing a point.
+        # The cameras' own blocks: each free observation's J_c^T w J_c; then minus W H^-1 W^T over pairs sharing
+        # a point.
         own = (Jc.transpose(1, 2) @ (Jc * w[:, None, None]))[self.free]
         own = own + damping * torch.diag_embed(torch.diagonal(own, dim1=1, dim2=2))  # diag(H_cc) is the sum of these
         blocks.index_add_(0, self.own_block, own.reshape(-1, 36))
         blocks.index_add_(0, self.pair_block, -(WH[self.first] @ W[self.second].transpose(1, 2)).reshape(-1, 36))
         S = blocks.reshape(n, n, 6, 6).permute(0, 2, 1, 3).reshape(size, size)
         reduced = g_c - (WH @ g_p[point][:, :, None])[..., 0]
-        g = torch.zeros(n, 6, dtype=torch.float64).index_add_(0, self.cameras[self.free], reduced[self.free]).reshape(-1)
+        g = (
+            torch.zeros(n, 6, dtype=torch.float64)
+            .index_add_(0, self.cameras[self.free], reduced[self.free])
+            .reshape(-1)
+        )
         S = S + 1e-9 * torch.eye(size, dtype=torch.float64)
         d_cam = -torch.linalg.solve(S, g)
         per_observation = torch.zeros(len(point), 6, dtype=torch.float64)
         per_observation[self.free] = d_cam.reshape(-1, 6)[self.cameras[self.free]]
         coupled = torch.zeros(self.tracks.n_points, 3, dtype=torch.float64).index_add_(
-            0, point, (W.transpose(1, 2) @ per_observation[:, :, None])[..., 0])
+            0, point, (W.transpose(1, 2) @ per_observation[:, :, None])[..., 0]
+        )
         d_point = -(H_pp_inv @ (g_p + coupled)[:, :, None])[..., 0]
         return d_cam.reshape(-1, 6).numpy(), d_point.numpy()
 
@@ -330,10 +347,12 @@ def _refine_points(w2c, X, tracks, K, scale, active, cost, r, P, steps: int = PO
     point = torch.from_numpy(tracks.point)
     for _ in range(steps):
         w = torch.from_numpy(active / (1.0 + (r**2).sum(1) / scale**2))
-        Jp = torch.from_numpy(_projection_jacobian(P, K) @ w2c[tracks.frame, :3, :3])
+        Jp = torch.from_numpy(projection_jacobian(P, K) @ w2c[tracks.frame, :3, :3])
         Jp_w = Jp * w[:, None, None]
         H = torch.zeros(tracks.n_points, 3, 3, dtype=torch.float64).index_add_(0, point, Jp.transpose(1, 2) @ Jp_w)
-        g = torch.zeros(tracks.n_points, 3, dtype=torch.float64).index_add_(0, point, (Jp_w.transpose(1, 2) @ torch.from_numpy(r)[:, :, None])[..., 0])
+        g = torch.zeros(tracks.n_points, 3, dtype=torch.float64).index_add_(
+            0, point, (Jp_w.transpose(1, 2) @ torch.from_numpy(r)[:, :, None])[..., 0]
+        )
         step = -torch.linalg.solve(H + 1e-9 * torch.eye(3, dtype=torch.float64), g).numpy()
         trial_cost, P_trial, r_trial = _robust_cost(w2c, X + step, tracks, K, scale, active)
         if not trial_cost < cost:
@@ -342,8 +361,9 @@ def _refine_points(w2c, X, tracks, K, scale, active, cost, r, P, steps: int = PO
     return X, cost, P, r
 
 
-def bundle_adjust(c2w: np.ndarray, X: np.ndarray, tracks: PointTracks, K: Intrinsics, config: GlobalBAConfig,
-                  adjusted: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+def bundle_adjust(
+    c2w: np.ndarray, X: np.ndarray, tracks: PointTracks, K: Intrinsics, config: GlobalBAConfig, adjusted: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, int]:
     """Levenberg-Marquardt on poses (those where ``adjusted``) and points; returns c2w, points, iterations."""
     w2c = invert_pose(c2w)
     slot = np.full(len(c2w), -1)
@@ -372,7 +392,9 @@ def bundle_adjust(c2w: np.ndarray, X: np.ndarray, tracks: PointTracks, K: Intrin
                 cost, P, r = _robust_cost(w2c, X, tracks, K, scale, active)
                 continue
             if trial_cost < cost:
-                X_trial, trial_cost, P_trial, r_trial = _refine_points(trial, X_trial, tracks, K, scale, active, trial_cost, r_trial, P_trial)
+                X_trial, trial_cost, P_trial, r_trial = _refine_points(
+                    trial, X_trial, tracks, K, scale, active, trial_cost, r_trial, P_trial
+                )
                 gain = (cost - trial_cost) / max(cost, 1e-12)
                 w2c, X, cost, P, r = trial, X_trial, trial_cost, P_trial, r_trial
                 damping = max(damping / 3, MIN_DAMPING)  # /10 oscillates: the next step fails and costs a solve
@@ -380,8 +402,13 @@ def bundle_adjust(c2w: np.ndarray, X: np.ndarray, tracks: PointTracks, K: Intrin
                 break
             damping *= 10
         if log.isEnabledFor(logging.DEBUG):
-            log.debug("global bundle adjustment iteration %d: cost %.6g, damping %.0e, %d points left out", done, cost, damping,
-                      int(tracks.n_points - len(np.unique(tracks.point[active > 0]))))
+            log.debug(
+                "global bundle adjustment iteration %d: cost %.6g, damping %.0e, %d points left out",
+                done,
+                cost,
+                damping,
+                int(tracks.n_points - len(np.unique(tracks.point[active > 0]))),
+            )
         if not improved or gain < config.tolerance:
             break
     return orthonormalize(invert_pose(w2c)), X, done
@@ -404,8 +431,15 @@ def _follow(c2w_before: np.ndarray, c2w_after: np.ndarray, moved: np.ndarray) ->
     return out
 
 
-def _depth_ratio(c2w_before: np.ndarray, c2w_after: np.ndarray, X_before: np.ndarray, X_after: np.ndarray,
-                 tracks: PointTracks, K: Intrinsics, n: int) -> np.ndarray:
+def _depth_ratio(
+    c2w_before: np.ndarray,
+    c2w_after: np.ndarray,
+    X_before: np.ndarray,
+    X_after: np.ndarray,
+    tracks: PointTracks,
+    K: Intrinsics,
+    n: int,
+) -> np.ndarray:
     z_before = reprojection(invert_pose(c2w_before), X_before, tracks, K)[0][:, 2]
     z_after = reprojection(invert_pose(c2w_after), X_after, tracks, K)[0][:, 2]
     ratio = np.full(n, np.nan)
@@ -453,7 +487,11 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
     gauge = np.nonzero(adjusted)[0][:GAUGE_FRAMES]
     adjusted[gauge] = False
     if tracks.n_points < 20 or not adjusted.any():
-        log.info("global bundle adjustment skipped: %d usable point tracks, %d frames with enough of them", tracks.n_points, adjusted.sum())
+        log.info(
+            "global bundle adjustment skipped: %d usable point tracks, %d frames with enough of them",
+            tracks.n_points,
+            adjusted.sum(),
+        )
         return None
     before = float(np.median(np.linalg.norm(reprojection(invert_pose(c2w), X, tracks, K)[1], axis=1)))
     moved = adjusted.copy()
@@ -462,6 +500,14 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
     after = float(np.median(np.linalg.norm(reprojection(invert_pose(c2w_after), X_after, tracks, K)[1], axis=1)))
     c2w_after = _follow(c2w, c2w_after, moved)
     ratio = _depth_ratio(c2w, c2w_after, X, X_after, tracks, K, n)
-    log.info("global bundle adjustment: %d points, %d observations in %d frames, %d iterations, median error %.3f -> %.3f px",
-             tracks.n_points, len(tracks.point), int(moved.sum()), iterations, before, after)
+    log.info(
+        "global bundle adjustment: %d points, %d observations in %d frames, %d iterations, median error %.3f -> %.3f "
+        "px",
+        tracks.n_points,
+        len(tracks.point),
+        int(moved.sum()),
+        iterations,
+        before,
+        after,
+    )
     return GlobalBAResult(c2w_after, ratio, observations, tracks.n_points, iterations, before, after)

@@ -2,44 +2,21 @@
 
 For each new frame b (previous frame a, last keyframe k):
 
-1. Points of a (gradient-rich, with a confident aligned depth) are aligned into b from the constant-velocity
-   guess, twice: coarse to fine, and at the two finer levels only (the coarse level can pull a good start into
-   a wrong basin, as on a brick wall in a turn). A turn that speeds up leaves the velocity guess a degree or
-   more behind, outside the fine levels' basin on such a texture, so the velocity changed once more by its last
-   change (constant acceleration) is solved at the finer levels too. Unless the best converged cleanly, the
-   identity is tried as well. Solved poses and starts are ranked by their finest-level cost on the points
-   all of them keep in view; a start that ranks first is solved at the finest level alone.
-2. The pose is refined at the two finer levels against a local map: a's points and the last
-   ``map_keyframes`` keyframes' points, moved into a's camera by their tracked poses, in one solve. The
-   keyframes add longer baselines and other frames' depth priors, which cuts drift; the refinement is kept
-   when it converges with at least 80 % of the pair's inlier share.
-3. b's depth prior is brought to the trajectory's scale: a robust fit ``inv = alpha * prior + beta`` against
-   the inverse depths that a's points predict in b (the shift only for affine-invariant network priors,
-   ``fit_shift``). Only a's points: the keyframes' points, seen from farther, carry the prior's depth-dependent
-   error into the fit and made the scale drift faster in the benchmark.
-   Shape gate: a wrong two-view pose in the depth stage (in fast turns) leaves a confident prior of the wrong
-   shape, flattened or even inverted, and a scale fitted to it makes the trajectory's scale jump. So the fit
-   also measures the robust slope of log(aligned prior) against log(predicted inverse depth); when it is
-   below ``shape_gate`` (1 for a prior of the map's shape) and the pair converged, b does not use its prior:
-   it carries a's points on, moved by the tracked pose, with b's features at their projections
-   (``prior_carried``). Only low slopes: a steep one came, in the benchmark, from a wrong pose, with b's
-   prior right. Only converged pairs, for the same reason: a wrong pose makes a right prior look wrong.
-4. At each new keyframe, a windowed bundle adjustment (:mod:`.window`) refines the last ``window.keyframes``
-   keyframes' poses, depth scales and the prior's shape jointly, the oldest ``window.fixed`` poses held
-   fixed. Each adjusted keyframe's points keep the adjusted depths, and the frames tracked between two
-   keyframes take a blend of the two keyframes' corrections, by where they lie between them: moved rigidly
-   with the earlier keyframe, they left a step of up to 1.5x the others into the next one, and the velocity
-   guess after it inherited that step. Each window's shape exponent, times the exponent the newest
-   keyframe's prior was raised to, estimates the prior's depth compression: every later frame's prior is
-   raised to the median of those estimates (``inv = alpha * prior ** exponent + beta``), so the scale fit no
-   longer inherits the compression.
-5. Failure detection: a pair whose cost did not drop, whose inlier share is below ``min_inliers``, or whose
-   translation or rotation jumps beyond ``jump_factor`` times the recent median (plus a margin) is flagged
-   ``converged = False``; its pose then falls back to constant velocity.
+1. a's confident, gradient-rich points are aligned into b by LM from several starts (constant velocity, coarse
+   to fine and at the finer levels only; constant acceleration; the identity), ranked by their finest-level
+   cost on the points all of them keep in view.
+2. The pose is refined against a local map: a's points and the last ``map_keyframes`` keyframes' points.
+3. b's depth prior is fitted to the scale a's points predict (``inv = alpha * prior ** exponent + beta``).
+   A prior whose shape disagrees with the map (log-log slope below ``shape_gate``) is not used: a's points
+   are carried on instead (``prior_carried``).
+4. At each new keyframe a windowed bundle adjustment (:mod:`.window`) refines the recent keyframes' poses,
+   depth scales and the prior's shape; the frames between keyframes take a blend of their corrections.
+5. A pair whose cost did not drop, with too few inliers, or whose motion jumps is flagged and falls back to
+   constant velocity; frames without usable depth are solved for rotation alone (rotation-only), and frames
+   that cannot be aligned at all are relocalised against recent keyframes or marked lost.
 
-Keyframe rule: b becomes a keyframe when fewer than ``keyframe_overlap`` of the last keyframe's points still
-project into b, or the baseline exceeds ``keyframe_baseline`` x the keyframe's median depth, or the rotation
-exceeds ``keyframe_rotation_deg``.
+Keyframes: when fewer than ``keyframe_overlap`` of k's points project into b, or the baseline or rotation
+from k is too large. Why each step is as it is, with the measurements: docs/track.md.
 """
 
 from __future__ import annotations
@@ -53,8 +30,16 @@ import numpy as np
 import torch
 
 from ..common import progress
+from ..common.camera import backproject, project
 from ..common.frames import FrameSet
-from ..common.geometry import backproject, blend_poses, invert_pose, motion, orthonormalize, pixel_centres, project, transform_points
+from ..common.geometry import (
+    blend_poses,
+    invert_pose,
+    motion,
+    orthonormalize,
+    pixel_centres,
+    transform_points,
+)
 from ..common.matching import OrbMatcher, best_rotation, homography_inliers
 from .fba import AlignResult, LMConfig, Prepared, align, prepare, sample, select_points, shared_costs
 from .features import Level
@@ -127,8 +112,13 @@ def _as_pose(T: torch.Tensor) -> np.ndarray:
     return orthonormalize(T.double().numpy())
 
 
-def motion_jumps(T_ab: np.ndarray, recent: list[tuple[float, float]], median_depth: float, config: FBAConfig,
-                 rotation_only: bool = False) -> bool:
+def motion_jumps(
+    T_ab: np.ndarray,
+    recent: list[tuple[float, float]],
+    median_depth: float,
+    config: FBAConfig,
+    rotation_only: bool = False,
+) -> bool:
     """Whether a pair's motion (translation, or rotation in degrees) jumps far beyond the median of the
     ``recent`` good pairs' motions; the margins keep a start from rest from being flagged. A rotation-only
     pair is tested on its rotation alone."""
@@ -266,16 +256,34 @@ class Tracker:
         """Frame k's features and confidences at pixels ``uv``, per level: an anchor's reference values."""
         uvt = torch.tensor(uv, dtype=torch.float32)
         levels = self.levels(k)
-        return ([sample(l.features[0], uvt, *self.size) for l in levels],
-                [sample(l.confidence[0], uvt, *self.size)[:, 0] for l in levels])
+        return (
+            [sample(level.features[0], uvt, *self.size) for level in levels],
+            [sample(level.confidence[0], uvt, *self.size)[:, 0] for level in levels],
+        )
 
     def _align(self, anchor: _Anchor, target: int, T0: np.ndarray, lm: LMConfig) -> AlignResult:
         with torch.no_grad():
-            return align(anchor.points, anchor.refs, anchor.confs, self.prepared(target), self.K, self.size,
-                         torch.tensor(T0, dtype=torch.float32), lm, rotation_only=not anchor.has_depth)
+            return align(
+                anchor.points,
+                anchor.refs,
+                anchor.confs,
+                self.prepared(target),
+                self.K,
+                self.size,
+                torch.tensor(T0, dtype=torch.float32),
+                lm,
+                rotation_only=not anchor.has_depth,
+            )
 
-    def _solve_pair(self, anchor: _Anchor, b: int, velocity: np.ndarray, lm: LMConfig, fine_only: LMConfig,
-                    accelerated: np.ndarray | None = None) -> AlignResult:
+    def _solve_pair(
+        self,
+        anchor: _Anchor,
+        b: int,
+        velocity: np.ndarray,
+        lm: LMConfig,
+        fine_only: LMConfig,
+        accelerated: np.ndarray | None = None,
+    ) -> AlignResult:
         """Align the anchor's points into frame b from several starts and keep the best pose seen.
 
         The constant-velocity guess is solved both coarse to fine and at the finer levels only: on a repetitive
@@ -332,14 +340,24 @@ class Tracker:
         if anchor.has_depth:
             alpha, beta = self._scale[anchor.index]
             inv = alpha * self.shaped_prior(anchor.index) + beta
-            r, c = np.clip(p_a[:, 1].astype(int), 0, self.frames.height - 1), np.clip(p_a[:, 0].astype(int), 0, self.frames.width - 1)
+            r, c = (
+                np.clip(p_a[:, 1].astype(int), 0, self.frames.height - 1),
+                np.clip(p_a[:, 0].astype(int), 0, self.frames.width - 1),
+            )
             usable = (self.conf[anchor.index][r, c] > self.config.min_confidence) & (inv[r, c] > 1e-6)
             if usable.sum() >= 20:
                 points = backproject(p_a[usable], 1.0 / inv[r, c][usable], self.frames.intrinsics)
                 Kcv = K.copy()
                 Kcv[:2, 2] -= 0.5  # OpenCV: pixel centres at integers
-                ok, rvec, tvec, inliers = cv2.solvePnPRansac(points, p_b[usable] - 0.5, Kcv, None, reprojectionError=2.0,
-                                                             iterationsCount=200, flags=cv2.SOLVEPNP_EPNP)
+                ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+                    points,
+                    p_b[usable] - 0.5,
+                    Kcv,
+                    None,
+                    reprojectionError=2.0,
+                    iterationsCount=200,
+                    flags=cv2.SOLVEPNP_EPNP,
+                )
                 if ok and inliers is not None and len(inliers) >= 20 and np.isfinite(tvec).all():
                     kept = inliers[:, 0]
                     rvec, tvec = cv2.solvePnPRefineLM(points[kept], p_b[usable][kept] - 0.5, Kcv, None, rvec, tvec)
@@ -356,8 +374,16 @@ class Tracker:
     def _shared_costs(self, anchor: _Anchor, b: int, poses: list[torch.Tensor]) -> np.ndarray:
         """Finest-level costs of the anchor's points in b at each pose, over the points every pose keeps in view."""
         with torch.no_grad():
-            return shared_costs(anchor.points, anchor.refs[-1], anchor.confs[-1], self.prepared(b)[-1], self.K, self.size,
-                                poses, self.config.lm.cauchy).numpy()
+            return shared_costs(
+                anchor.points,
+                anchor.refs[-1],
+                anchor.confs[-1],
+                self.prepared(b)[-1],
+                self.K,
+                self.size,
+                poses,
+                self.config.lm.cauchy,
+            ).numpy()
 
     def _pixels_apart(self, A: np.ndarray, B: np.ndarray, depth: float) -> float:
         """About how far apart (pixels) two relative poses put a point at ``depth``: rotation plus translation."""
@@ -371,9 +397,15 @@ class Tracker:
         """The anchors' points, expressed in frame a's camera, as one anchor: aligning it into b constrains
         b's pose by several baselines and several depth priors at once."""
         to_a = invert_pose(c2w[a])
-        points = torch.cat([torch.tensor(transform_points(to_a @ c2w[x.index], x.points.double().numpy()), dtype=torch.float32) for x in anchors])
+        points = torch.cat(
+            [
+                torch.tensor(transform_points(to_a @ c2w[x.index], x.points.double().numpy()), dtype=torch.float32)
+                for x in anchors
+            ]
+        )
         return _Anchor(
-            a, points,
+            a,
+            points,
             [torch.cat(level) for level in zip(*(x.refs for x in anchors))],
             [torch.cat(level) for level in zip(*(x.confs for x in anchors))],
             float(points[:, 2].median()),
@@ -423,7 +455,11 @@ class Tracker:
             best = None
             if prev is not None:
                 # Constant acceleration: the velocity changed once more by its last change (two good pairs needed).
-                accelerated = velocity @ velocity @ invert_pose(relative[a - 1]) if a >= 2 and state[a] == state[a - 1] == TRACKED else None
+                accelerated = (
+                    velocity @ velocity @ invert_pose(relative[a - 1])
+                    if a >= 2 and state[a] == state[a - 1] == TRACKED
+                    else None
+                )
                 best = self._solve_pair(prev, b, guess, lm, fine_only, accelerated)
                 T_ab = _as_pose(best.T)
                 ok = self._good(best) and not motion_jumps(T_ab, steps, median_depth, cfg, not prev.has_depth)
@@ -467,34 +503,63 @@ class Tracker:
             moved_on = self._carried(prev, relative[b], b) if gated else None
             carried[b] = moved_on is not None
             prev = moved_on if moved_on is not None else self.anchor_or_bearings(b, scale[b], median_depth)
-            if prev is not None and prev.has_depth and state[b] == TRACKED and (not keys or self._new_keyframe(keys[-1], c2w[keys[-1].index], c2w[b])):
+            if (
+                prev is not None
+                and prev.has_depth
+                and state[b] == TRACKED
+                and (not keys or self._new_keyframe(keys[-1], c2w[keys[-1].index], c2w[b]))
+            ):
                 keys.append(prev)
                 keyframe[b] = True
                 median_depth = prev.median_depth
-                keys = keys[-max(cfg.map_keyframes, 1, RELOCALISE_KEYFRAMES):]
+                keys = keys[-max(cfg.map_keyframes, 1, RELOCALISE_KEYFRAMES) :]
                 if cfg.window.keyframes:
                     window = self._adjust(window, prev, b, c2w)
                     first = max(window[0][1].index, 1)  # frames before the window did not move
-                    relative[first:b + 1] = np.linalg.inv(c2w[first:b + 1]) @ c2w[first - 1:b]
+                    relative[first : b + 1] = np.linalg.inv(c2w[first : b + 1]) @ c2w[first - 1 : b]
             self._forget({b})  # anchors keep their own samples; only b's maps are needed next
-        return TrackResult(c2w, relative, converged, cost, iters, inliers, scale, exponent, slope, carried, keyframe, state)
+        return TrackResult(
+            c2w, relative, converged, cost, iters, inliers, scale, exponent, slope, carried, keyframe, state
+        )
 
-    def _refine_on_map(self, prev: _Anchor, keys: list[_Anchor], c2w: np.ndarray, b: int, T_ab: np.ndarray,
-                       best: AlignResult, steps: list[tuple[float, float]], fine_only: LMConfig) -> np.ndarray:
+    def _refine_on_map(
+        self,
+        prev: _Anchor,
+        keys: list[_Anchor],
+        c2w: np.ndarray,
+        b: int,
+        T_ab: np.ndarray,
+        best: AlignResult,
+        steps: list[tuple[float, float]],
+        fine_only: LMConfig,
+    ) -> np.ndarray:
         """The pair's pose refined against the local map (a's points and the recent keyframes', at the two finer
         levels), where that converges with at least 80 % of the pair's inlier share."""
         cfg = self.config
-        others = [k for k in keys[-cfg.map_keyframes:] if k.index != prev.index] if cfg.map_keyframes else []
+        others = [k for k in keys[-cfg.map_keyframes :] if k.index != prev.index] if cfg.map_keyframes else []
         if not others:
             return T_ab
         refined = self._align(self._local_map([prev] + others, c2w, prev.index), b, T_ab, fine_only)
         T_ref = _as_pose(refined.T)
-        if self._good(refined) and refined.inlier_ratio >= 0.8 * best.inlier_ratio and not motion_jumps(T_ref, steps, prev.median_depth, cfg):
+        if (
+            self._good(refined)
+            and refined.inlier_ratio >= 0.8 * best.inlier_ratio
+            and not motion_jumps(T_ref, steps, prev.median_depth, cfg)
+        ):
             return T_ref
         return T_ab
 
-    def _locate_on_keyframe(self, keys: list[_Anchor], c2w: np.ndarray, a: int, b: int, T_ab: np.ndarray,
-                            steps: list[tuple[float, float]], median_depth: float, fine_only: LMConfig) -> tuple[_Anchor, np.ndarray] | None:
+    def _locate_on_keyframe(
+        self,
+        keys: list[_Anchor],
+        c2w: np.ndarray,
+        a: int,
+        b: int,
+        T_ab: np.ndarray,
+        steps: list[tuple[float, float]],
+        median_depth: float,
+        fine_only: LMConfig,
+    ) -> tuple[_Anchor, np.ndarray] | None:
         """A frame posed by its rotation alone, tracked with depth against the newest keyframe that it sees
         (its translation then comes from the keyframe's points); ``None`` where that does not converge."""
         if not keys:
@@ -505,12 +570,17 @@ class Tracker:
             return None
         found = self._align(key, b, T_kb, fine_only)
         T = _as_pose(found.T)
-        if self._good(found) and found.inlier_ratio >= self.config.min_inliers and not self._jumped_from(T, T_kb, median_depth):
+        if (
+            self._good(found)
+            and found.inlier_ratio >= self.config.min_inliers
+            and not self._jumped_from(T, T_kb, median_depth)
+        ):
             return key, T
         return None
 
-    def _relocalise(self, keys: list[_Anchor], c2w: np.ndarray, a: int, b: int, guess: np.ndarray,
-                    lm: LMConfig) -> tuple[_Anchor, np.ndarray] | None:
+    def _relocalise(
+        self, keys: list[_Anchor], c2w: np.ndarray, a: int, b: int, guess: np.ndarray, lm: LMConfig
+    ) -> tuple[_Anchor, np.ndarray] | None:
         """After a failed pair: the recent keyframes, newest first, aligned into b from the motion model's pose
         and from ORB matches; the first that converges locates b."""
         predicted = invert_pose(c2w[a] @ invert_pose(guess))  # b's world-to-camera
@@ -528,15 +598,25 @@ class Tracker:
         moved, turned = motion(T @ invert_pose(start))
         return turned > self.config.jump_rotation_deg or moved > 0.1 * median_depth
 
-    def _adjust(self, window: list[tuple[_Anchor, WindowFrame]], anchor: _Anchor, b: int, c2w: np.ndarray) -> list[tuple[_Anchor, WindowFrame]]:
+    def _adjust(
+        self, window: list[tuple[_Anchor, WindowFrame]], anchor: _Anchor, b: int, c2w: np.ndarray
+    ) -> list[tuple[_Anchor, WindowFrame]]:
         """Add keyframe b to the window and bundle-adjust it. Each adjusted keyframe moves by its correction and
         its anchor takes the adjusted depths; each frame between two keyframes moves by a blend of their
         corrections, by its place between them. The window's shape exponent updates the prior's exponent (the
         median of all windows' estimates: a fast turn's window can be far off)."""
         cfg = self.config.window
         z = anchor.points[:, 2]
-        frame = WindowFrame(b, invert_pose(c2w[b]), anchor.points / z[:, None], -torch.log(z), anchor.refs, anchor.confs, self.prepared(b))
-        window = (window + [(anchor, frame)])[-cfg.keyframes:]
+        frame = WindowFrame(
+            b,
+            invert_pose(c2w[b]),
+            anchor.points / z[:, None],
+            -torch.log(z),
+            anchor.refs,
+            anchor.confs,
+            self.prepared(b),
+        )
+        window = (window + [(anchor, frame)])[-cfg.keyframes :]
         frames = [f for _, f in window]
         before = [invert_pose(f.w2c) for f in frames]
         if len(frames) <= cfg.fixed:
@@ -562,7 +642,13 @@ class Tracker:
         """The anchor's points moved by ``T``: pixels, z-depth, and whether each lands in front, in the image."""
         uv, z = project(transform_points(T, anchor.points.double().numpy()), self.frames.intrinsics)
         with np.errstate(invalid="ignore"):
-            inside = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < self.frames.width) & (uv[:, 1] >= 0) & (uv[:, 1] < self.frames.height)
+            inside = (
+                (z > 1e-6)
+                & (uv[:, 0] >= 0)
+                & (uv[:, 0] < self.frames.width)
+                & (uv[:, 1] >= 0)
+                & (uv[:, 1] < self.frames.height)
+            )
         return uv, z, inside
 
     def _carried(self, anchor: _Anchor, T_ab: np.ndarray, b: int) -> _Anchor | None:

@@ -21,12 +21,13 @@ import torch
 import torch.nn.functional as F
 
 from ..common import progress
+from ..common.camera import backproject, project
 from ..common.datasets import load_ground_truth
 from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
-from ..common.geometry import backproject, invert_pose, pixel_centres
+from ..common.geometry import invert_pose, pixel_centres
 from ..common.lie_torch import se3_exp
-from .fba import LMConfig, align, prepare, project, sample, select_points
+from .fba import LMConfig, align, prepare, sample, select_points
 from .features import UNetFeatures
 
 log = logging.getLogger("dpsr")
@@ -80,8 +81,15 @@ def _sources(config: TrainConfig, data: list[Path], work: Path) -> list[PairSour
         for kind in config.scenes:
             for _ in range(config.scenes_per_kind):
                 seed += 1
-                cfg = SynthConfig(scene=kind, frames=config.frames, width=config.width, height=config.height, seed=seed,
-                                  distance=config.frames * config.step_m, exposure_drift=0.1)
+                cfg = SynthConfig(
+                    scene=kind,
+                    frames=config.frames,
+                    width=config.width,
+                    height=config.height,
+                    seed=seed,
+                    distance=config.frames * config.step_m,
+                    exposure_drift=0.1,
+                )
                 folders.append(synth(cfg, work / f"{kind}_{seed}"))
     sources = []
     for folder in folders:
@@ -128,10 +136,10 @@ def make_pair(source: PairSource, rng: np.random.Generator, config: TrainConfig,
 def align_pair(features, images, uv, points, T0, K, size, lm: LMConfig, differentiable: bool = False):
     """Run FBA on one pair with the given feature extractor."""
     levels = features(images)
-    la = [type(l)(l.features[:1], l.confidence[:1], l.stride) for l in levels]
-    lb = [type(l)(l.features[1:], l.confidence[1:], l.stride) for l in levels]
-    refs = [sample(l.features[0], uv, *size) for l in la]
-    confs = [sample(l.confidence[0], uv, *size)[:, 0] for l in la]
+    la = [type(level)(level.features[:1], level.confidence[:1], level.stride) for level in levels]
+    lb = [type(level)(level.features[1:], level.confidence[1:], level.stride) for level in levels]
+    refs = [sample(level.features[0], uv, *size) for level in la]
+    confs = [sample(level.confidence[0], uv, *size)[:, 0] for level in la]
     return align(points, refs, confs, prepare(lb), K, size, T0, lm, differentiable=differentiable)
 
 
@@ -158,8 +166,12 @@ def train(config: TrainConfig, out: Path, data: list[Path] | None = None) -> Pat
             source = sources[int(rng.integers(len(sources)))]
             images, uv, points, T_true, T0, K = make_pair(source, rng, config)
             result = align_pair(model, images, uv, points, T0, K, size, lm, differentiable=True)
-            losses = [F.huber_loss(reprojection_error(T, T_true, points, K).clamp(max=30.0), torch.zeros(len(points)), delta=1.0)
-                      for T in result.per_level]
+            losses = [
+                F.huber_loss(
+                    reprojection_error(T, T_true, points, K).clamp(max=30.0), torch.zeros(len(points)), delta=1.0
+                )
+                for T in result.per_level
+            ]
             loss = sum(losses) / len(losses)
             if not torch.isfinite(loss):
                 continue  # a singular unrolled step; skip the pair
@@ -174,7 +186,11 @@ def train(config: TrainConfig, out: Path, data: list[Path] | None = None) -> Pat
         wall = time.perf_counter() - start
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"train_config": _plain(asdict(config)), "wall_s": wall, "final_loss": float(np.mean(running[-100:])) if running else None}
+    meta = {
+        "train_config": _plain(asdict(config)),
+        "wall_s": wall,
+        "final_loss": float(np.mean(running[-100:])) if running else None,
+    }
     torch.save({"model": model.state_dict(), "config": {}, "meta": meta}, out)
     log.info("saved %s (sha256 %s) after %.0f s", out, hashlib.sha256(out.read_bytes()).hexdigest(), wall)
     return out
@@ -192,5 +208,3 @@ def success_rate(features, pairs, lm: LMConfig, size: tuple[int, int], threshold
             result = align_pair(features, images, uv, points, T0, K, size, lm)
             hits += float(reprojection_error(result.T, T_true, points, K).median()) < threshold_px
     return hits / len(pairs)
-
-

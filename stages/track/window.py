@@ -2,8 +2,7 @@
 
 Frame-to-frame tracking gives every new frame's points the depth of its own prior, brought to the
 trajectory's scale by one fitted factor. A multi-view prior compresses depth (its optical flow is smoothed:
-far too near, near too far; on the benchmark corridors the log parallax of DIS flow against the truth has a
-slope of 0.90). The one fitted factor then passes the compression into the next frame's scale, link after
+far too near, near too far). The one fitted factor then passes the compression into the next frame's scale, link after
 link, and the trajectory shrinks. Here each window keyframe's points, back-projected with log inverse depth
 ``eta`` (``P = ray * exp(-eta)``), are aligned into every other window keyframe, and the free keyframes'
 poses, one log-scale offset ``a_k`` per keyframe and one exponent ``gamma`` shared by the window minimise the
@@ -34,9 +33,10 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from ..common.camera import project, projection_jacobian
 from ..common.geometry import invert_pose, motion, orthonormalize
 from ..common.lie_torch import hat, se3_exp
-from .fba import Prepared, feature_gradients, in_view, normal_equations, pose_jacobian, project, projection_jacobian, sample
+from .fba import Prepared, feature_gradients, in_view, normal_equations, pose_jacobian, sample
 
 
 @dataclass
@@ -136,8 +136,16 @@ class _Observation:
         return (self.factors.J_uv @ self.factors.X_eta[..., None])[..., 0]
 
 
-def _observe(window: list[WindowFrame], hosts: list[int], t: int, T: list[torch.Tensor], eta: list[torch.Tensor],
-             level: int, K: torch.Tensor, size: tuple[int, int]) -> _Observation:
+def _observe(
+    window: list[WindowFrame],
+    hosts: list[int],
+    t: int,
+    T: list[torch.Tensor],
+    eta: list[torch.Tensor],
+    level: int,
+    K: torch.Tensor,
+    size: tuple[int, int],
+) -> _Observation:
     """Residuals (and, on demand, Jacobians) of the ``hosts``' points (log inverse depths ``eta[h]``) seen in
     keyframe ``t`` at one feature level, for world-to-camera poses ``T``; one lookup in t's maps for all hosts."""
     target = window[t]
@@ -172,8 +180,9 @@ def _cost(observations: list[_Observation], c2: float, masks: list[torch.Tensor]
     return total / max(weight, 1e-9)
 
 
-def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, int], config: WindowConfig,
-                  median_depths: list[float]) -> tuple[bool, float]:
+def bundle_adjust(
+    window: list[WindowFrame], K: torch.Tensor, size: tuple[int, int], config: WindowConfig, median_depths: list[float]
+) -> tuple[bool, float]:
     """Adjust the free keyframes' poses and every keyframe's depth scale and shape in place.
 
     ``median_depths`` (per keyframe, scene units) size the largest correction accepted; a rejected adjustment
@@ -199,8 +208,12 @@ def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, i
 
     def evaluate(T_, a, g, level):
         eta = depths(a, g)
-        return [_observe(window, [h for h in range(n_frames) if h != t and (h in slot or t in slot)], t, T_, eta, level, K, size)
-                for t in range(n_frames)]
+        return [
+            _observe(
+                window, [h for h in range(n_frames) if h != t and (h in slot or t in slot)], t, T_, eta, level, K, size
+            )
+            for t in range(n_frames)
+        ]
 
     def total_cost(obs, a, g, masks):
         pulls = config.scale_prior * float(((a - start) ** 2).mean()) + config.exponent_prior * float((g - 1) ** 2)
@@ -225,7 +238,7 @@ def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, i
             delta = -torch.linalg.solve(damped, g_vec)
             T_new = list(T)
             for k, i in slot.items():
-                T_new[k] = se3_exp(delta[i:i + 6]) @ T[k]
+                T_new[k] = se3_exp(delta[i : i + 6]) @ T[k]
             offsets_new, gamma_new = offsets + delta[scales], gamma + delta[n - 1]
             obs_new = evaluate(T_new, offsets_new, gamma_new, level)
             # Compare on the observations valid in both states, as the pair solver does.
@@ -242,15 +255,18 @@ def bundle_adjust(window: list[WindowFrame], K: torch.Tensor, size: tuple[int, i
                 if lam > 1e4:
                     break
     poses = [orthonormalize(T[k].numpy()) if k in slot else f.w2c for k, f in enumerate(window)]
-    if stepped and any(_too_far(pose @ invert_pose(f.w2c), depth, config) for pose, f, depth in zip(poses, window, median_depths)):
+    if stepped and any(
+        _too_far(pose @ invert_pose(f.w2c), depth, config) for pose, f, depth in zip(poses, window, median_depths)
+    ):
         return False, float(gamma)
     for f, pose, eta in zip(window, poses, depths(offsets, gamma)):
         f.w2c, f.eta = pose, eta
     return stepped, float(gamma)
 
 
-def _normal_equations(obs: list[_Observation], n: int, n_pose: int, slot: dict[int, int], centred: list[torch.Tensor],
-                      c2: float) -> tuple[torch.Tensor, torch.Tensor]:
+def _normal_equations(
+    obs: list[_Observation], n: int, n_pose: int, slot: dict[int, int], centred: list[torch.Tensor], c2: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The data terms' ``H [n, n]`` and ``g [n]`` (poses of the free keyframes at ``slot``, then one log-scale
     offset per keyframe from ``n_pose``, then the exponent), with Cauchy weights, normalised by the total weight.
 
@@ -264,17 +280,21 @@ def _normal_equations(obs: list[_Observation], n: int, n_pose: int, slot: dict[i
         f = o.factors
         X = torch.zeros(len(o.r), 2, n, dtype=torch.float64)
         if o.target in slot:
-            X[..., slot[o.target]:slot[o.target] + 6] = f.X_t
+            X[..., slot[o.target] : slot[o.target] + 6] = f.X_t
         for h, first, end in o.hosts:
             rows = slice(first, end)
             if h in slot:
-                X[rows, :, slot[h]:slot[h] + 6] = f.X_h[rows]
+                X[rows, :, slot[h] : slot[h] + 6] = f.X_h[rows]
             X[rows, :, n_pose + h] = f.X_eta[rows]
             X[rows, :, n - 1] = f.X_eta[rows].double() * centred[h][:, None]
         pixel_jacobians.append(X)
     weights = torch.cat([o.w / (1 + o.s / c2) for o in obs]).double() / norm
-    return normal_equations(weights, torch.cat([o.r for o in obs]).double(), torch.cat([o.factors.J_uv for o in obs]).double(),
-                            torch.cat(pixel_jacobians))
+    return normal_equations(
+        weights,
+        torch.cat([o.r for o in obs]).double(),
+        torch.cat([o.factors.J_uv for o in obs]).double(),
+        torch.cat(pixel_jacobians),
+    )
 
 
 def _too_far(correction: np.ndarray, median_depth: float, config: WindowConfig) -> bool:

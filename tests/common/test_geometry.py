@@ -3,10 +3,10 @@ import numpy as np
 import pycolmap
 import pytest
 
+from stages.common.camera import project
 from stages.common.datasets import read_tum_trajectory, rigid3d_to_c2w, write_tum_trajectory
 from stages.common.geometry import (
     Intrinsics,
-    backproject,
     blend_poses,
     c2w_to_cam_from_world,
     cam_from_world_to_c2w,
@@ -15,7 +15,6 @@ from stages.common.geometry import (
     opengl_to_opencv,
     pose_from_tum,
     pose_to_tum,
-    project,
     quat_to_rotmat,
     rotmat_to_quat,
     se3_exp,
@@ -112,17 +111,6 @@ def test_colmap_round_trip_through_pycolmap_rigid3d():
         assert np.allclose(rigid * point_world, transform_points(invert_pose(c2w), point_world), atol=1e-9)
 
 
-def test_project_backproject_round_trip():
-    K = Intrinsics(200.0, 210.0, 161.0, 119.5)
-    rng = np.random.default_rng(5)
-    uv = rng.uniform(0, 320, (100, 2))
-    depth = rng.uniform(0.5, 20, 100)
-    uv2, z = project(backproject(uv, depth, K), K)
-    assert np.allclose(uv2, uv) and np.allclose(z, depth)
-    behind, _ = project(np.array([[0.0, 0.0, -1.0]]), K)
-    assert np.isnan(behind).all()
-
-
 def test_intrinsics_scale_exactly_under_resize():
     """A bright block's centroid (continuous coordinates, pixel centres at +0.5) scales with the image."""
     img = np.zeros((240, 320), np.float32)
@@ -156,7 +144,9 @@ def test_torch_se3_exp_of_one_twist_matches_the_batched_path_and_numpy(scale):
             torch.testing.assert_close(one, se3_exp_torch(t[None])[0], rtol=0, atol=tolerance * max(1.0, scale))
             with_grad = t.clone().requires_grad_(True)
             # Same formulas; only the matmul kernel for [3, 3] against [1, 3, 3] may differ, by an ulp on some CPUs.
-            torch.testing.assert_close(se3_exp_torch(with_grad).detach(), se3_exp_torch(t[None])[0], rtol=0, atol=tolerance * max(1.0, scale))
+            torch.testing.assert_close(
+                se3_exp_torch(with_grad).detach(), se3_exp_torch(t[None])[0], rtol=0, atol=tolerance * max(1.0, scale)
+            )
         np.testing.assert_allclose(se3_exp_torch(torch.tensor(xi)).numpy(), se3_exp(xi), atol=1e-12)
     t = torch.tensor(rng.normal(0, 1, 6) * scale, requires_grad=True)
     se3_exp_torch(t).sum().backward()

@@ -9,19 +9,42 @@ import torch
 from typer.testing import CliRunner
 
 from dpsr_cli.main import app
-from stages.common.geometry import Intrinsics, invert_pose, se3_exp
+from stages.common.camera import backproject, project
+from stages.common.geometry import Intrinsics, se3_exp
 from stages.common.radiance.field import FieldSpec
 from stages.common.radiance.volume import SamplingSpec
 from stages.fit import incremental as incremental_module
 from stages.fit.incremental import IncrementalFit, IncrementalSpec
-from stages.fit.losses import backproject, fba_consistency_loss, induced_flow_loss, project
+from stages.fit.losses import fba_consistency_loss, induced_flow_loss
 from stages.fit.trainer import DepthAlignment, TrainSpec
 from stages.synth.run import SynthConfig
 from stages.synth.run import run as synth
 
 runner = CliRunner()
-TINY_FIT = ["--init-iters", "6", "--iters-per-frame", "3", "--refine-iters", "4", "--rays", "256", "--samples", "16",
-            "--surface-samples", "4", "--final-res", "24", "--max-window", "6", "--overlap", "2", "--holdout", "5", "--device", "cpu"]
+TINY_FIT = [
+    "--init-iters",
+    "6",
+    "--iters-per-frame",
+    "3",
+    "--refine-iters",
+    "4",
+    "--rays",
+    "256",
+    "--samples",
+    "16",
+    "--surface-samples",
+    "4",
+    "--final-res",
+    "24",
+    "--max-window",
+    "6",
+    "--overlap",
+    "2",
+    "--holdout",
+    "5",
+    "--device",
+    "cpu",
+]
 
 
 def _walk(n: int, step: float) -> np.ndarray:
@@ -35,12 +58,36 @@ def test_bound_test_opens_fields_with_overlapping_windows_and_releases_frames():
     n, w, h = 20, 24, 18
     rng = np.random.default_rng(0)
     images = rng.integers(0, 255, (n, h, w, 3), dtype=np.uint8)
-    spec = IncrementalSpec(init_frames=3, init_iters=1, iters_per_frame=1, refine_iters=1, max_drift=0.5, max_window=50,
-                           overlap=2, test_pose_iters=0, flow_pixels=32)
-    loop = IncrementalFit(n, w, h, Intrinsics(20, 20, 12, 9), images.__getitem__, None, None, _walk(n, 0.1),
-                          DepthAlignment(n, shift=False), np.zeros(n, bool), 1.0, spec,
-                          TrainSpec(rays=64, frames_per_batch=2, final_res=16, upsample_at=(), occupancy_at=()),
-                          SamplingSpec(strat=8, surface=0, bf16=False), FieldSpec(density_rank=2, app_rank=2, hidden=8), "cpu", 0)
+    spec = IncrementalSpec(
+        init_frames=3,
+        init_iters=1,
+        iters_per_frame=1,
+        refine_iters=1,
+        max_drift=0.5,
+        max_window=50,
+        overlap=2,
+        test_pose_iters=0,
+        flow_pixels=32,
+    )
+    loop = IncrementalFit(
+        n,
+        w,
+        h,
+        Intrinsics(20, 20, 12, 9),
+        images.__getitem__,
+        None,
+        None,
+        _walk(n, 0.1),
+        DepthAlignment(n, shift=False),
+        np.zeros(n, bool),
+        1.0,
+        spec,
+        TrainSpec(rays=64, frames_per_batch=2, final_res=16, upsample_at=(), occupancy_at=()),
+        SamplingSpec(strat=8, surface=0, bf16=False),
+        FieldSpec(density_rank=2, app_rank=2, hidden=8),
+        "cpu",
+        0,
+    )
     closed, held = [], []
     loop.run(on_close=lambda c, lp, tr: (closed.append(c), held.append(list(lp.store.indices))))
     assert len(closed) >= 3
@@ -64,8 +111,8 @@ def test_flow_loss_is_zero_for_true_depth_and_pose_and_grows_with_pose_error():
     uv = torch.rand(400, 2, generator=gen) * torch.tensor([64.0, 48.0])
     depth = 2 + torch.rand(400, generator=gen) * 3
     a_to_b = torch.from_numpy(se3_exp(np.array([0.1, -0.05, 0.2, 0.01, 0.02, -0.01]))).float()
-    points = (a_to_b[:3, :3] @ backproject(K, uv, depth).T).T + a_to_b[:3, 3]
-    flow = project(K, points) - uv
+    points = (a_to_b[:3, :3] @ backproject(uv, depth, K).T).T + a_to_b[:3, 3]
+    flow = project(points, K)[0] - uv
     valid = torch.ones(400, dtype=torch.bool)
     exact = induced_flow_loss(K, uv, depth, a_to_b.expand(400, 4, 4), flow, valid, 64.0)
     assert float(exact) < 1e-5
@@ -81,7 +128,18 @@ def test_fba_consistency_is_zero_for_agreeing_poses_and_grows_apart():
     points = torch.rand(2, 50, 3) + torch.tensor([0.0, 0.0, 2.0])
     tracked = torch.from_numpy(np.stack([se3_exp(np.array([0.1, 0, 0, 0, 0.01, 0]))] * 2)).float()
     assert float(fba_consistency_loss(K, points, tracked, tracked, 64.0)) < 1e-8
-    apart = [float(fba_consistency_loss(K, points, torch.from_numpy(se3_exp(np.array([e, 0, 0, 0, 0, 0]))).float().expand(2, 4, 4) @ tracked, tracked, 64.0)) for e in (0.01, 0.05)]
+    apart = [
+        float(
+            fba_consistency_loss(
+                K,
+                points,
+                torch.from_numpy(se3_exp(np.array([e, 0, 0, 0, 0, 0]))).float().expand(2, 4, 4) @ tracked,
+                tracked,
+                64.0,
+            )
+        )
+        for e in (0.01, 0.05)
+    ]
     assert 0 < apart[0] < apart[1]
 
 
@@ -89,9 +147,13 @@ def test_fba_consistency_is_zero_for_agreeing_poses_and_grows_apart():
 def pipeline(tmp_path_factory):
     """depth -> track through the CLI on a 16-frame, 48x36 walk of 3 m."""
     root = tmp_path_factory.mktemp("incremental")
-    scene = synth(SynthConfig(frames=16, width=48, height=36, distance=3.0, exposure_drift=0.0, workers=1, seed=4), root / "scene")
-    for args in (["depth", str(scene), "-o", str(root / "depth.h5")],
-                 ["track", str(scene), "--depth", str(root / "depth.h5"), "--features", "image", "-o", str(root / "track.h5")]):
+    scene = synth(
+        SynthConfig(frames=16, width=48, height=36, distance=3.0, exposure_drift=0.0, workers=1, seed=4), root / "scene"
+    )
+    for args in (
+        ["depth", str(scene), "-o", str(root / "depth.h5")],
+        ["track", str(scene), "--depth", str(root / "depth.h5"), "--features", "image", "-o", str(root / "track.h5")],
+    ):
         result = runner.invoke(app, ["-q", *args])
         assert result.exit_code == 0, result.output
     return scene, root
@@ -100,7 +162,21 @@ def pipeline(tmp_path_factory):
 def test_end_to_end_depth_track_fit_render_evaluate(pipeline, tmp_path):
     scene, root = pipeline
     out = tmp_path / "fit.h5"
-    result = runner.invoke(app, ["-q", "fit", str(scene), "--track", str(root / "track.h5"), "--depth", str(root / "depth.h5"), "-o", str(out), *TINY_FIT])
+    result = runner.invoke(
+        app,
+        [
+            "-q",
+            "fit",
+            str(scene),
+            "--track",
+            str(root / "track.h5"),
+            "--depth",
+            str(root / "depth.h5"),
+            "-o",
+            str(out),
+            *TINY_FIT,
+        ],
+    )
     assert result.exit_code == 0, result.output
     with h5py.File(out) as f:
         assert f.attrs["dpsr_stage"] == "fit" and f["fit"].attrs["mode"] == "incremental"
@@ -113,8 +189,25 @@ def test_end_to_end_depth_track_fit_render_evaluate(pipeline, tmp_path):
     result = runner.invoke(app, ["-q", "render", str(out), "-o", str(renders), "--frames", "all", "--device", "cpu"])
     assert result.exit_code == 0, result.output
     report = tmp_path / "report"
-    result = runner.invoke(app, ["-q", "evaluate", "--gt", str(scene), "--poses", str(out), "--render", str(renders / "render.h5"),
-                                 "--depth", str(root / "depth.h5"), "--depth", str(out), "-o", str(report)])
+    result = runner.invoke(
+        app,
+        [
+            "-q",
+            "evaluate",
+            "--gt",
+            str(scene),
+            "--poses",
+            str(out),
+            "--render",
+            str(renders / "render.h5"),
+            "--depth",
+            str(root / "depth.h5"),
+            "--depth",
+            str(out),
+            "-o",
+            str(report),
+        ],
+    )
     assert result.exit_code == 0, result.output
     methods = json.loads((report / "metrics.json").read_text())["methods"]
     assert methods[0]["results"]["ate"] is not None and methods[-1]["results"]["psnr"] > 10
@@ -191,8 +284,25 @@ def test_field_blending_ramps_to_half_at_the_switch_and_the_smooth_path_is_smoot
 def test_track_intrinsics_follow_the_fit_working_size(pipeline, tmp_path):
     scene, root = pipeline
     out = tmp_path / "small.h5"
-    result = runner.invoke(app, ["-q", "fit", str(scene), "--poses", str(root / "track.h5"), "--depth", str(root / "depth.h5"),
-                                 "--size", "24x18", "--iters", "2", "-o", str(out), *TINY_FIT])
+    result = runner.invoke(
+        app,
+        [
+            "-q",
+            "fit",
+            str(scene),
+            "--poses",
+            str(root / "track.h5"),
+            "--depth",
+            str(root / "depth.h5"),
+            "--size",
+            "24x18",
+            "--iters",
+            "2",
+            "-o",
+            str(out),
+            *TINY_FIT,
+        ],
+    )
     assert result.exit_code == 0, result.output
     with h5py.File(root / "track.h5") as t, h5py.File(out) as f:
         assert np.allclose(f["fit/intrinsics"][()], t["track/intrinsics"][()] * 0.5)
@@ -203,8 +313,18 @@ def test_a_fit_frame_is_rendered_only_by_the_fields_trained_with_it():
 
     test = np.zeros(20, bool)
     test[[0, 8, 10]] = True
-    scene = Scene(fields=[None, None, None], sampling=None, intrinsics=None, width=8, height=6, names=[], c2w=np.zeros((20, 4, 4)),
-                  test=test, sha1=[], ranges=np.array([[0, 10], [6, 15], [11, 20]]))
+    scene = Scene(
+        fields=[None, None, None],
+        sampling=None,
+        intrinsics=None,
+        width=8,
+        height=6,
+        names=[],
+        c2w=np.zeros((20, 4, 4)),
+        test=test,
+        sha1=[],
+        ranges=np.array([[0, 10], [6, 15], [11, 20]]),
+    )
     assert scene.candidates(3) == [0]
     assert scene.candidates(7) == [0, 1]  # a train frame in the overlap: either field, by distance
     assert scene.candidates(8) == [0]  # a held-out frame in the overlap: the field its pose was fitted to
@@ -217,14 +337,41 @@ def test_presets_set_the_schedule_and_explicit_options_override_them(pipeline, t
     from stages.fit.presets import fit_preset
 
     fast, default, quality = fit_preset("fast"), fit_preset("default"), fit_preset("quality")
-    assert fast.incremental.iters_per_frame < default.incremental.iters_per_frame < quality.incremental.iters_per_frame == 600
+    assert (
+        fast.incremental.iters_per_frame
+        < default.incremental.iters_per_frame
+        < quality.incremental.iters_per_frame
+        == 600
+    )
     assert fast.train.rays < default.train.rays and (quality.train.start_res, quality.train.final_res) == (64, 640)
     with pytest.raises(DpsrInputError):
         fit_preset("slow")
     scene, root = pipeline
     out = tmp_path / "fast.h5"
-    args = ["-q", "fit", str(scene), "--track", str(root / "track.h5"), "--depth", str(root / "depth.h5"), "--preset", "fast",
-            "--iters-per-frame", "2", "--final-res", "24", "--max-window", "8", "--holdout", "5", "--device", "cpu", "--freeze-poses", "-o", str(out)]
+    args = [
+        "-q",
+        "fit",
+        str(scene),
+        "--track",
+        str(root / "track.h5"),
+        "--depth",
+        str(root / "depth.h5"),
+        "--preset",
+        "fast",
+        "--iters-per-frame",
+        "2",
+        "--final-res",
+        "24",
+        "--max-window",
+        "8",
+        "--holdout",
+        "5",
+        "--device",
+        "cpu",
+        "--freeze-poses",
+        "-o",
+        str(out),
+    ]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     with h5py.File(out) as f, h5py.File(root / "track.h5") as t:
@@ -234,5 +381,8 @@ def test_presets_set_the_schedule_and_explicit_options_override_them(pipeline, t
         # Frozen poses: every train frame keeps the track's pose; held-out poses are fitted to their field.
         train = ~f["fit/test"][()].astype(bool)
         assert np.abs(f["poses/c2w"][()][train] - t["poses/c2w"][()][train]).max() < 1e-4
-    result = runner.invoke(app, ["-q", "fit", str(scene), "--track", str(root / "track.h5"), "--preset", "slow", "-o", str(tmp_path / "x.h5")])
+    result = runner.invoke(
+        app,
+        ["-q", "fit", str(scene), "--track", str(root / "track.h5"), "--preset", "slow", "-o", str(tmp_path / "x.h5")],
+    )
     assert result.exit_code == 2 and "--preset must be one of" in result.output

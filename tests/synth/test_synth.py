@@ -8,9 +8,10 @@ import pytest
 from typer.testing import CliRunner
 
 from dpsr_cli.main import app
+from stages.common.camera import backproject, in_front, project
 from stages.common.datasets import load_ground_truth, read_intrinsics_json, read_transforms_json
 from stages.common.frames import load_frames
-from stages.common.geometry import backproject, invert_pose, pixel_centres, project, transform_points
+from stages.common.geometry import invert_pose, pixel_centres, transform_points
 from stages.synth.run import SynthConfig, run
 from stages.synth.scenes import build_scene
 from stages.synth.trajectory import path_length
@@ -80,7 +81,13 @@ def test_reprojection_with_ground_truth_agrees(tiny_scene):
         points_a = backproject(uv, depth, K)
         b_from_a = invert_pose(gt.c2w[k + 2]) @ gt.c2w[k]
         uv_b, z_b = project(transform_points(b_from_a, points_a), K)
-        inside = (uv_b[..., 0] > 1) & (uv_b[..., 0] < frames.width - 1) & (uv_b[..., 1] > 1) & (uv_b[..., 1] < frames.height - 1)
+        inside = (
+            in_front(z_b)
+            & (uv_b[..., 0] > 1)
+            & (uv_b[..., 0] < frames.width - 1)
+            & (uv_b[..., 1] > 1)
+            & (uv_b[..., 1] < frames.height - 1)
+        )
         # Pixel centres sit at +0.5; cv2.remap samples at integer centres.
         map_xy = (np.nan_to_num(uv_b, nan=-10) - 0.5).astype(np.float32)
         warped = cv2.remap(b, map_xy[..., 0], map_xy[..., 1], cv2.INTER_LINEAR)
@@ -95,7 +102,9 @@ def test_reprojection_with_ground_truth_agrees(tiny_scene):
 def test_cli_synth_and_bad_options(tmp_path):
     runner = CliRunner()
     out = tmp_path / "scene"
-    result = runner.invoke(app, ["-q", "synth", str(out), "--frames", "2", "--size", "32x24", "--distance", "1", "--workers", "1"])
+    result = runner.invoke(
+        app, ["-q", "synth", str(out), "--frames", "2", "--size", "32x24", "--distance", "1", "--workers", "1"]
+    )
     assert result.exit_code == 0, result.output
     assert str(out) in result.output and (out / "images/000001.png").exists()
     result = runner.invoke(app, ["synth", str(out), "--frames", "2"])

@@ -1,13 +1,20 @@
 """The FBA solver: analytic Jacobian against finite differences, and LM recovering a known pose."""
 
 import numpy as np
-import pytest
 import torch
 
+from stages.common.camera import projection_jacobian
 from stages.common.geometry import se3_exp as se3_exp_np
 from stages.common.lie_torch import hat, se3_exp
-from stages.track.fba import (LMConfig, align, normal_equations, pose_jacobian, prepare, projection_jacobian,
-                              residuals_and_jacobian, sample)
+from stages.track.fba import (
+    LMConfig,
+    align,
+    normal_equations,
+    pose_jacobian,
+    prepare,
+    residuals_and_jacobian,
+    sample,
+)
 from stages.track.features import ImagePyramid
 
 
@@ -54,9 +61,10 @@ def test_analytic_jacobian_matches_finite_differences():
 
 
 def test_lm_recovers_a_known_pose_from_a_perturbed_start(tiny_scene):
+    from stages.common.camera import backproject
     from stages.common.datasets import load_ground_truth
     from stages.common.frames import load_frames
-    from stages.common.geometry import invert_pose, pixel_centres, backproject
+    from stages.common.geometry import invert_pose, pixel_centres
 
     frames = load_frames(tiny_scene)
     gt = load_ground_truth(tiny_scene)
@@ -72,12 +80,14 @@ def test_lm_recovers_a_known_pose_from_a_perturbed_start(tiny_scene):
     points = torch.tensor(backproject(uv, depth[ys, xs], K))
     Kt = torch.tensor(K.as_array())
     uvt = torch.tensor(uv)
-    refs = [sample(l.features[0], uvt, 96, 72) for l in la]
+    refs = [sample(level.features[0], uvt, 96, 72) for level in la]
     confs = [torch.ones(400, dtype=torch.float64)] * 3
     T_true = torch.tensor(invert_pose(gt.c2w[b]) @ gt.c2w[a])
     # 5 degrees of rotation error and a 10 % (of the median depth) translation error.
     axis = np.array([0.3, 1.0, -0.2]) / np.linalg.norm([0.3, 1.0, -0.2])
-    noise = np.r_[np.array([0.1, -0.05, 0.05]) / np.linalg.norm([0.1, -0.05, 0.05]) * 0.1 * np.median(depth), axis * np.deg2rad(5)]
+    noise = np.r_[
+        np.array([0.1, -0.05, 0.05]) / np.linalg.norm([0.1, -0.05, 0.05]) * 0.1 * np.median(depth), axis * np.deg2rad(5)
+    ]
     T0 = se3_exp(torch.tensor(noise)) @ T_true
     result = align(points, refs, confs, prepare(lb), Kt, (96, 72), T0, LMConfig())
     err = torch.linalg.inv(T_true) @ result.T
@@ -90,8 +100,14 @@ def test_lm_recovers_a_known_pose_from_a_perturbed_start(tiny_scene):
 def test_factored_normal_equations_match_the_full_jacobian():
     """The solver's H and g, built from the Jacobian's two factors, equal those of the full Jacobian."""
     rng = torch.Generator().manual_seed(0)
-    J_uv, J_geo = torch.randn(50, 8, 2, generator=rng, dtype=torch.float64), torch.randn(50, 2, 6, generator=rng, dtype=torch.float64)
-    r, weight = torch.randn(50, 8, generator=rng, dtype=torch.float64), torch.rand(50, generator=rng, dtype=torch.float64)
+    J_uv, J_geo = (
+        torch.randn(50, 8, 2, generator=rng, dtype=torch.float64),
+        torch.randn(50, 2, 6, generator=rng, dtype=torch.float64),
+    )
+    r, weight = (
+        torch.randn(50, 8, generator=rng, dtype=torch.float64),
+        torch.rand(50, generator=rng, dtype=torch.float64),
+    )
     J = J_uv @ J_geo
     H, g = normal_equations(weight, r, J_uv, J_geo)
     torch.testing.assert_close(H, torch.einsum("n,ndi,ndj->ij", weight, J, J))
@@ -103,5 +119,7 @@ def test_closed_form_pose_jacobian_matches_the_chain_rule():
     rng = torch.Generator().manual_seed(1)
     points = torch.randn(30, 3, generator=rng, dtype=torch.float64) + torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
     K = torch.tensor([50.0, 60.0, 80.0, 60.0], dtype=torch.float64)
-    chained = projection_jacobian(points, K) @ torch.cat([torch.eye(3, dtype=torch.float64).expand(30, 3, 3), -hat(points)], -1)
+    chained = projection_jacobian(points, K) @ torch.cat(
+        [torch.eye(3, dtype=torch.float64).expand(30, 3, 3), -hat(points)], -1
+    )
     torch.testing.assert_close(pose_jacobian(points, K), chained, rtol=1e-12, atol=1e-12)
