@@ -142,8 +142,8 @@ def parse_size(text: str | None) -> tuple[int, int] | None:
     return int(m.group(1)), int(m.group(2))
 
 
-def parse_intrinsics(text: str | None) -> Intrinsics | None:
-    """Parse ``fx,fy,cx,cy`` or return ``None``."""
+def parse_intrinsics(text: str | None) -> tuple[float, float, float, float] | None:
+    """Parse ``fx,fy,cx,cy`` (pixels, as :attr:`FrameOptions.intrinsics` holds them) or return ``None``."""
     if text is None:
         return None
     try:
@@ -152,7 +152,7 @@ def parse_intrinsics(text: str | None) -> Intrinsics | None:
         values = []
     if len(values) != 4 or not all(math.isfinite(v) for v in values) or values[0] <= 0 or values[1] <= 0:
         raise DpsrInputError(f"--intrinsics must be fx,fy,cx,cy in pixels with positive focal lengths, got {text!r}")
-    return Intrinsics(*values)
+    return tuple(values)  # type: ignore[return-value]
 
 
 def load_frames(
@@ -280,7 +280,9 @@ def _find_calibration(
     places = (folder, folder.parent)
     for place in places:
         if (place / "intrinsics.json").is_file():
-            return read_intrinsics_json(place / "intrinsics.json").resized(width, height), str(place / "intrinsics.json")
+            return read_intrinsics_json(place / "intrinsics.json").resized(width, height), str(
+                place / "intrinsics.json"
+            )
     for place in (folder, folder.parent, folder.parent / "sparse" / "0"):
         if is_colmap_model(place):
             calib = read_colmap_model(place).calibration
@@ -292,7 +294,9 @@ def _find_calibration(
             if calib is not None:
                 return calib.resized(width, height), str(tf)
     if fov is None:
-        log.warning("no intrinsics found for %s; guessing a %.0f degree horizontal field of view", folder, DEFAULT_FOV_DEG)
+        log.warning(
+            "no intrinsics found for %s; guessing a %.0f degree horizontal field of view", folder, DEFAULT_FOV_DEG
+        )
         fov = DEFAULT_FOV_DEG
         source = f"{GUESSED} ({fov:g} degree horizontal field of view)"
     else:

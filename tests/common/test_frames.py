@@ -35,7 +35,9 @@ def test_intrinsics_priority_and_scaling(tmp_path):
     # Lowest priority first: the fov guess, scaled to the working size.
     frames = load_frames(tmp_path / "f", fov=90, size=(32, 24))
     assert np.allclose(frames.intrinsics.as_array(), [16.0, 16.0, 16.0, 12.0])
-    write_transforms_json(tmp_path / "transforms.json", ["f/frame0.png"], np.eye(4)[None], Calibration(64, 48, Intrinsics(50, 51, 30, 20)))
+    write_transforms_json(
+        tmp_path / "transforms.json", ["f/frame0.png"], np.eye(4)[None], Calibration(64, 48, Intrinsics(50, 51, 30, 20))
+    )
     assert load_frames(tmp_path / "f").intrinsics_source.endswith("transforms.json")
     # intrinsics.json given at twice the image size is rescaled to the images first.
     write_intrinsics_json(tmp_path / "intrinsics.json", Calibration(128, 96, Intrinsics(100, 102, 64, 48)))
@@ -43,8 +45,11 @@ def test_intrinsics_priority_and_scaling(tmp_path):
     assert frames.intrinsics_source.endswith("intrinsics.json")
     assert (frames.width, frames.height) == (32, 24)
     assert np.allclose(frames.intrinsics.as_array(), [25.0, 25.5, 16.0, 12.0])
-    frames = load_frames(tmp_path / "f", intrinsics=parse_intrinsics("40,41,32,24"), size=(32, 24))
-    assert np.allclose(frames.intrinsics.as_array(), [20.0, 20.5, 16.0, 12.0]) and frames.intrinsics_source == "--intrinsics"
+    frames = load_frames(tmp_path / "f", intrinsics=Intrinsics(*parse_intrinsics("40,41,32,24")), size=(32, 24))
+    assert (
+        np.allclose(frames.intrinsics.as_array(), [20.0, 20.5, 16.0, 12.0])
+        and frames.intrinsics_source == "--intrinsics"
+    )
     assert frames.read(1).shape == (24, 32, 3)
 
 
@@ -151,7 +156,9 @@ def test_not_a_video(tmp_path):
 
 def test_ground_truth_that_matches_no_frame(tmp_path, tiny_scene):
     write_images(tmp_path / "other", 3)
-    assert_input_error(cli("info", tmp_path / "other", "--fov", "60", "--gt", tiny_scene), "has no pose for any of the 3 frames")
+    assert_input_error(
+        cli("info", tmp_path / "other", "--fov", "60", "--gt", tiny_scene), "has no pose for any of the 3 frames"
+    )
 
 
 def test_ground_truth_that_matches(tiny_scene):
