@@ -53,7 +53,9 @@ def run(args: list[str]) -> tuple[float, float]:
 
 
 def methods(report: Path) -> list[dict]:
-    return [m["results"] | {"name": m["method_name"]} for m in json.loads((report / "metrics.json").read_text())["methods"]]
+    return [
+        m["results"] | {"name": m["method_name"]} for m in json.loads((report / "metrics.json").read_text())["methods"]
+    ]
 
 
 def fmt(value, digits=3) -> str:
@@ -105,7 +107,12 @@ class Dataset:
         if row == "w COLMAP":
             return None if not (w / "colmap.h5").exists() else base + ["--track", w / "colmap.h5", "--freeze-poses"]
         track = w / ("track_image.h5" if row == "w/o FBA" else "track.h5")
-        extra = {"Full": [], "w/o Dep.": ["--no-depth-loss"], "w/o ISR": ["--single-field"], "w/o FBA": ["--no-fba-loss"]}[row]
+        extra = {
+            "Full": [],
+            "w/o Dep.": ["--no-depth-loss"],
+            "w/o ISR": ["--single-field"],
+            "w/o FBA": ["--no-fba-loss"],
+        }[row]
         return base + ["--track", track, *extra]
 
     def fit(self, row: str, args: list) -> dict:
@@ -114,7 +121,20 @@ class Dataset:
         wall, rss = run(["fit", self.scene, *args, "-o", out])
         run(["render", out, "-o", w / f"render_{key}", "--device", "cpu"])
         depth = ["--depth", out] if self.prior_abs_rel is not None else []
-        run(["evaluate", "--gt", self.scene, "--poses", out, "--render", w / f"render_{key}" / "render.h5", *depth, "-o", w / f"rep_{key}"])
+        run(
+            [
+                "evaluate",
+                "--gt",
+                self.scene,
+                "--poses",
+                out,
+                "--render",
+                w / f"render_{key}" / "render.h5",
+                *depth,
+                "-o",
+                w / f"rep_{key}",
+            ]
+        )
         found = {m["name"].split(" ")[0]: m for m in methods(w / f"rep_{key}")}
         poses, views = found["fit:incremental"], found["views"]
         refined = found.get("depth:", {}).get("depth_median_abs_rel")
@@ -124,20 +144,34 @@ class Dataset:
 
 
 def table(name: str, tracks: dict, rows: dict[str, dict | str], prior_abs_rel: float) -> list[str]:
-    lines = [f"### {name}\n",
-             "| method | PSNR | SSIM | LPIPS | ATE (m) | ATE % | RPE_r (deg) | RPE_t x100 | Abs Rel prior | Abs Rel refined | fields | fit wall s | fit peak RSS MiB |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"### {name}\n",
+        "| method | PSNR | SSIM | LPIPS | ATE (m) | ATE % | RPE_r (deg) | RPE_t x100 | Abs Rel prior | Abs Rel "
+        "refined | fields | fit wall s | fit peak RSS MiB |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for row, r in rows.items():
         if isinstance(r, str):
             lines.append(f"| {row} | {r} |||||||||||| ")
             continue
-        lines.append(f"| {row} | {fmt(r['psnr'], 2)} | {fmt(r['ssim'])} | {fmt(r['lpips'])} | {fmt(r['ate'])} | {fmt(r['ate_percent_of_path'], 2)} | "
-                     f"{fmt(r['rpe_rot_deg'])} | {fmt(r['rpe_trans_x100'])} | {fmt(prior_abs_rel)} | {fmt(r['refined_abs_rel'])} | {r['fields']} | "
-                     f"{r['wall']:.0f} | {r['rss']:.0f} |")
-    labels = {"track": "FBA track alone (fit input)", "track_image": "image-feature track alone", "colmap": "COLMAP alone"}
+        lines.append(
+            f"| {row} | {fmt(r['psnr'], 2)} | {fmt(r['ssim'])} | {fmt(r['lpips'])} | {fmt(r['ate'])} | "
+            f"{fmt(r['ate_percent_of_path'], 2)} | "
+            f"{fmt(r['rpe_rot_deg'])} | {fmt(r['rpe_trans_x100'])} | {fmt(prior_abs_rel)} | "
+            f"{fmt(r['refined_abs_rel'])} | {r['fields']} | "
+            f"{r['wall']:.0f} | {r['rss']:.0f} |"
+        )
+    labels = {
+        "track": "FBA track alone (fit input)",
+        "track_image": "image-feature track alone",
+        "colmap": "COLMAP alone",
+    }
     for key, t in tracks.items():
-        lines.append(f"| {labels[key]} | - | - | - | {fmt(t['ate'])} | {fmt(t['ate_percent_of_path'], 2)} | {fmt(t['rpe_rot_deg'])} | "
-                     f"{fmt(t['rpe_trans_x100'])} | - | - | - | {t['wall']:.0f} (track) | - |")
+        lines.append(
+            f"| {labels[key]} | - | - | - | {fmt(t['ate'])} | {fmt(t['ate_percent_of_path'], 2)} | "
+            f"{fmt(t['rpe_rot_deg'])} | "
+            f"{fmt(t['rpe_trans_x100'])} | - | - | - | {t['wall']:.0f} (track) | - |"
+        )
     return lines + [""]
 
 
@@ -145,29 +179,61 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="fast", choices=("fast", "default", "quality"))
     parser.add_argument("--frames", type=int, default=150, help="corridor frames (0.2 m apart)")
-    parser.add_argument("--tum", default=str(ROOT.parent / "shared" / "data" / "tum_fr2_desk"), help="a TUM RGB-D folder ('' to skip)")
+    parser.add_argument(
+        "--tum", default=str(ROOT.parent / "shared" / "data" / "tum_fr2_desk"), help="a TUM RGB-D folder ('' to skip)"
+    )
     parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=ROWS)
     parser.add_argument("--no-memory", action="store_true", help="skip the 50-frame peak-RSS comparison")
-    parser.add_argument("--out", type=Path, default=None, help="markdown file [benchmarks/results/ablation_<preset>.md]")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="markdown file [benchmarks/results/ablation_<preset>.md]"
+    )
     args = parser.parse_args()
     out_md = args.out or ROOT / "benchmarks" / "results" / f"ablation_{args.preset}.md"
-    header = [f"# Ablation (`--preset {args.preset}`)\n",
-              f"Command: `.venv/bin/python benchmarks/ablation.py {' '.join(sys.argv[1:])}`  ",
-              f"Machine: {os.cpu_count()} cores, CPU only; date {time.strftime('%Y-%m-%d')}.  ",
-              "Columns: held-out PSNR (dB) / SSIM / LPIPS (AlexNet) on every 10th frame; ATE = Sim(3) RMSE of camera centres; "
-              "RPE over consecutive frames (RPE_t in ground-truth units x 100); Abs Rel with per-frame median scaling. "
-              "Fit wall time and peak RSS are those of the `dpsr fit` process.\n"]
+    header = [
+        f"# Ablation (`--preset {args.preset}`)\n",
+        f"Command: `.venv/bin/python benchmarks/ablation.py {' '.join(sys.argv[1:])}`  ",
+        f"Machine: {os.cpu_count()} cores, CPU only; date {time.strftime('%Y-%m-%d')}.  ",
+        "Columns: held-out PSNR (dB) / SSIM / LPIPS (AlexNet) on every 10th frame; ATE = Sim(3) RMSE of camera "
+        "centres; "
+        "RPE over consecutive frames (RPE_t in ground-truth units x 100); Abs Rel with per-frame median scaling. "
+        "Fit wall time and peak RSS are those of the `dpsr fit` process.\n",
+    ]
     print("\n".join(header), flush=True)
     lines = list(header)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         datasets = []
         scene = tmp / "corridor"
-        run(["synth", scene, "--frames", args.frames, "--size", "320x240", "--distance", 0.2 * args.frames, "--seed", "0"])
-        datasets.append(Dataset(f"Synthetic corridor: {args.frames} frames, {0.2 * args.frames:.0f} m, fit at 96x72", scene, tmp / "c", "96x72", args.preset))
+        run(
+            [
+                "synth",
+                scene,
+                "--frames",
+                args.frames,
+                "--size",
+                "320x240",
+                "--distance",
+                0.2 * args.frames,
+                "--seed",
+                "0",
+            ]
+        )
+        datasets.append(
+            Dataset(
+                f"Synthetic corridor: {args.frames} frames, {0.2 * args.frames:.0f} m, fit at 96x72",
+                scene,
+                tmp / "c",
+                "96x72",
+                args.preset,
+            )
+        )
         if args.tum and Path(args.tum).is_dir():
             tum = Path(args.tum)
-            datasets.append(Dataset(f"TUM {tum.name} (real, undistorted on load), fit at 128x96", tum, tmp / "t", "128x96", args.preset))
+            datasets.append(
+                Dataset(
+                    f"TUM {tum.name} (real, undistorted on load), fit at 128x96", tum, tmp / "t", "128x96", args.preset
+                )
+            )
         full_cost = None
         for data in datasets:
             data.work.mkdir()
@@ -176,7 +242,11 @@ def main() -> None:
             for row in args.rows:
                 fit_args = data.fit_args(row)
                 try:
-                    rows[row] = "not applicable: COLMAP did not produce a track" if fit_args is None else data.fit(row, fit_args)
+                    rows[row] = (
+                        "not applicable: COLMAP did not produce a track"
+                        if fit_args is None
+                        else data.fit(row, fit_args)
+                    )
                 except RuntimeError as exc:
                     rows[row] = f"failed: {exc}"
                 print(f"  {data.name}: {row} done", file=sys.stderr, flush=True)
@@ -192,9 +262,16 @@ def main() -> None:
             run(["depth", short, "-o", data.work / "depth.h5"])
             run(["track", short, "--depth", data.work / "depth.h5", "-o", data.work / "track.h5"])
             wall50, rss50 = run(["fit", short, *data.fit_args("Full"), "-o", data.work / "fit.h5"])
-            block = ["### Memory of the full method against sequence length (corridor)\n", "| frames | fit wall s | fit peak RSS MiB |", "|---|---|---|",
-                     f"| 50 | {wall50:.0f} | {rss50:.0f} |", f"| {args.frames} | {full_cost['wall']:.0f} | {full_cost['rss']:.0f} |", "",
-                     f"Peak RSS ratio {args.frames} / 50 frames: {full_cost['rss'] / rss50:.2f} (target <= 1.3).", ""]
+            block = [
+                "### Memory of the full method against sequence length (corridor)\n",
+                "| frames | fit wall s | fit peak RSS MiB |",
+                "|---|---|---|",
+                f"| 50 | {wall50:.0f} | {rss50:.0f} |",
+                f"| {args.frames} | {full_cost['wall']:.0f} | {full_cost['rss']:.0f} |",
+                "",
+                f"Peak RSS ratio {args.frames} / 50 frames: {full_cost['rss'] / rss50:.2f} (target <= 1.3).",
+                "",
+            ]
             print("\n".join(block), flush=True)
             lines += block
     out_md.parent.mkdir(parents=True, exist_ok=True)

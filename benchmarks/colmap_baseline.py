@@ -32,8 +32,12 @@ def row(name: str, frames: Path, gt: Path, work: Path, frame_options: FrameOptio
     report = evaluate(EvaluateConfig(), gt, work / f"{name}_report", poses=artifact)
     r = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]
     per_m = "n/a" if r["rpe_trans_per_m"] is None else f"{r['rpe_trans_per_m']:.4f}"
-    return (f"| {name} | {r['n_frames']} | {100 * r['registered_share']:.1f} % | {r['ate']:.4f} | {r['ate_percent_of_path']:.3f} | "
-            f"{r['gt_path_length_m']:.1f} | {r['rpe_trans_x100']:.3f} | {r['rpe_rot_deg']:.3f} | {per_m} | {r['wall_s']:.1f} |")
+    return (
+        f"| {name} | {r['n_frames']} | {100 * r['registered_share']:.1f} % | {r['ate']:.4f} | "
+        f"{r['ate_percent_of_path']:.3f} | "
+        f"{r['gt_path_length_m']:.1f} | {r['rpe_trans_x100']:.3f} | {r['rpe_rot_deg']:.3f} | {per_m} | "
+        f"{r['wall_s']:.1f} |"
+    )
 
 
 def main() -> None:
@@ -43,8 +47,14 @@ def main() -> None:
     args = parser.parse_args()
     progress.set_enabled(False)
     print(f"cores: {os.cpu_count()}; Sim(3) alignment; ATE in m and % of the registered frames' ground-truth path;")
-    print("RPE over consecutive registered frames: translation x100 (m), rotation in degrees; RPE_t/m over pairs 1 m apart\n")
-    print("| dataset | frames | registered | ATE (m) | ATE % path | path (m) | RPE_t x100 | RPE_r (deg) | RPE_t/m | wall (s) |")
+    print(
+        "RPE over consecutive registered frames: translation x100 (m), rotation in degrees; RPE_t/m over pairs 1 m "
+        "apart\n"
+    )
+    print(
+        "| dataset | frames | registered | ATE (m) | ATE % path | path (m) | RPE_t x100 | RPE_r (deg) | RPE_t/m | "
+        "wall (s) |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)

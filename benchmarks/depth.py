@@ -33,8 +33,10 @@ from stages.synth.run import run as synth
 
 def score(name: str, names, preds, gts, fps: str) -> str:
     e = evaluate_depth(name, names, preds, gts, "median")
-    return (f"| {name} | {e.mean('abs_rel'):.3f} | {e.mean('sq_rel'):.3f} | {e.mean('rmse'):.3f} | "
-            f"{100 * np.mean(e.valid_fraction):.1f} % | {fps} |")
+    return (
+        f"| {name} | {e.mean('abs_rel'):.3f} | {e.mean('sq_rel'):.3f} | {e.mean('rmse'):.3f} | "
+        f"{100 * np.mean(e.valid_fraction):.1f} % | {fps} |"
+    )
 
 
 def main() -> None:
@@ -49,8 +51,11 @@ def main() -> None:
         gt = load_ground_truth(scene)
         for label, rounds in (("geometric", 0), ("geometric --pose-rounds 10", 10)):
             start = time.perf_counter()
-            artifact = run(DepthConfig(frames=FrameOptions(), geometric=GeometricConfig(pose_rounds=rounds)), scene,
-                           Path(tmp) / f"depth{rounds}.h5")
+            artifact = run(
+                DepthConfig(frames=FrameOptions(), geometric=GeometricConfig(pose_rounds=rounds)),
+                scene,
+                Path(tmp) / f"depth{rounds}.h5",
+            )
             wall = time.perf_counter() - start
             with open_artifact(artifact, "depth") as (f, header):
                 inv = f["depth/inv_depth"][()].astype(np.float32)

@@ -42,7 +42,10 @@ def layout_timing(resolution: int = 128, points: int = 1024 * 64, repeats: int =
     field = VMField(FieldSpec(), resolution, torch.zeros(3).numpy(), 1.0)
     coords = torch.rand(points, 3) * 2 - 1
     rows = []
-    for name, fn in (("stacked [3,R,n,n], channels_last", vm_features), ("one grid_sample per plane (TensoRF)", vm_features_separate)):
+    for name, fn in (
+        ("stacked [3,R,n,n], channels_last", vm_features),
+        ("one grid_sample per plane (TensoRF)", vm_features_separate),
+    ):
         for _ in range(2):
             fn(field.app_planes, field.app_lines, coords).sum().backward()
         start = time.perf_counter()
@@ -58,7 +61,10 @@ def main() -> None:
     args = parser.parse_args()
     progress.set_enabled(False)
     torch.set_num_threads(os.cpu_count() or 1)
-    print(f"cores: {os.cpu_count()}, date: {time.strftime('%Y-%m-%d')}, iters: {args.iters}, rays/step: {TrainSpec.rays}\n")
+    print(
+        f"cores: {os.cpu_count()}, date: {time.strftime('%Y-%m-%d')}, iters: {args.iters}, rays/step: "
+        f"{TrainSpec.rays}\n"
+    )
     variants = {
         "depth-guided + depth loss (default)": FitConfig(),
         "no depth-guided sampling": FitConfig(sampling=SamplingSpec(strat=64, surface=0)),
@@ -82,7 +88,9 @@ def main() -> None:
             report = evaluate(EvaluateConfig(), scene, tmp / f"report{k}", render=rendered)
             r = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]
             lpips = "n/a" if r["lpips"] is None else f"{r['lpips']:.3f}"
-            print(f"| {name} | {r['psnr']:.2f} | {r['ssim']:.3f} | {lpips} | {rays_per_s:.0f} | {wall:.0f} |", flush=True)
+            print(
+                f"| {name} | {r['psnr']:.2f} | {r['ssim']:.3f} | {lpips} | {rays_per_s:.0f} | {wall:.0f} |", flush=True
+            )
     print("\n| factor layout (res 128, 65k points, appearance rank 24) | forward + backward s |")
     print("|---|---|")
     for name, seconds in layout_timing():

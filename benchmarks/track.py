@@ -20,8 +20,8 @@ import argparse
 import json
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -44,8 +44,13 @@ from stages.track.window import WindowConfig
 DEFAULT_TUM = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum_fr2_desk"
 
 
-def oracle_depth(frames_path: Path, options: FrameOptions, out: Path,
-                 distort: Callable[[np.ndarray], np.ndarray] | None = None, label: str = "oracle") -> Path:
+def oracle_depth(
+    frames_path: Path,
+    options: FrameOptions,
+    out: Path,
+    distort: Callable[[np.ndarray], np.ndarray] | None = None,
+    label: str = "oracle",
+) -> Path:
     """A depth artifact holding the ground-truth inverse depth (optionally ``distort``-ed), scaled to median 1 per
     frame like a prior (so the tracker still has to fit every frame's scale): the tracker's accuracy without the
     prior's error, or with one kind of error only."""
@@ -63,21 +68,36 @@ def oracle_depth(frames_path: Path, options: FrameOptions, out: Path,
     return out
 
 
-def rows(name: str, frames: Path, work: Path, options: FrameOptions, fba: FBAConfig, oracle: bool = False) -> list[tuple[str, float, str]]:
+def rows(
+    name: str, frames: Path, work: Path, options: FrameOptions, fba: FBAConfig, oracle: bool = False
+) -> list[tuple[str, float, str]]:
     """(method, ATE % of path, table row) for each method on one dataset."""
     prior = depth(DepthConfig(frames=options), frames, work / f"{name}_depth.h5")
     out = []
     tracker_only = GlobalBAConfig(corners=0)
     runs = [
         ("FBA (learned)", TrackConfig(method="fba", features="learned", frames=options, fba=fba), prior),
-        ("FBA (learned), --no-global-ba", TrackConfig(method="fba", features="learned", frames=options, fba=fba, global_ba=tracker_only), prior),
+        (
+            "FBA (learned), --no-global-ba",
+            TrackConfig(method="fba", features="learned", frames=options, fba=fba, global_ba=tracker_only),
+            prior,
+        ),
         ("FBA (--features image)", TrackConfig(method="fba", features="image", frames=options, fba=fba), prior),
-        ("FBA (--features image), --no-global-ba", TrackConfig(method="fba", features="image", frames=options, fba=fba, global_ba=tracker_only), prior),
+        (
+            "FBA (--features image), --no-global-ba",
+            TrackConfig(method="fba", features="image", frames=options, fba=fba, global_ba=tracker_only),
+            prior,
+        ),
         ("COLMAP", TrackConfig(method="colmap", frames=options), prior),
     ]
     if oracle:
-        runs.append(("FBA (learned), ground-truth depth", TrackConfig(method="fba", features="learned", frames=options, fba=fba),
-                     oracle_depth(frames, options, work / f"{name}_oracle.h5")))
+        runs.append(
+            (
+                "FBA (learned), ground-truth depth",
+                TrackConfig(method="fba", features="learned", frames=options, fba=fba),
+                oracle_depth(frames, options, work / f"{name}_oracle.h5"),
+            )
+        )
     for label, config, depth_artifact in runs:
         tag = "".join(ch if ch.isalnum() else "_" for ch in label)
         artifact = track(config, frames, work / f"{name}_{tag}.h5", depth=depth_artifact)
@@ -89,8 +109,14 @@ def rows(name: str, frames: Path, work: Path, options: FrameOptions, fba: FBACon
             fps = n / float(t.attrs["wall_s"])
         report = evaluate(EvaluateConfig(), frames, work / f"{name}_{tag}_report", poses=artifact)
         r = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]
-        out.append((label, r["ate_percent_of_path"], f"| {name} | {label} | {r['ate']:.4f} | {r['ate_percent_of_path']:.2f} | {r['gt_path_length_m']:.1f} | "
-                   f"{r['rpe_trans_x100']:.3f} | {r['rpe_rot_deg']:.3f} | {fps:.1f} | {failed} of {n} | {carried} |"))
+        out.append(
+            (
+                label,
+                r["ate_percent_of_path"],
+                f"| {name} | {label} | {r['ate']:.4f} | {r['ate_percent_of_path']:.2f} | {r['gt_path_length_m']:.1f} | "
+                f"{r['rpe_trans_x100']:.3f} | {r['rpe_rot_deg']:.3f} | {fps:.1f} | {failed} of {n} | {carried} |",
+            )
+        )
     return out
 
 
@@ -99,22 +125,39 @@ def main() -> None:
     parser.add_argument("--tum", type=Path, default=DEFAULT_TUM)
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--seeds", default="0,1,2", help="comma-separated corridor seeds")
-    parser.add_argument("--window", type=int, default=WindowConfig().keyframes, help="FBA: dpsr track --window (0: no bundle adjustment)")
-    parser.add_argument("--shape-gate", type=float, default=FBAConfig().shape_gate, help="FBA: dpsr track --shape-gate (0: off)")
+    parser.add_argument(
+        "--window",
+        type=int,
+        default=WindowConfig().keyframes,
+        help="FBA: dpsr track --window (0: no bundle adjustment)",
+    )
+    parser.add_argument(
+        "--shape-gate", type=float, default=FBAConfig().shape_gate, help="FBA: dpsr track --shape-gate (0: off)"
+    )
     args = parser.parse_args()
     progress.set_enabled(False)
     fba = FBAConfig(shape_gate=args.shape_gate, window=WindowConfig(keyframes=args.window))
-    print(f"cores: {os.cpu_count()}; Sim(3) alignment; ATE % of the evaluated frames' ground-truth path; FBA --window {args.window} "
-          f"--shape-gate {args.shape_gate}; carried: frames whose prior failed the shape gate\n")
-    print("| dataset | method | ATE (m) | ATE % path | path (m) | RPE_t x100 | RPE_r (deg) | frames/s | failed | carried |")
+    print(
+        f"cores: {os.cpu_count()}; Sim(3) alignment; ATE % of the evaluated frames' ground-truth path; FBA --window "
+        f"{args.window} "
+        f"--shape-gate {args.shape_gate}; carried: frames whose prior failed the shape gate\n"
+    )
+    print(
+        "| dataset | method | ATE (m) | ATE % path | path (m) | RPE_t x100 | RPE_r (deg) | frames/s | failed | "
+        "carried |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|")
     per_method: dict[str, list[float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         for seed in [int(x) for x in args.seeds.split(",")]:
-            scene = synth(SynthConfig(frames=args.frames, width=160, height=120, distance=args.frames * 0.1, seed=seed),
-                          work / f"corridor{seed}")
-            for label, ate_percent, line in rows(f"corridor seed {seed} 160x120", scene, work, FrameOptions(max_side=0), fba, oracle=True):
+            scene = synth(
+                SynthConfig(frames=args.frames, width=160, height=120, distance=args.frames * 0.1, seed=seed),
+                work / f"corridor{seed}",
+            )
+            for label, ate_percent, line in rows(
+                f"corridor seed {seed} 160x120", scene, work, FrameOptions(max_side=0), fba, oracle=True
+            ):
                 per_method.setdefault(label, []).append(ate_percent)
                 print(line, flush=True)
         if args.tum.is_dir():

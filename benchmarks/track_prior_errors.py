@@ -22,6 +22,7 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
+from track import oracle_depth  # benchmarks/track.py, beside this script
 
 from stages.common import progress
 from stages.common.frames import FrameOptions
@@ -33,7 +34,6 @@ from stages.synth.run import SynthConfig
 from stages.synth.run import run as synth
 from stages.track.run import TrackConfig
 from stages.track.run import run as track
-from track import oracle_depth  # benchmarks/track.py, beside this script
 
 
 def distort(inv: np.ndarray, kind: str, rng: np.random.Generator) -> np.ndarray:
@@ -61,16 +61,25 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         for seed in seeds:
-            scene = synth(SynthConfig(frames=args.frames, width=160, height=120, distance=args.frames * 0.1, seed=seed),
-                          work / f"corridor{seed}")
+            scene = synth(
+                SynthConfig(frames=args.frames, width=160, height=120, distance=args.frames * 0.1, seed=seed),
+                work / f"corridor{seed}",
+            )
             for kind in kinds:
                 tag = kind.replace(" ", "_")
                 if kind == "geometric prior":
                     prior = depth(DepthConfig(frames=FrameOptions(max_side=0)), scene, work / f"{seed}_{tag}.h5")
                 else:
-                    prior = oracle_depth(scene, FrameOptions(max_side=0), work / f"{seed}_{tag}.h5",
-                                         partial(distort, kind=kind, rng=np.random.default_rng(seed)), kind)
-                artifact = track(TrackConfig(frames=FrameOptions(max_side=0)), scene, work / f"{seed}_{tag}_track.h5", depth=prior)
+                    prior = oracle_depth(
+                        scene,
+                        FrameOptions(max_side=0),
+                        work / f"{seed}_{tag}.h5",
+                        partial(distort, kind=kind, rng=np.random.default_rng(seed)),
+                        kind,
+                    )
+                artifact = track(
+                    TrackConfig(frames=FrameOptions(max_side=0)), scene, work / f"{seed}_{tag}_track.h5", depth=prior
+                )
                 report = evaluate(EvaluateConfig(), scene, work / f"{seed}_{tag}_report", poses=artifact)
                 r = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]
                 results[kind].append(r["ate_percent_of_path"])

@@ -27,7 +27,9 @@ def tiny_scene(tmp_path_factory) -> Path:
     return run(SynthConfig(frames=12, width=96, height=72, distance=3.0, exposure_drift=0.0, workers=1, seed=3), out)
 
 
-def write_images(folder: Path, count: int, width: int = 32, height: int = 24, seed: int = 0, ext: str = ".png") -> list[Path]:
+def write_images(
+    folder: Path, count: int, width: int = 32, height: int = 24, seed: int = 0, ext: str = ".png"
+) -> list[Path]:
     """``count`` random RGB images named ``frame<k>`` (unpadded, to exercise natural sort)."""
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)

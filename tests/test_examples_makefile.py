@@ -19,11 +19,23 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 def test_example_makefile_runs_a_tiny_scene_and_reruns_only_what_changed(tmp_path):
     scene = synth(SynthConfig(frames=12, width=160, height=120, distance=2.4, workers=1, seed=3), tmp_path / "scene")
     out = tmp_path / "out"
-    make = ["make", "--no-print-directory", "-C", str(EXAMPLES), f"SCENE={scene}", f"OUT={out}", f"DPSR={sys.executable} -m dpsr_cli.main",
-            "PRESET=fast", "FIT_SIZE=48x36", "DEVICE=cpu"]
+    make = [
+        "make",
+        "--no-print-directory",
+        "-C",
+        str(EXAMPLES),
+        f"SCENE={scene}",
+        f"OUT={out}",
+        f"DPSR={sys.executable} -m dpsr_cli.main",
+        "PRESET=fast",
+        "FIT_SIZE=48x36",
+        "DEVICE=cpu",
+    ]
     result = subprocess.run(make, capture_output=True, text=True)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    methods = {m["method_name"]: m["results"] for m in json.loads((out / "report" / "metrics.json").read_text())["methods"]}
+    methods = {
+        m["method_name"]: m["results"] for m in json.loads((out / "report" / "metrics.json").read_text())["methods"]
+    }
     fit = next(r for name, r in methods.items() if name.startswith("fit:incremental"))
     assert fit["ate"] is not None and "COLMAP baseline" in methods
     assert methods["views (test)"]["psnr"] > 10

@@ -77,7 +77,9 @@ def reserve_output(path: Path, example_name: str = "out.h5") -> Path:
         except BlockingIOError:
             owner = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
             os.close(fd)
-            raise DpsrInputError(f"{path} is being written by another process (pid {owner}); wait for it, or write elsewhere") from None
+            raise DpsrInputError(
+                f"{path} is being written by another process (pid {owner}); wait for it, or write elsewhere"
+            ) from None
         # The lock file may have been removed by the process that held it just before we locked it.
         try:
             same = os.stat(lock).st_ino == os.fstat(fd).st_ino
@@ -133,7 +135,7 @@ class InputRef:
     stage: str
 
     @classmethod
-    def of(cls, path: Path, stage: str | None = None) -> "InputRef":
+    def of(cls, path: Path, stage: str | None = None) -> InputRef:
         """Fingerprint ``path``; ``stage`` defaults to the artifact's own ``dpsr_stage`` attr if it has one."""
         path = Path(path)
         if stage is None:
@@ -187,7 +189,9 @@ def config_to_json(config: Any) -> str:
     return json.dumps(plain(config), sort_keys=True)
 
 
-def _write_provenance(f: h5py.File, stage: str, config: Any, frames: FrameSet | None, inputs: Sequence[InputRef], schema_version: int) -> None:
+def _write_provenance(
+    f: h5py.File, stage: str, config: Any, frames: FrameSet | None, inputs: Sequence[InputRef], schema_version: int
+) -> None:
     f.attrs["dpsr_stage"] = stage
     f.attrs["schema_version"] = schema_version
     f.attrs["dpsr_version"] = __version__

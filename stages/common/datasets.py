@@ -89,7 +89,9 @@ def _match_by_timestamp(stamps: np.ndarray | None, frame_names: list[str], max_d
     if stamps is None or len(stamps) == 0:
         return np.full(len(frame_names), -1)
     frame_stamps = np.array([_stamp_or_nan(n) for n in frame_names])
-    return np.where(np.isfinite(frame_stamps), associate_timestamps(np.nan_to_num(frame_stamps, nan=-1e18), stamps, max_dt), -1)
+    return np.where(
+        np.isfinite(frame_stamps), associate_timestamps(np.nan_to_num(frame_stamps, nan=-1e18), stamps, max_dt), -1
+    )
 
 
 def _stamp_or_nan(name: str) -> float:
@@ -117,8 +119,16 @@ def read_intrinsics_json(path: Path) -> Calibration:
     """Read dpsr's ``intrinsics.json``: ``width, height, fx, fy, cx, cy`` and optional ``k1 k2 p1 p2 k3``."""
     data = _load_json(path)
     values = {key: _number(path, data, key) for key in ("width", "height", "fx", "fy", "cx", "cy")}
-    return checked_calibration(path, values["width"], values["height"], values["fx"], values["fy"], values["cx"],
-                               values["cy"], _distortion_from(data, path))
+    return checked_calibration(
+        path,
+        values["width"],
+        values["height"],
+        values["fx"],
+        values["fy"],
+        values["cx"],
+        values["cy"],
+        _distortion_from(data, path),
+    )
 
 
 def _number(path: Path, data: dict, key: str) -> float:
@@ -130,8 +140,16 @@ def _number(path: Path, data: dict, key: str) -> float:
         raise DpsrInputError(f"{path}: field {key!r} must be a number, got {data[key]!r}") from None
 
 
-def checked_calibration(source: Path | str, width: float, height: float, fx: float, fy: float, cx: float, cy: float,
-                        distortion: tuple[float, float, float, float, float] | None = None) -> Calibration:
+def checked_calibration(
+    source: Path | str,
+    width: float,
+    height: float,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    distortion: tuple[float, float, float, float, float] | None = None,
+) -> Calibration:
     """A :class:`Calibration` from a file's values, refusing (one line naming ``source`` and the field) a size
     or focal length that is not positive, and any value that is not finite."""
     for name, value in (("width", width), ("height", height), ("fx", fx), ("fy", fy)):
@@ -197,10 +215,14 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
         except ValueError:
             values = []
         if len(values) != 8:
-            raise DpsrInputError(f"{path}:{lineno}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {line[:60]!r}")
+            raise DpsrInputError(
+                f"{path}:{lineno}: expected 8 numbers 'timestamp tx ty tz qx qy qz qw', got {line[:60]!r}"
+            )
         bad = [name for name, v in zip(_TUM_FIELDS, values) if not math.isfinite(v)]
         if bad:
-            raise DpsrInputError(f"{path}:{lineno}: {bad[0]} is {values[_TUM_FIELDS.index(bad[0])]:g}, not a finite number")
+            raise DpsrInputError(
+                f"{path}:{lineno}: {bad[0]} is {values[_TUM_FIELDS.index(bad[0])]:g}, not a finite number"
+            )
         rows.append(values)
     if not rows:
         raise DpsrInputError(f"trajectory file {path} holds no poses")
@@ -375,7 +397,9 @@ def read_colmap_model(folder: Path) -> GroundTruth:
         cfw = im.cam_from_world() if callable(im.cam_from_world) else im.cam_from_world
         poses.append(rigid3d_to_c2w(cfw))
     calib = colmap_camera_to_calibration(rec.cameras[images[0].camera_id])
-    return GroundTruth(names=[Path(im.name).name for im in images], c2w=np.stack(poses), calibration=calib, source=str(folder))
+    return GroundTruth(
+        names=[Path(im.name).name for im in images], c2w=np.stack(poses), calibration=calib, source=str(folder)
+    )
 
 
 # -------------------------------------------------------------------------------------------------- dispatch

@@ -12,7 +12,11 @@ import numpy as np
 
 from .geometry import Intrinsics, pixel_centres
 
-DIS_PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST, "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
+DIS_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
 
 
 class DenseFlow:
@@ -52,8 +56,13 @@ class DenseFlow:
         enlarge = np.diag([s, s, 1.0])
         centre = np.array([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]])  # OpenCV indices to +0.5 coordinates
         to_b = np.linalg.inv(centre) @ enlarge @ H @ np.linalg.inv(enlarge) @ centre
-        b_warped = cv2.warpPerspective(b, to_b, (b.shape[1], b.shape[0]), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
-                                       borderMode=cv2.BORDER_REPLICATE)
+        b_warped = cv2.warpPerspective(
+            b,
+            to_b,
+            (b.shape[1], b.shape[0]),
+            flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
         flow = self(a, b_warped)
         uv = pixel_centres(self.width, self.height)
         x = (uv + flow).reshape(-1, 2)
@@ -70,17 +79,28 @@ def forward_backward_error(uv: np.ndarray, forward: np.ndarray, backward: np.nda
     """
     h, w = forward.shape[:2]
     target = uv + forward
-    back = cv2.remap(backward, target[..., 0] - 0.5, target[..., 1] - 0.5, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(1e6, 1e6))
+    back = cv2.remap(
+        backward,
+        target[..., 0] - 0.5,
+        target[..., 1] - 0.5,
+        cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=(1e6, 1e6),
+    )
     inside = (target[..., 0] > 0) & (target[..., 0] < w) & (target[..., 1] > 0) & (target[..., 1] < h)
     return np.linalg.norm(forward + back, axis=-1), inside
 
 
 def normalised_rays(uv: np.ndarray, K: Intrinsics) -> np.ndarray:
     """Rays ``[..., 3]`` with ``z = 1`` through pixels ``uv [..., 2]``."""
-    return np.stack([(uv[..., 0] - K.cx) / K.fx, (uv[..., 1] - K.cy) / K.fy, np.ones(uv.shape[:-1], np.float32)], -1).astype(np.float32)
+    return np.stack(
+        [(uv[..., 0] - K.cx) / K.fx, (uv[..., 1] - K.cy) / K.fy, np.ones(uv.shape[:-1], np.float32)], -1
+    ).astype(np.float32)
 
 
-def triangulate_along_rays(rays_a: np.ndarray, target_uv: np.ndarray, K: Intrinsics, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def triangulate_along_rays(
+    rays_a: np.ndarray, target_uv: np.ndarray, K: Intrinsics, R: np.ndarray, t: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Depth in camera a of each ray ``rays_a [..., 3]`` (z = 1) seen at ``target_uv`` in camera b.
 
     Closed form: the depth ``z`` that brings ``R (z d_a) + t`` closest to the ray through the target (a
@@ -97,6 +117,8 @@ def triangulate_along_rays(rays_a: np.ndarray, target_uv: np.ndarray, K: Intrins
     z = -(a * b).sum(-1) / np.maximum((a * a).sum(-1), 1e-12)
     point_b = rot * z[..., None] + t.astype(np.float32)
     with np.errstate(divide="ignore", invalid="ignore"):
-        proj = np.stack([K.fx * point_b[..., 0] / point_b[..., 2] + K.cx, K.fy * point_b[..., 1] / point_b[..., 2] + K.cy], -1)
+        proj = np.stack(
+            [K.fx * point_b[..., 0] / point_b[..., 2] + K.cx, K.fy * point_b[..., 1] / point_b[..., 2] + K.cy], -1
+        )
         error = np.where(point_b[..., 2] > 0, np.linalg.norm(proj - target_uv, axis=-1), np.inf)
     return z, error

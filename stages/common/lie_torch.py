@@ -35,7 +35,11 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
 
     def closed():
         sin = torch.sin(theta)
-        return sin / theta, (1 - torch.cos(theta)) / theta2.clamp_min(1e-24), (theta - sin) / (theta2 * theta).clamp_min(1e-24)
+        return (
+            sin / theta,
+            (1 - torch.cos(theta)) / theta2.clamp_min(1e-24),
+            (theta - sin) / (theta2 * theta).clamp_min(1e-24),
+        )
 
     if xi.dim() == 1:  # one twist with a gradient (training's unrolled LM): only the branch it needs
         a, b, c = series() if float(theta2.detach()) < 1e-8 else closed()
@@ -52,4 +56,3 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     T[..., :3, 3] = (V @ rho[..., None])[..., 0]
     T[..., 3, 3] = 1.0
     return T
-

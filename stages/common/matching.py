@@ -30,7 +30,9 @@ class OrbMatcher:
         points = np.array([k.pt for k in keypoints], np.float64).reshape(-1, 2)
         return (points + 0.5) / scale, descriptors
 
-    def match(self, a: tuple[np.ndarray, np.ndarray | None], b: tuple[np.ndarray, np.ndarray | None]) -> tuple[np.ndarray, np.ndarray] | None:
+    def match(
+        self, a: tuple[np.ndarray, np.ndarray | None], b: tuple[np.ndarray, np.ndarray | None]
+    ) -> tuple[np.ndarray, np.ndarray] | None:
         """Matched points ``(p_a, p_b)`` of two :meth:`detect` results; ``None`` with fewer than
         :data:`MIN_MATCHES` matches."""
         (p_a, d_a), (p_b, d_b) = a, b

@@ -128,7 +128,9 @@ def fill_holes(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     while min(levels[-1][0].shape) > 2:
         vw, w = levels[-1]
         size = (max(1, vw.shape[1] // 2), max(1, vw.shape[0] // 2))
-        levels.append((cv2.resize(vw, size, interpolation=cv2.INTER_AREA), cv2.resize(w, size, interpolation=cv2.INTER_AREA)))
+        levels.append(
+            (cv2.resize(vw, size, interpolation=cv2.INTER_AREA), cv2.resize(w, size, interpolation=cv2.INTER_AREA))
+        )
     vw, w = levels[-1]
     filled = np.where(w > 0, vw / np.maximum(w, 1e-12), np.nan)
     if np.isnan(filled).all():
@@ -245,7 +247,9 @@ class GeometricDepth:
         Kcv = self._Kcv
         # Plain RANSAC with a loose threshold gave a median translation-direction error of 10 degrees on a
         # synthetic corridor, and those poses distort the depth; USAC_ACCURATE at 0.5 px, 1 degree.
-        E, mask = cv2.findEssentialMat(p1, p2, Kcv, method=cv2.USAC_ACCURATE, prob=0.999, threshold=cfg.pose_threshold_px)
+        E, mask = cv2.findEssentialMat(
+            p1, p2, Kcv, method=cv2.USAC_ACCURATE, prob=0.999, threshold=cfg.pose_threshold_px
+        )
         if E is None or E.shape != (3, 3) or mask is None or mask.mean() < 0.3:
             return None
         _, R, t, _ = cv2.recoverPose(E, p1, p2, Kcv, mask=mask.copy())
@@ -261,10 +265,14 @@ class GeometricDepth:
         # Epipolar check on every pixel: reprojection into j against the flow target (infinite behind j).
         z, reproj = triangulate_along_rays(self._rays, target, K, R, t)
         valid = consistent & (z > 0) & (reproj < cfg.epipolar_threshold_px) & np.isfinite(z)
-        confidence = np.where(valid, np.exp(-(fb_err / cfg.fb_threshold_px) ** 2) * textured, 0.0)
-        return TwoView(np.where(valid, z, 0.0).astype(np.float32), confidence.astype(np.float32), parallax, R, t, target)
+        confidence = np.where(valid, np.exp(-((fb_err / cfg.fb_threshold_px) ** 2)) * textured, 0.0)
+        return TwoView(
+            np.where(valid, z, 0.0).astype(np.float32), confidence.astype(np.float32), parallax, R, t, target
+        )
 
-    def _repose(self, view: TwoView, inv: np.ndarray, mask: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _repose(
+        self, view: TwoView, inv: np.ndarray, mask: np.ndarray, R: np.ndarray, t: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The neighbour's pose re-estimated from the fused depth (points of frame i) and the flow targets."""
         ys, xs = np.nonzero(mask & (inv > 1e-6))
         if len(ys) < 50:
@@ -274,8 +282,16 @@ class GeometricDepth:
         points = self._rays[ys, xs] / inv[ys, xs, None]
         image = view.target[ys, xs].astype(np.float64) - 0.5
         rvec = cv2.Rodrigues(R.astype(np.float64))[0]
-        ok, rvec, tvec = cv2.solvePnP(points.astype(np.float64), image, self._Kcv, None, rvec, t.astype(np.float64).reshape(3, 1),
-                                      useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+        ok, rvec, tvec = cv2.solvePnP(
+            points.astype(np.float64),
+            image,
+            self._Kcv,
+            None,
+            rvec,
+            t.astype(np.float64).reshape(3, 1),
+            useExtrinsicGuess=True,
+            flags=cv2.SOLVEPNP_ITERATIVE,
+        )
         if not ok or not np.all(np.isfinite(tvec)):
             return R, t
         return cv2.Rodrigues(rvec)[0], tvec[:, 0]
@@ -332,7 +348,10 @@ class GeometricDepth:
         # The reference fixes the scale. A pair with a wrong relative pose can look as good as any on its own,
         # so views vote: each scores by the share of pixels on which the others agree with it.
         scored = [(v, self._support(v, views)) for v in views]
-        ref, _ = max(scored, key=lambda vs: vs[1] * (vs[0].confidence > 0.5).mean() * min(vs[0].parallax_px / GOOD_PARALLAX_PX, 1.0))
+        ref, _ = max(
+            scored,
+            key=lambda vs: vs[1] * (vs[0].confidence > 0.5).mean() * min(vs[0].parallax_px / GOOD_PARALLAX_PX, 1.0),
+        )
         kept, inv_views, weights = [], [], []
         for view in views:
             both = (ref.confidence > 0.5) & (view.confidence > 0.5)
@@ -359,7 +378,9 @@ class GeometricDepth:
                 kept[k] = (view, R, t)
                 z, reproj = triangulate_along_rays(self._rays, view.target, self.K, R, t)
                 with np.errstate(divide="ignore", invalid="ignore"):
-                    inv_views[k] = np.where((view.depth > 0) & (z > 0) & (reproj < self.config.epipolar_threshold_px), 1.0 / z, 0.0)
+                    inv_views[k] = np.where(
+                        (view.depth > 0) & (z > 0) & (reproj < self.config.epipolar_threshold_px), 1.0 / z, 0.0
+                    )
             fused, total, keep = _fuse(inv_views, np.where(inv_views > 0, view_weights, 0.0))
         confidence = _confidence(total)
         good = confidence > 0.1

@@ -20,8 +20,16 @@ from pathlib import Path
 import numpy as np
 
 from ..common import progress
-from ..common.artifacts import (InputRef, completed_frames, config_to_json, file_sha256, read_header, reserved,
-                                resumable_artifact, write_frame)
+from ..common.artifacts import (
+    InputRef,
+    completed_frames,
+    config_to_json,
+    file_sha256,
+    read_header,
+    reserved,
+    resumable_artifact,
+    write_frame,
+)
 from ..common.device import resolve_device
 from ..common.errors import ArtifactError, DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
@@ -125,19 +133,30 @@ def _run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool) -> 
     # Load (and so check) the network before any file is opened: a bad checkpoint leaves nothing behind.
     network = _load_network(config, weights) if config.model != GEOMETRIC else None
     n, h, w = len(frames), frames.height, frames.width
-    with resumable_artifact(out, STAGE, config, frames=frames, inputs=inputs, schema_version=SCHEMA_VERSION) as (f, resumed):
+    with resumable_artifact(out, STAGE, config, frames=frames, inputs=inputs, schema_version=SCHEMA_VERSION) as (
+        f,
+        resumed,
+    ):
         if not resumed:
             g = f.create_group("depth")
             chunk = (1, h, w)
-            inv = g.create_dataset("inv_depth", (n, h, w), np.float16, chunks=chunk, compression="gzip", compression_opts=4, shuffle=True)
+            inv = g.create_dataset(
+                "inv_depth", (n, h, w), np.float16, chunks=chunk, compression="gzip", compression_opts=4, shuffle=True
+            )
             inv.attrs["units"] = "relative inverse depth (1 / scene unit); each frame scaled to median 1"
-            conf = g.create_dataset("confidence", (n, h, w), np.float16, chunks=chunk, compression="gzip", compression_opts=4, shuffle=True)
+            conf = g.create_dataset(
+                "confidence", (n, h, w), np.float16, chunks=chunk, compression="gzip", compression_opts=4, shuffle=True
+            )
             conf.attrs["units"] = "[0, 1]; filled or unmeasured pixels get little or none"
             g.create_dataset("done", (n,), bool)
-            g.create_dataset("checksum", (n,), np.uint32).attrs["meaning"] = "CRC-32 of each done frame's stored data (checked on resume)"
+            g.create_dataset("checksum", (n,), np.uint32).attrs["meaning"] = (
+                "CRC-32 of each done frame's stored data (checked on resume)"
+            )
             g.create_dataset("low_parallax", (n,), bool)
             offsets = g.create_dataset("neighbour_offset", (n,), np.int16)
-            offsets.attrs["units"] = "frames: the farthest neighbour the geometric prior triangulated against (0: none, or a network prior)"
+            offsets.attrs["units"] = (
+                "frames: the farthest neighbour the geometric prior triangulated against (0: none, or a network prior)"
+            )
             g.attrs["model"] = config.model
             g.attrs["weights_sha256"] = weights_sha
             g.attrs["scale"] = "relative"
@@ -185,10 +204,15 @@ def _geometric(config: DepthConfig, frames: FrameSet, g, todo: np.ndarray) -> No
         searched += offset > config.geometric.max_offset
         _store(g, k, inv, conf, low, offset)
     if searched:
-        log.info("%d frames took their depth from neighbours more than %d frames away (the near ones gave no parallax)",
-                 searched, config.geometric.max_offset)
+        log.info(
+            "%d frames took their depth from neighbours more than %d frames away (the near ones gave no parallax)",
+            searched,
+            config.geometric.max_offset,
+        )
     if flagged:
-        log.warning("%d frames had no neighbour with enough parallax (near-pure rotation): flat depth, zero confidence", flagged)
+        log.warning(
+            "%d frames had no neighbour with enough parallax (near-pure rotation): flat depth, zero confidence", flagged
+        )
 
 
 def _load_network(config: DepthConfig, weights: Path):
@@ -213,7 +237,9 @@ def _network(config: DepthConfig, frames: FrameSet, g, todo: np.ndarray, model, 
         g.attrs["input_size"] = tuple(x.shape[-2:])
         with torch.no_grad(), autocast:
             pred = model(x).float()
-        pred = F.interpolate(pred[:, None], size=(frames.height, frames.width), mode="bilinear", align_corners=False)[:, 0]
+        pred = F.interpolate(pred[:, None], size=(frames.height, frames.width), mode="bilinear", align_corners=False)[
+            :, 0
+        ]
         for k, inv in zip(batch, pred.clamp_min(0).cpu().numpy()):
             median = float(np.median(inv[inv > 0])) if (inv > 0).any() else 1.0
             _store(g, int(k), inv / median, (inv > 0).astype(np.float32), False)

@@ -68,14 +68,62 @@ class VitSpec:
 
 _IMAGENET = dict(mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225))
 SPECS: dict[str, VitSpec] = {
-    "dpt-hybrid": VitSpec("midas-hybrid", 768, 12, 12, 16, 24, (0, 1, 8, 11), (256, 512, 768, 768), 256,
-                          resnet_layers=(3, 4, 9), input_size=384, weights_file="dpt_hybrid-midas-501f0c75.pt"),
-    "da2-vits": VitSpec("depth-anything-v2", 384, 12, 6, 14, 37, (2, 5, 8, 11), (48, 96, 192, 384), 64,
-                        input_size=518, weights_file="depth_anything_v2_vits.pth", **_IMAGENET),
-    "da2-vitb": VitSpec("depth-anything-v2", 768, 12, 12, 14, 37, (2, 5, 8, 11), (96, 192, 384, 768), 128,
-                        input_size=518, weights_file="depth_anything_v2_vitb.pth", **_IMAGENET),
-    "da2-vitl": VitSpec("depth-anything-v2", 1024, 24, 16, 14, 37, (4, 11, 17, 23), (256, 512, 1024, 1024), 256,
-                        input_size=518, weights_file="depth_anything_v2_vitl.pth", **_IMAGENET),
+    "dpt-hybrid": VitSpec(
+        "midas-hybrid",
+        768,
+        12,
+        12,
+        16,
+        24,
+        (0, 1, 8, 11),
+        (256, 512, 768, 768),
+        256,
+        resnet_layers=(3, 4, 9),
+        input_size=384,
+        weights_file="dpt_hybrid-midas-501f0c75.pt",
+    ),
+    "da2-vits": VitSpec(
+        "depth-anything-v2",
+        384,
+        12,
+        6,
+        14,
+        37,
+        (2, 5, 8, 11),
+        (48, 96, 192, 384),
+        64,
+        input_size=518,
+        weights_file="depth_anything_v2_vits.pth",
+        **_IMAGENET,
+    ),
+    "da2-vitb": VitSpec(
+        "depth-anything-v2",
+        768,
+        12,
+        12,
+        14,
+        37,
+        (2, 5, 8, 11),
+        (96, 192, 384, 768),
+        128,
+        input_size=518,
+        weights_file="depth_anything_v2_vitb.pth",
+        **_IMAGENET,
+    ),
+    "da2-vitl": VitSpec(
+        "depth-anything-v2",
+        1024,
+        24,
+        16,
+        14,
+        37,
+        (4, 11, 17, 23),
+        (256, 512, 1024, 1024),
+        256,
+        input_size=518,
+        weights_file="depth_anything_v2_vitl.pth",
+        **_IMAGENET,
+    ),
 }
 
 
@@ -198,7 +246,9 @@ class Bottleneck(nn.Module):
 class ResNetStage(nn.Module):
     def __init__(self, cin: int, cout: int, n_blocks: int, stride: int):
         super().__init__()
-        self.blocks = nn.Sequential(*(Bottleneck(cin if i == 0 else cout, cout, stride if i == 0 else 1, i == 0) for i in range(n_blocks)))
+        self.blocks = nn.Sequential(
+            *(Bottleneck(cin if i == 0 else cout, cout, stride if i == 0 else 1, i == 0) for i in range(n_blocks))
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.blocks(x)
@@ -297,7 +347,9 @@ class MidasEncoder(nn.Module):
             h = stage(h)
             feats.append(h)
         tokens = m.patch_embed.proj(h).flatten(2).transpose(1, 2)
-        tokens = torch.cat([m.cls_token.expand(len(x), -1, -1), tokens], 1) + _resize_pos_embed(m.pos_embed, gh, gw, self.spec.grid)
+        tokens = torch.cat([m.cls_token.expand(len(x), -1, -1), tokens], 1) + _resize_pos_embed(
+            m.pos_embed, gh, gw, self.spec.grid
+        )
         outs = {}
         for i, blk in enumerate(m.blocks):
             tokens = blk(tokens)
@@ -378,7 +430,9 @@ class FeatureFusionBlock(nn.Module):
         self.resConfUnit1 = ResidualConvUnit(features)
         self.resConfUnit2 = ResidualConvUnit(features)
 
-    def forward(self, x: torch.Tensor, skip: torch.Tensor | None = None, size: tuple[int, int] | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, skip: torch.Tensor | None = None, size: tuple[int, int] | None = None
+    ) -> torch.Tensor:
         if skip is not None:
             x = x + self.resConfUnit1(skip)
         x = self.resConfUnit2(x)
@@ -441,18 +495,25 @@ class DepthHead(nn.Module):
         super().__init__()
         d, oc, f = spec.embed_dim, spec.reassemble, spec.features
         self.projects = nn.ModuleList(nn.Conv2d(d, c, 1) for c in oc)
-        self.resize_layers = nn.ModuleList([
-            nn.ConvTranspose2d(oc[0], oc[0], 4, stride=4),
-            nn.ConvTranspose2d(oc[1], oc[1], 2, stride=2),
-            nn.Identity(),
-            nn.Conv2d(oc[3], oc[3], 3, stride=2, padding=1),
-        ])
+        self.resize_layers = nn.ModuleList(
+            [
+                nn.ConvTranspose2d(oc[0], oc[0], 4, stride=4),
+                nn.ConvTranspose2d(oc[1], oc[1], 2, stride=2),
+                nn.Identity(),
+                nn.Conv2d(oc[3], oc[3], 3, stride=2, padding=1),
+            ]
+        )
         self.scratch = Scratch(oc, f)
         self.scratch.output_conv1 = nn.Conv2d(f, f // 2, 3, padding=1)
-        self.scratch.output_conv2 = nn.Sequential(nn.Conv2d(f // 2, 32, 3, padding=1), nn.ReLU(), nn.Conv2d(32, 1, 1), nn.ReLU())
+        self.scratch.output_conv2 = nn.Sequential(
+            nn.Conv2d(f // 2, 32, 3, padding=1), nn.ReLU(), nn.Conv2d(32, 1, 1), nn.ReLU()
+        )
 
     def forward(self, tokens: list[torch.Tensor], grid: tuple[int, int], patch: int) -> torch.Tensor:
-        layers = [resize(proj(t.transpose(1, 2).unflatten(2, grid))) for t, proj, resize in zip(tokens, self.projects, self.resize_layers)]
+        layers = [
+            resize(proj(t.transpose(1, 2).unflatten(2, grid)))
+            for t, proj, resize in zip(tokens, self.projects, self.resize_layers)
+        ]
         x = self.scratch.output_conv1(self.scratch.fuse(layers))
         x = F.interpolate(x, size=(grid[0] * patch, grid[1] * patch), mode="bilinear", align_corners=True)
         return self.scratch.output_conv2(x)
@@ -490,8 +551,10 @@ def load_model(spec: VitSpec, weights: Path) -> nn.Module:
         state = torch.load(weights, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for a bad file
         # torch's own messages run to paragraphs of advice on weights_only; the type says enough.
-        raise DpsrInputError(f"cannot read weights {weights}: not a PyTorch checkpoint of tensors ({type(exc).__name__}); "
-                             f"expected the official {spec.weights_file}") from None
+        raise DpsrInputError(
+            f"cannot read weights {weights}: not a PyTorch checkpoint of tensors ({type(exc).__name__}); "
+            f"expected the official {spec.weights_file}"
+        ) from None
     if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
         state = state["state_dict"]
     if not isinstance(state, dict):
@@ -503,7 +566,8 @@ def load_model(spec: VitSpec, weights: Path) -> nn.Module:
     if missing or unexpected:
         raise DpsrInputError(
             f"{weights} does not match {spec.weights_file}: first missing key {missing[0] if missing else '-'}, "
-            f"first unexpected key {unexpected[0] if unexpected else '-'} ({len(missing)} missing, {len(unexpected)} unexpected)"
+            f"first unexpected key {unexpected[0] if unexpected else '-'} ({len(missing)} missing, {len(unexpected)} "
+            "unexpected)"
         )
     for key, value in expected.items():
         if tuple(state[key].shape) != tuple(value.shape):

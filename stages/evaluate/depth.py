@@ -100,4 +100,6 @@ def evaluate_depth(
         for m in METRICS:
             per_frame[m].append(errors[m])
         kept.append(name)
-    return DepthEvaluation(method, scaling, kept, per_frame, [s for s, (_, g) in zip(scales, pairs) if len(g)], fractions)
+    return DepthEvaluation(
+        method, scaling, kept, per_frame, [s for s, (_, g) in zip(scales, pairs) if len(g)], fractions
+    )

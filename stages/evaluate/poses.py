@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from evo import main_ape, main_rpe
-from evo.core.metrics import PoseRelation, Unit
 from evo.core.geometry import GeometryException
 from evo.core.lie_algebra import LieAlgebraException
+from evo.core.metrics import PoseRelation, Unit
 from evo.core.trajectory import PosePath3D
 
 from ..common.errors import DpsrInputError
@@ -99,19 +99,49 @@ def evaluate_poses(
     est = _path(est_c2w[use])
     do_align, scale = align != "none", align == "sim3"
     try:
-        return _evaluate(method, names, est_c2w, registered, gt_index, gt_c2w, align, rpe_delta_m, use, has_gt, ref, est, do_align, scale)
+        return _evaluate(
+            method,
+            names,
+            est_c2w,
+            registered,
+            gt_index,
+            gt_c2w,
+            align,
+            rpe_delta_m,
+            use,
+            has_gt,
+            ref,
+            est,
+            do_align,
+            scale,
+        )
     except GeometryException as exc:
-        raise DpsrInputError(f"{method}: cannot align the trajectory to the ground truth ({exc}); are all its poses alike?") from None
+        raise DpsrInputError(
+            f"{method}: cannot align the trajectory to the ground truth ({exc}); are all its poses alike?"
+        ) from None
     except LieAlgebraException as exc:
         raise DpsrInputError(f"{method}: a pose is not a rigid transform ({exc})") from None
 
 
-def _evaluate(method, names, est_c2w, registered, gt_index, gt_c2w, align, rpe_delta_m, use, has_gt, ref, est, do_align, scale) -> PoseEvaluation:
+def _evaluate(
+    method, names, est_c2w, registered, gt_index, gt_c2w, align, rpe_delta_m, use, has_gt, ref, est, do_align, scale
+) -> PoseEvaluation:
     # evo aligns in place, so every call gets its own copies.
-    ape = main_ape.ape(copy.deepcopy(ref), copy.deepcopy(est), PoseRelation.translation_part, align=do_align, correct_scale=scale)
+    ape = main_ape.ape(
+        copy.deepcopy(ref), copy.deepcopy(est), PoseRelation.translation_part, align=do_align, correct_scale=scale
+    )
     kwargs = dict(align=do_align, correct_scale=scale)
-    rpe_t = main_rpe.rpe(copy.deepcopy(ref), copy.deepcopy(est), PoseRelation.translation_part, delta=1, delta_unit=Unit.frames, **kwargs)
-    rpe_r = main_rpe.rpe(copy.deepcopy(ref), copy.deepcopy(est), PoseRelation.rotation_angle_deg, delta=1, delta_unit=Unit.frames, **kwargs)
+    rpe_t = main_rpe.rpe(
+        copy.deepcopy(ref), copy.deepcopy(est), PoseRelation.translation_part, delta=1, delta_unit=Unit.frames, **kwargs
+    )
+    rpe_r = main_rpe.rpe(
+        copy.deepcopy(ref),
+        copy.deepcopy(est),
+        PoseRelation.rotation_angle_deg,
+        delta=1,
+        delta_unit=Unit.frames,
+        **kwargs,
+    )
     gt_xyz = ref.positions_xyz
     path_length = float(np.linalg.norm(np.diff(gt_xyz, axis=0), axis=1).sum())
     per_m_t = per_m_r = None
@@ -152,5 +182,7 @@ def _evaluate(method, names, est_c2w, registered, gt_index, gt_c2w, align, rpe_d
 
 
 def _rpe_distance(ref: PosePath3D, est: PosePath3D, relation: PoseRelation, delta: float, kwargs: dict) -> float:
-    result = main_rpe.rpe(copy.deepcopy(ref), copy.deepcopy(est), relation, delta=delta, delta_unit=Unit.meters, all_pairs=True, **kwargs)
+    result = main_rpe.rpe(
+        copy.deepcopy(ref), copy.deepcopy(est), relation, delta=delta, delta_unit=Unit.meters, all_pairs=True, **kwargs
+    )
     return float(result.stats["mean"])

@@ -52,11 +52,17 @@ def read_poses(path: Path) -> EstimatedPoses:
         c2w = read_array(f, "poses/c2w")
         registered = read_array(f, "poses/registered").astype(bool)
         group = f[header.stage] if header.stage in f else None
-        method = header.stage if group is None else f"{header.stage}:{group.attrs.get('method', group.attrs.get('mode', ''))}".rstrip(":")
+        method = (
+            header.stage
+            if group is None
+            else f"{header.stage}:{group.attrs.get('method', group.attrs.get('mode', ''))}".rstrip(":")
+        )
         wall = float(group.attrs["wall_s"]) if group is not None and "wall_s" in group.attrs else None
     if c2w.shape != (len(header.frame_names), 4, 4) or registered.shape != (len(header.frame_names),):
         raise DpsrInputError(f"{path.name}: /poses datasets do not match its {len(header.frame_names)} frames")
-    return EstimatedPoses(method, path, header.frame_names, c2w, registered, frames_source=header.frames_source, wall_s=wall)
+    return EstimatedPoses(
+        method, path, header.frame_names, c2w, registered, frames_source=header.frames_source, wall_s=wall
+    )
 
 
 @dataclass
@@ -77,7 +83,11 @@ def read_render(path: Path) -> RenderedViews:
         rgb = read_array(f, "render/rgb")
         names = [n.decode() if isinstance(n, bytes) else str(n) for n in f["render/names"][()]]
         selection = str(f["render"].attrs.get("selection", ""))
-        sha1 = [h.decode() if isinstance(h, bytes) else str(h) for h in f["render/sha1"][()]] if "render/sha1" in f else [""] * len(names)
+        sha1 = (
+            [h.decode() if isinstance(h, bytes) else str(h) for h in f["render/sha1"][()]]
+            if "render/sha1" in f
+            else [""] * len(names)
+        )
     if rgb.ndim != 4 or rgb.shape[0] != len(names) or rgb.shape[-1] != 3:
         raise DpsrInputError(f"{path.name}: /render/rgb has shape {rgb.shape}, expected [{len(names)}, H, W, 3]")
     return RenderedViews(path, names, rgb, selection, sha1)
@@ -89,7 +99,9 @@ def read_depth(path: Path) -> DepthPrediction:
     with open_artifact(path, ("depth", "fit")) as (f, header):
         if header.stage == "fit":
             if "fit/refined_depth" not in f:
-                raise DpsrInputError(f"{path.name} holds no refined depth (only an incremental fit, --track, stores it)")
+                raise DpsrInputError(
+                    f"{path.name} holds no refined depth (only an incremental fit, --track, stores it)"
+                )
             z = read_array(f, "fit/refined_depth").astype(np.float32)
             inv = np.where(z > 0, 1.0 / np.maximum(z, 1e-9), 0.0).astype(np.float32)
             method = "fit refined"

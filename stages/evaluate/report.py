@@ -58,14 +58,31 @@ def _results(rep: MethodReport) -> tuple[dict[str, Any], dict[str, Any]]:
     p = rep.poses
     if p is not None:
         results.update(
-            align=p.align, n_frames=p.n_frames, n_matched=p.n_matched, n_missing_gt=p.n_missing_gt,
-            n_unregistered=p.n_unregistered, registered_share=p.n_registered / p.n_frames,
-            gt_path_length_m=p.gt_path_length, ate=p.ate_rmse, ate_mean=p.ate_mean, ate_median=p.ate_median,
-            ate_std=float(np.std(p.ate_per_frame)), ate_percent_of_path=p.ate_percent_of_path,
-            rpe_trans=p.rpe_trans, rpe_trans_x100=p.rpe_trans_x100, rpe_rot_deg=p.rpe_rot_deg,
-            rpe_trans_per_m=p.rpe_trans_per_m, rpe_rot_deg_per_m=p.rpe_rot_deg_per_m, sim3_scale=p.sim3_scale,
+            align=p.align,
+            n_frames=p.n_frames,
+            n_matched=p.n_matched,
+            n_missing_gt=p.n_missing_gt,
+            n_unregistered=p.n_unregistered,
+            registered_share=p.n_registered / p.n_frames,
+            gt_path_length_m=p.gt_path_length,
+            ate=p.ate_rmse,
+            ate_mean=p.ate_mean,
+            ate_median=p.ate_median,
+            ate_std=float(np.std(p.ate_per_frame)),
+            ate_percent_of_path=p.ate_percent_of_path,
+            rpe_trans=p.rpe_trans,
+            rpe_trans_x100=p.rpe_trans_x100,
+            rpe_rot_deg=p.rpe_rot_deg,
+            rpe_trans_per_m=p.rpe_trans_per_m,
+            rpe_rot_deg_per_m=p.rpe_rot_deg_per_m,
+            sim3_scale=p.sim3_scale,
         )
-        per_frame["poses"] = {"names": p.names, "ate": p.ate_per_frame, "missing_gt": p.missing_gt, "unregistered": p.unregistered}
+        per_frame["poses"] = {
+            "names": p.names,
+            "ate": p.ate_per_frame,
+            "missing_gt": p.missing_gt,
+            "unregistered": p.unregistered,
+        }
     for d in rep.depth:
         for m in d.per_frame:
             results[f"depth_{d.scaling}_{m}"] = d.mean(m)
@@ -86,7 +103,15 @@ def write_report(out: Path, reports: list[MethodReport], ground_truth: str) -> P
     methods = []
     for rep in reports:
         results, per_frame = _results(rep)
-        methods.append({"method_name": rep.method, "inputs": rep.inputs, "results": results, "per_frame": per_frame, "notes": rep.notes})
+        methods.append(
+            {
+                "method_name": rep.method,
+                "inputs": rep.inputs,
+                "results": results,
+                "per_frame": per_frame,
+                "notes": rep.notes,
+            }
+        )
     doc = {
         "dpsr_version": __version__,
         "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
@@ -122,18 +147,23 @@ def _markdown(methods: list[dict], ground_truth: str) -> str:
             "ATE: RMSE of camera centres after alignment, in ground-truth units (m) and as % of the ground-truth path. "
             "RPE over consecutive frames: translation x100 (NoPe-NeRF/LocalRF convention), rotation in degrees; "
             "RPE/m: mean over all pairs 1 m apart.\n",
-            "| method | frames | registered | matched | unregistered | no GT | ATE (m) | ATE % path | RPE_t x100 | RPE_r (deg) | RPE_t/m | RPE_r/m (deg) | time (s) |",
+            "| method | frames | registered | matched | unregistered | no GT | ATE (m) | ATE % path | RPE_t x100 | "
+            "RPE_r (deg) | RPE_t/m | RPE_r/m (deg) | time (s) |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for m in pose_rows:
             r = m["results"]
             lines.append(
-                f"| {m['method_name']} | {r['n_frames']} | {100 * r['registered_share']:.0f} % | {r['n_matched']} | {r['n_unregistered']} | {r['n_missing_gt']} | "
-                f"{_fmt(r['ate'])} | {_fmt(r['ate_percent_of_path'], 3)} | {_fmt(r['rpe_trans_x100'])} | {_fmt(r['rpe_rot_deg'])} | "
+                f"| {m['method_name']} | {r['n_frames']} | {100 * r['registered_share']:.0f} % | {r['n_matched']} | "
+                f"{r['n_unregistered']} | {r['n_missing_gt']} | "
+                f"{_fmt(r['ate'])} | {_fmt(r['ate_percent_of_path'], 3)} | {_fmt(r['rpe_trans_x100'])} | "
+                f"{_fmt(r['rpe_rot_deg'])} | "
                 f"{_fmt(r['rpe_trans_per_m'])} | {_fmt(r['rpe_rot_deg_per_m'])} | {_fmt(r.get('wall_s'), 3)} |"
             )
         lines.append("")
-    depth_keys = sorted({k.split("_")[1] for m in methods for k in m["results"] if k.startswith("depth_") and k.endswith("_abs_rel")})
+    depth_keys = sorted(
+        {k.split("_")[1] for m in methods for k in m["results"] if k.startswith("depth_") and k.endswith("_abs_rel")}
+    )
     for scaling in depth_keys:
         rows = [m for m in methods if f"depth_{scaling}_abs_rel" in m["results"]]
         lines += [
@@ -144,8 +174,10 @@ def _markdown(methods: list[dict], ground_truth: str) -> str:
         for m in rows:
             r = m["results"]
             p = f"depth_{scaling}_"
-            lines.append(f"| {m['method_name']} | {_fmt(r[p + 'abs_rel'])} | {_fmt(r[p + 'sq_rel'])} | "
-                         f"{_fmt(r[p + 'l1'], scale=100)} | {_fmt(r[p + 'rmse'], scale=100)} |")
+            lines.append(
+                f"| {m['method_name']} | {_fmt(r[p + 'abs_rel'])} | {_fmt(r[p + 'sq_rel'])} | "
+                f"{_fmt(r[p + 'l1'], scale=100)} | {_fmt(r[p + 'rmse'], scale=100)} |"
+            )
         lines.append("")
     view_rows = [m for m in methods if "psnr" in m["results"]]
     if view_rows:

@@ -70,7 +70,10 @@ def run(
     """
     depths = [] if depth is None else [Path(depth)] if isinstance(depth, (str, Path)) else [Path(d) for d in depth]
     if gt is None:
-        raise DpsrInputError("--gt is required: a TUM RGB-D folder, a dpsr synthetic scene, a transforms.json, a COLMAP model or a TUM trajectory")
+        raise DpsrInputError(
+            "--gt is required: a TUM RGB-D folder, a dpsr synthetic scene, a transforms.json, a COLMAP model or a "
+            "TUM trajectory"
+        )
     if config.align not in ALIGNMENTS:
         raise DpsrInputError(f"--align must be one of {', '.join(ALIGNMENTS)}, got {config.align!r}")
     unknown = [a for a in config.against if a not in AGAINST]
@@ -85,8 +88,16 @@ def run(
         return _run(config, out, gt, poses, depths, colmap, frames, render)
 
 
-def _run(config: EvaluateConfig, out: Path, gt: Path, poses: Path | None, depths: list[Path], colmap: Path | None,
-         frames: Path | None, render: Path | None) -> Path:
+def _run(
+    config: EvaluateConfig,
+    out: Path,
+    gt: Path,
+    poses: Path | None,
+    depths: list[Path],
+    colmap: Path | None,
+    frames: Path | None,
+    render: Path | None,
+) -> Path:
     truth = load_ground_truth(gt)
     reports: list[MethodReport] = []
     estimate = read_poses(poses) if poses is not None else None
@@ -97,7 +108,9 @@ def _run(config: EvaluateConfig, out: Path, gt: Path, poses: Path | None, depths
         if estimate is None or Path(colmap_path).resolve() != Path(estimate.source).resolve():
             baseline = read_poses(colmap_path)
             if estimate is not None and estimate.names and baseline.names != estimate.names:
-                raise ArtifactError(f"{Path(colmap_path).name} was computed from other frames than {Path(estimate.source).name}")
+                raise ArtifactError(
+                    f"{Path(colmap_path).name} was computed from other frames than {Path(estimate.source).name}"
+                )
             reports.append(_pose_report(baseline, truth, config, method="COLMAP baseline"))
     for path in depths:
         reports.append(_depth_report(path, truth, config))
@@ -120,10 +133,14 @@ def _match(estimate: EstimatedPoses, truth: GroundTruth) -> tuple[list[str], np.
     return names, idx
 
 
-def _pose_report(estimate: EstimatedPoses, truth: GroundTruth, config: EvaluateConfig, method: str | None = None) -> MethodReport:
+def _pose_report(
+    estimate: EstimatedPoses, truth: GroundTruth, config: EvaluateConfig, method: str | None = None
+) -> MethodReport:
     names, idx = _match(estimate, truth)
     name = method or f"{estimate.method} ({Path(estimate.source).name})"
-    result = evaluate_poses(name, names, estimate.c2w, estimate.registered, idx, truth.c2w, config.align, config.rpe_delta_m)
+    result = evaluate_poses(
+        name, names, estimate.c2w, estimate.registered, idx, truth.c2w, config.align, config.rpe_delta_m
+    )
     report = MethodReport(name, {"poses": str(estimate.source)}, poses=result)
     if estimate.wall_s is not None:
         report.extra["wall_s"] = estimate.wall_s
@@ -132,9 +149,20 @@ def _pose_report(estimate: EstimatedPoses, truth: GroundTruth, config: EvaluateC
     if result.rpe_trans_per_m is None:
         report.notes.append(f"no frame pairs {config.rpe_delta_m:g} m (+-10 %) apart, so no fixed-distance RPE")
     if result.n_unregistered:
-        report.notes.append(f"{result.n_unregistered} frames were not registered (first: {result.unregistered[0]}); ATE/RPE cover the rest")
-    log.info("%s: %d/%d frames matched, ATE %.4g (%.3g%% of path), RPE_t x100 %.4g, RPE_r %.4g deg", name, result.n_matched,
-             result.n_frames, result.ate_rmse, result.ate_percent_of_path, result.rpe_trans_x100, result.rpe_rot_deg)
+        report.notes.append(
+            f"{result.n_unregistered} frames were not registered (first: {result.unregistered[0]}); ATE/RPE cover "
+            "the rest"
+        )
+    log.info(
+        "%s: %d/%d frames matched, ATE %.4g (%.3g%% of path), RPE_t x100 %.4g, RPE_r %.4g deg",
+        name,
+        result.n_matched,
+        result.n_frames,
+        result.ate_rmse,
+        result.ate_percent_of_path,
+        result.rpe_trans_x100,
+        result.rpe_rot_deg,
+    )
     return report
 
 
@@ -178,17 +206,30 @@ def _depth_report(path: Path, truth: GroundTruth, config: EvaluateConfig) -> Met
 def _views_report(path: Path, frames_path: Path, config: EvaluateConfig) -> MethodReport:
     views = read_render(path)
     height, width = views.rgb.shape[1:3]
-    frames = FrameOptions(size=(width, height), intrinsics=config.frames.intrinsics, fov=config.frames.fov).load(frames_path)
+    frames = FrameOptions(size=(width, height), intrinsics=config.frames.intrinsics, fov=config.frames.fov).load(
+        frames_path
+    )
     lookup = {n: i for i, n in enumerate(frames.names)}
     missing = [n for n in views.names if n not in lookup]
     if missing:
-        raise DpsrInputError(f"{Path(path).name} renders {len(missing)} views with no frame of that name in {frames_path} (e.g. {missing[0]})")
+        raise DpsrInputError(
+            f"{Path(path).name} renders {len(missing)} views with no frame of that name in {frames_path} (e.g. "
+            f"{missing[0]})"
+        )
     for name, sha in zip(views.names, views.sha1):
         if sha and frames.hashes[lookup[name]] != sha:
-            raise DpsrInputError(f"{Path(path).name} was rendered from a fit of other frames: {name} in {frames_path} has other contents")
+            raise DpsrInputError(
+                f"{Path(path).name} was rendered from a fit of other frames: {name} in {frames_path} has other contents"
+            )
     preds = [v.astype(np.float32) / 255 for v in views.rgb]
     targets = [frames.read_float(lookup[n]) for n in views.names]
     result, notes = evaluate_views(views.names, preds, targets, config.lpips_weights)
     report = MethodReport(f"views ({views.selection})", {"render": str(path)}, views=result, notes=notes)
-    log.info("views of %s: PSNR %.2f dB, SSIM %.3f over %d frames", Path(path).name, float(np.mean(result["psnr"])), float(np.mean(result["ssim"])), len(views.names))
+    log.info(
+        "views of %s: PSNR %.2f dB, SSIM %.3f over %d frames",
+        Path(path).name,
+        float(np.mean(result["psnr"])),
+        float(np.mean(result["ssim"])),
+        len(views.names),
+    )
     return report

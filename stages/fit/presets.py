@@ -18,15 +18,29 @@ PRESETS: dict[str, dict[str, dict[str, object]]] = {
     "fast": {
         "train": {"iters": 300, "rays": 1024, "final_res": 96},
         "sampling": {"strat": 32, "surface": 8},
-        "incremental": {"init_iters": 40, "iters_per_frame": 8, "refine_iters": 40, "test_pose_iters": 15,
-                        "flow_pixels": 256, "fba_points": 32},
+        "incremental": {
+            "init_iters": 40,
+            "iters_per_frame": 8,
+            "refine_iters": 40,
+            "test_pose_iters": 15,
+            "flow_pixels": 256,
+            "fba_points": 32,
+        },
     },
     "default": {},
     "quality": {
         "train": {"iters": 15000, "rays": 4096, "start_res": 64, "final_res": 640},
         "sampling": {"strat": 96, "surface": 32},
-        "incremental": {"init_iters": 600, "iters_per_frame": 600, "refine_iters": 600, "test_pose_iters": 200,
-                        "max_window": 100, "overlap": 10, "flow_pixels": 2048, "fba_points": 256},
+        "incremental": {
+            "init_iters": 600,
+            "iters_per_frame": 600,
+            "refine_iters": 600,
+            "test_pose_iters": 200,
+            "max_window": 100,
+            "overlap": 10,
+            "flow_pixels": 2048,
+            "fba_points": 256,
+        },
     },
 }
 

@@ -93,21 +93,37 @@ def test_split(n: int, holdout: int) -> np.ndarray:
     return test
 
 
-def run(config: FitConfig, frames_path: Path, out: Path, poses: Path | str | None = None, depth: Path | None = None,
-        track: Path | None = None, resume: bool = False) -> Path:
+def run(
+    config: FitConfig,
+    frames_path: Path,
+    out: Path,
+    poses: Path | str | None = None,
+    depth: Path | None = None,
+    track: Path | None = None,
+    resume: bool = False,
+) -> Path:
     """Fit the frames in ``frames_path``; write ``out``; return it.
 
     With ``track``: incremental joint learning from the track's relative motion (``resume`` continues an
     interrupted run from its last closed field). With ``poses``: one field on poses held fixed.
     """
     if (poses is None) == (track is None):
-        raise DpsrInputError("give either --track track.h5 (incremental, poses refined) or --poses (fixed poses), not both or neither")
+        raise DpsrInputError(
+            "give either --track track.h5 (incremental, poses refined) or --poses (fixed poses), not both or neither"
+        )
     with reserved(Path(out)):
         return _run(config, frames_path, Path(out), poses, depth, track, resume)
 
 
-def _run(config: FitConfig, frames_path: Path, out: Path, poses: Path | str | None, depth: Path | None,
-         track: Path | None, resume: bool) -> Path:
+def _run(
+    config: FitConfig,
+    frames_path: Path,
+    out: Path,
+    poses: Path | str | None,
+    depth: Path | None,
+    track: Path | None,
+    resume: bool,
+) -> Path:
     if track is not None:
         return _run_incremental(config, Path(frames_path), Path(out), Path(track), depth, resume)
     _check(config)
@@ -122,17 +138,31 @@ def _run(config: FitConfig, frames_path: Path, out: Path, poses: Path | str | No
 
     store = FrameStore(frames.width, frames.height, device)
     for i in range(len(frames)):
-        store.add(i, frames.read(i), None if inputs.prior is None else inputs.prior[i], None if inputs.confidence is None else inputs.confidence[i])
+        store.add(
+            i,
+            frames.read(i),
+            None if inputs.prior is None else inputs.prior[i],
+            None if inputs.confidence is None else inputs.confidence[i],
+        )
     # Network priors are affine-invariant (unknown shift); the geometric prior's inverse depth is not.
     alignment = DepthAlignment(len(frames), shift=inputs.prior_model != "geometric")
     centre, radius, scene_depth = _field_frame(config, inputs, store, alignment)
-    log.info("field centre %s, radius %.3g (scene depth %.3g, in the poses' units)", np.round(centre, 3).tolist(), radius, scene_depth)
+    log.info(
+        "field centre %s, radius %.3g (scene depth %.3g, in the poses' units)",
+        np.round(centre, 3).tolist(),
+        radius,
+        scene_depth,
+    )
 
     generator = torch.Generator().manual_seed(config.seed)
-    vm = VMField(config.field, min(config.train.start_res, config.train.final_res), centre, radius, generator).to(device)
+    vm = VMField(config.field, min(config.train.start_res, config.train.final_res), centre, radius, generator).to(
+        device
+    )
     pose_set = PoseSet(inputs.c2w).to(device).freeze()
     train_spec = config.train
-    trainer = FieldTrainer(vm, pose_set, inputs.intrinsics.as_array(), store, alignment, train_spec, config.sampling, rng)
+    trainer = FieldTrainer(
+        vm, pose_set, inputs.intrinsics.as_array(), store, alignment, train_spec, config.sampling, rng
+    )
     train_ids = [int(i) for i in np.nonzero(~test)[0]]
     for step in progress.track(range(train_spec.iters), "fit"):
         trainer.step(train_ids)
@@ -145,7 +175,14 @@ def _run(config: FitConfig, frames_path: Path, out: Path, poses: Path | str | No
     psnrs = _test_psnr(vm, pose_set, inputs.intrinsics, store, test_ids, config.sampling)
     wall = time.perf_counter() - start
     mean_psnr = float(np.mean(psnrs)) if psnrs else float("nan")
-    log.info("fit %d iterations in %.0f s (%.0f rays/s); held-out PSNR %.2f dB on %d frames", train_spec.iters, train_s, rays_per_s, mean_psnr, len(test_ids))
+    log.info(
+        "fit %d iterations in %.0f s (%.0f rays/s); held-out PSNR %.2f dB on %d frames",
+        train_spec.iters,
+        train_s,
+        rays_per_s,
+        mean_psnr,
+        len(test_ids),
+    )
 
     with create_artifact(out, STAGE, config, frames=frames, inputs=inputs.refs, schema_version=SCHEMA_VERSION) as f:
         poses_g = f.create_group("poses")
@@ -154,15 +191,29 @@ def _run(config: FitConfig, frames_path: Path, out: Path, poses: Path | str | No
         ds.attrs["units"] = f"the units of the pose source ({inputs.pose_source})"
         poses_g.create_dataset("registered", data=np.ones(len(frames), bool))
         g = f.create_group("fit")
-        g.attrs.update({"mode": "fixed-poses", "pose_source": inputs.pose_source, "prior_model": inputs.prior_model,
-                        "wall_s": wall, "train_s": train_s, "rays_per_s": rays_per_s, "n_fields": 1,
-                        "test_psnr_mean": mean_psnr, "device": device})
+        g.attrs.update(
+            {
+                "mode": "fixed-poses",
+                "pose_source": inputs.pose_source,
+                "prior_model": inputs.prior_model,
+                "wall_s": wall,
+                "train_s": train_s,
+                "rays_per_s": rays_per_s,
+                "n_fields": 1,
+                "test_psnr_mean": mean_psnr,
+                "device": device,
+            }
+        )
         k = g.create_dataset("intrinsics", data=inputs.intrinsics.as_array())
         k.attrs["order"] = "fx fy cx cy"
-        g.create_dataset("test", data=test).attrs["meaning"] = f"held out of training: every {config.holdout}-th frame, frame 0 included"
+        g.create_dataset("test", data=test).attrs["meaning"] = (
+            f"held out of training: every {config.holdout}-th frame, frame 0 included"
+        )
         ab = g.create_dataset("depth_alignment", data=np.nan_to_num(alignment.scale_shift, nan=0.0))
         ab.attrs["meaning"] = "a, b: inverse depth in world units = a * prior + b; 0, 0 where never fitted"
-        g.create_dataset("test_psnr", data=np.asarray(psnrs, np.float64)).attrs["frames"] = np.asarray(test_ids, np.int64)
+        g.create_dataset("test_psnr", data=np.asarray(psnrs, np.float64)).attrs["frames"] = np.asarray(
+            test_ids, np.int64
+        )
         fg = f.create_group("fields/000")
         vm.write(fg)
         fg.attrs["frames"] = np.asarray(train_ids, np.int64)
@@ -185,7 +236,11 @@ def _read_inputs(frames: FrameSet, frames_path: Path, poses: Path | str, depth: 
     refs: list[InputRef] = []
     K = frames.intrinsics
     if str(poses) == "gt":
-        poses = frames_path if (frames_path / "groundtruth.txt").exists() or (frames_path / "transforms.json").exists() else frames_path.parent
+        poses = (
+            frames_path
+            if (frames_path / "groundtruth.txt").exists() or (frames_path / "transforms.json").exists()
+            else frames_path.parent
+        )
     poses = Path(poses)
     if poses.suffix == ".h5":
         with open_artifact(poses, "track", frames=frames) as (f, _):
@@ -200,13 +255,19 @@ def _read_inputs(frames: FrameSet, frames_path: Path, poses: Path | str, depth: 
         refs.append(InputRef.of(poses))
         if not registered.all():
             missing = [frames.names[i] for i in np.nonzero(~registered)[0][:3]]
-            raise DpsrInputError(f"{poses.name} has no pose for {int((~registered).sum())} of {len(frames)} frames (e.g. {', '.join(missing)}); fit needs every frame posed")
+            raise DpsrInputError(
+                f"{poses.name} has no pose for {int((~registered).sum())} of {len(frames)} frames (e.g. "
+                f"{', '.join(missing)}); fit needs every frame posed"
+            )
     else:
         truth = load_ground_truth(poses)
         idx = truth.match(frames.names)
         if (idx < 0).any():
             missing = [frames.names[i] for i in np.nonzero(idx < 0)[0][:3]]
-            raise DpsrInputError(f"ground truth {poses} has no pose for {int((idx < 0).sum())} of {len(frames)} frames (e.g. {', '.join(missing)})")
+            raise DpsrInputError(
+                f"ground truth {poses} has no pose for {int((idx < 0).sum())} of {len(frames)} frames (e.g. "
+                f"{', '.join(missing)})"
+            )
         c2w = truth.c2w[idx]
         source = "ground-truth"
         refs.append(InputRef(str(poses), "", "ground-truth"))
@@ -219,12 +280,18 @@ def _read_inputs(frames: FrameSet, frames_path: Path, poses: Path | str, depth: 
             model = str(f["depth"].attrs.get("model", ""))
         refs.append(InputRef.of(depth))
         if prior.shape[1:] != (frames.height, frames.width):
-            prior = np.stack([cv2.resize(p, (frames.width, frames.height), interpolation=cv2.INTER_AREA) for p in prior])
-            confidence = np.stack([cv2.resize(c, (frames.width, frames.height), interpolation=cv2.INTER_AREA) for c in confidence])
+            prior = np.stack(
+                [cv2.resize(p, (frames.width, frames.height), interpolation=cv2.INTER_AREA) for p in prior]
+            )
+            confidence = np.stack(
+                [cv2.resize(c, (frames.width, frames.height), interpolation=cv2.INTER_AREA) for c in confidence]
+            )
     return Inputs(frames, c2w, K, source, prior, confidence, model, refs)
 
 
-def _field_frame(config: FitConfig, inputs: Inputs, store: FrameStore, alignment: DepthAlignment) -> tuple[np.ndarray, float, float]:
+def _field_frame(
+    config: FitConfig, inputs: Inputs, store: FrameStore, alignment: DepthAlignment
+) -> tuple[np.ndarray, float, float]:
     """Centre and radius of the field, and the scene's median depth; seeds the prior alignment."""
     positions = inputs.c2w[:, :3, 3]
     centre = positions.mean(0)
@@ -233,19 +300,28 @@ def _field_frame(config: FitConfig, inputs: Inputs, store: FrameStore, alignment
     if inputs.prior is not None:
         n = len(inputs.frames)
         images = {i: inputs.frames.read(i) for i in range(n)}
-        scales = prior_scales(images, inputs.c2w, dict(enumerate(inputs.prior)), dict(enumerate(inputs.confidence)), inputs.intrinsics)
+        scales = prior_scales(
+            images, inputs.c2w, dict(enumerate(inputs.prior)), dict(enumerate(inputs.confidence)), inputs.intrinsics
+        )
         if scales:
             fallback = float(np.median(list(scales.values())))
             for i in range(n):
                 alignment.set(i, 1.0 / scales.get(i, fallback))
-            scene_depth = float(np.median([scales.get(i, fallback) / max(float(np.median(inputs.prior[i])), 1e-9) for i in range(n)]))
+            scene_depth = float(
+                np.median([scales.get(i, fallback) / max(float(np.median(inputs.prior[i])), 1e-9) for i in range(n)])
+            )
         else:
-            log.warning("could not measure the depth prior's scale from the poses (too little parallax); the field will guide its own samples at first")
+            log.warning(
+                "could not measure the depth prior's scale from the poses (too little parallax); the field will "
+                "guide its own samples at first"
+            )
     radius = config.radius or max(1.1 * half_extent, scene_depth) or 1.0
     return centre, radius, scene_depth
 
 
-def _test_psnr(vm: VMField, poses: PoseSet, K: Intrinsics, store: FrameStore, ids: list[int], sampling: SamplingSpec) -> list[float]:
+def _test_psnr(
+    vm: VMField, poses: PoseSet, K: Intrinsics, store: FrameStore, ids: list[int], sampling: SamplingSpec
+) -> list[float]:
     """PSNR of each held-out frame, rendered at the store's resolution."""
     psnrs = []
     intr = torch.as_tensor(K.as_array(), dtype=torch.float32, device=store.device)
@@ -269,7 +345,9 @@ def _read_track(frames: FrameSet, track: Path, c2w: np.ndarray) -> tuple[np.ndar
     return relative, scale, method
 
 
-def _run_incremental(config: FitConfig, frames_path: Path, out: Path, track: Path, depth: Path | None, resume: bool) -> Path:
+def _run_incremental(
+    config: FitConfig, frames_path: Path, out: Path, track: Path, depth: Path | None, resume: bool
+) -> Path:
     _check(config)
     device = resolve_device(config.device)
     frames = config.frames.load(frames_path)
@@ -284,14 +362,33 @@ def _run_incremental(config: FitConfig, frames_path: Path, out: Path, track: Pat
     log.info("incremental fit of %d frames from the %s track; scene depth %.3g (track units)", n, method, scene_depth)
     spec = config.incremental
     prior, conf = inputs.prior, inputs.confidence
-    loop = IncrementalFit(n, frames.width, frames.height, K, frames.read, None if prior is None else prior.__getitem__,
-                          None if conf is None else conf.__getitem__, relative, alignment, test, scene_depth, spec,
-                          config.train, config.sampling, config.field, device, config.seed)
+    loop = IncrementalFit(
+        n,
+        frames.width,
+        frames.height,
+        K,
+        frames.read,
+        None if prior is None else prior.__getitem__,
+        None if conf is None else conf.__getitem__,
+        relative,
+        alignment,
+        test,
+        scene_depth,
+        spec,
+        config.train,
+        config.sampling,
+        config.field,
+        device,
+        config.seed,
+    )
     tmp = out.with_name(out.name + ".tmp")
     if not resume:
         tmp.unlink(missing_ok=True)
     start = time.perf_counter()
-    with resumable_artifact(out, STAGE, config, frames=frames, inputs=inputs.refs, schema_version=SCHEMA_VERSION) as (f, resumed):
+    with resumable_artifact(out, STAGE, config, frames=frames, inputs=inputs.refs, schema_version=SCHEMA_VERSION) as (
+        f,
+        resumed,
+    ):
         start_field, start_window = 0, None
         if resumed and "fields" in f and len(f["fields"]):
             start_field, start_window = _restore(f, loop)
@@ -317,21 +414,39 @@ def _run_incremental(config: FitConfig, frames_path: Path, out: Path, track: Pat
                 f["fit/refined_depth"][k] = d.astype(np.float16)
             f["fit"].attrs["wall_s"] = elapsed + time.perf_counter() - start
             f.flush()
-            log.info("field %d closed: frames %d-%d, centre %s", closed.index, closed.frames[0], closed.frames[-1], np.round(closed.field.centre.cpu().double().numpy(), 2).tolist())
+            log.info(
+                "field %d closed: frames %d-%d, centre %s",
+                closed.index,
+                closed.frames[0],
+                closed.frames[-1],
+                np.round(closed.field.centre.cpu().double().numpy(), 2).tolist(),
+            )
 
         loop.run(start_field, start_window, on_close)
         n_fields = len(f["fields"])
         f["poses/registered"][...] = loop.posed
-        f["fit"].attrs.update({"mode": "incremental", "pose_source": f"track:{method}", "prior_model": inputs.prior_model,
-                               "n_fields": n_fields, "device": device, "wall_s": elapsed + time.perf_counter() - start,
-                               "peak_window": loop.peak_window})
+        f["fit"].attrs.update(
+            {
+                "mode": "incremental",
+                "pose_source": f"track:{method}",
+                "prior_model": inputs.prior_model,
+                "n_fields": n_fields,
+                "device": device,
+                "wall_s": elapsed + time.perf_counter() - start,
+                "peak_window": loop.peak_window,
+            }
+        )
         psnrs = _incremental_test_psnr(f, loop, frames, test, config.sampling)
-        f["fit"].create_dataset("test_psnr", data=np.asarray(psnrs, np.float64)).attrs["frames"] = np.nonzero(test)[0].astype(np.int64)
+        f["fit"].create_dataset("test_psnr", data=np.asarray(psnrs, np.float64)).attrs["frames"] = np.nonzero(test)[
+            0
+        ].astype(np.int64)
         log.info("%d fields; held-out PSNR %.2f dB", n_fields, float(np.mean(psnrs)) if psnrs else float("nan"))
     return out
 
 
-def _seed_alignment(inputs: Inputs, track_c2w: np.ndarray, depth_scale: np.ndarray | None, alignment: DepthAlignment) -> float:
+def _seed_alignment(
+    inputs: Inputs, track_c2w: np.ndarray, depth_scale: np.ndarray | None, alignment: DepthAlignment
+) -> float:
     """Start each frame's prior alignment from the track (FBA's depth scale, else triangulation); return the
     scene's median depth in track units."""
     n = len(track_c2w)
@@ -343,7 +458,9 @@ def _seed_alignment(inputs: Inputs, track_c2w: np.ndarray, depth_scale: np.ndarr
             alignment.set(k, float(depth_scale[k, 0]), float(depth_scale[k, 1]))
     else:
         images = {i: inputs.frames.read(i) for i in range(n)}
-        scales = prior_scales(images, track_c2w, dict(enumerate(inputs.prior)), dict(enumerate(inputs.confidence)), inputs.intrinsics)
+        scales = prior_scales(
+            images, track_c2w, dict(enumerate(inputs.prior)), dict(enumerate(inputs.confidence)), inputs.intrinsics
+        )
         fallback = float(np.median(list(scales.values()))) if scales else 1.0
         for k in range(n):
             alignment.set(k, 1.0 / scales.get(k, fallback))
@@ -359,11 +476,23 @@ def _create_incremental_layout(f, n: int, frames: FrameSet, K: Intrinsics, test:
     ds.attrs["units"] = "the track's units (refined jointly with the fields)"
     poses.create_dataset("registered", data=np.zeros(n, bool))
     g = f.create_group("fit")
-    g.create_dataset("posed", data=np.zeros(n, bool)).attrs["meaning"] = "frames whose pose is final (their field closed)"
+    g.create_dataset("posed", data=np.zeros(n, bool)).attrs["meaning"] = (
+        "frames whose pose is final (their field closed)"
+    )
     g.create_dataset("intrinsics", data=K.as_array()).attrs["order"] = "fx fy cx cy"
-    g.create_dataset("test", data=test).attrs["meaning"] = f"held out of photometric supervision: every {holdout}-th frame, frame 0 included"
-    g.create_dataset("depth_alignment", data=np.zeros((n, 2))).attrs["meaning"] = "a, b: inverse depth in world units = a * prior + b"
-    rd = g.create_dataset("refined_depth", shape=(n, frames.height, frames.width), dtype=np.float16, chunks=(1, frames.height, frames.width), compression="gzip")
+    g.create_dataset("test", data=test).attrs["meaning"] = (
+        f"held out of photometric supervision: every {holdout}-th frame, frame 0 included"
+    )
+    g.create_dataset("depth_alignment", data=np.zeros((n, 2))).attrs["meaning"] = (
+        "a, b: inverse depth in world units = a * prior + b"
+    )
+    rd = g.create_dataset(
+        "refined_depth",
+        shape=(n, frames.height, frames.width),
+        dtype=np.float16,
+        chunks=(1, frames.height, frames.width),
+        compression="gzip",
+    )
     rd.attrs["units"] = "z-depth, world (track) units, rendered by the first field that covers the frame"
 
 
@@ -381,7 +510,9 @@ def _restore(f, loop: IncrementalFit) -> tuple[int, list[int]]:
     return int(last) + 1, [int(k) for k in f["fields"][last].attrs["next_window"]]
 
 
-def _incremental_test_psnr(f, loop: IncrementalFit, frames: FrameSet, test: np.ndarray, sampling: SamplingSpec) -> list[float]:
+def _incremental_test_psnr(
+    f, loop: IncrementalFit, frames: FrameSet, test: np.ndarray, sampling: SamplingSpec
+) -> list[float]:
     """PSNR of each held-out frame (in frame order) rendered by the first field that covers it: the one its
     pose was fitted to, as ``dpsr render`` picks it."""
     psnrs: dict[int, float] = {}

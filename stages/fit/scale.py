@@ -43,24 +43,47 @@ def prior_scales(
         neighbours = [j for j in indices[max(0, pos - max_offset) : pos + max_offset + 1] if j != i]
         neighbours.sort(key=lambda j: -np.linalg.norm(c2w[j][:3, 3] - c2w[i][:3, 3]))
         for j in neighbours[:2]:
-            ratio = _ratio(flow, prepared[i], prepared[j], uv, rays, K, invert_pose(c2w[j]) @ c2w[i], prior_inv[i], confidence[i])
+            ratio = _ratio(
+                flow, prepared[i], prepared[j], uv, rays, K, invert_pose(c2w[j]) @ c2w[i], prior_inv[i], confidence[i]
+            )
             if ratio is not None:
                 scales[i] = ratio
                 break
     return scales
 
 
-def _ratio(flow: DenseFlow, a: np.ndarray, b: np.ndarray, uv: np.ndarray, rays: np.ndarray, K: Intrinsics, a_to_b: np.ndarray, prior: np.ndarray, conf: np.ndarray) -> float | None:
+def _ratio(
+    flow: DenseFlow,
+    a: np.ndarray,
+    b: np.ndarray,
+    uv: np.ndarray,
+    rays: np.ndarray,
+    K: Intrinsics,
+    a_to_b: np.ndarray,
+    prior: np.ndarray,
+    conf: np.ndarray,
+) -> float | None:
     fwd, bwd = flow(a, b), flow(b, a)
     err, inside = forward_backward_error(uv, fwd, bwd)
     target = uv + fwd
     R, t = a_to_b[:3, :3], a_to_b[:3, 3]
     rotated = rays @ R.T.astype(np.float32)
     with np.errstate(divide="ignore", invalid="ignore"):
-        rot_uv = np.stack([K.fx * rotated[..., 0] / rotated[..., 2] + K.cx, K.fy * rotated[..., 1] / rotated[..., 2] + K.cy], -1)
+        rot_uv = np.stack(
+            [K.fx * rotated[..., 0] / rotated[..., 2] + K.cx, K.fy * rotated[..., 1] / rotated[..., 2] + K.cy], -1
+        )
     parallax = np.linalg.norm(target - rot_uv, axis=-1)
     z, reproj = triangulate_along_rays(rays, target, K, R, t)
-    good = inside & (err < 1.0) & (parallax > MIN_PARALLAX_PX) & (reproj < 1.0) & (z > 0) & np.isfinite(z) & (prior > 0) & (conf > 0.1)
+    good = (
+        inside
+        & (err < 1.0)
+        & (parallax > MIN_PARALLAX_PX)
+        & (reproj < 1.0)
+        & (z > 0)
+        & np.isfinite(z)
+        & (prior > 0)
+        & (conf > 0.1)
+    )
     if good.sum() < MIN_PIXELS:
         return None
     return float(np.median(z[good] * prior[good]))

@@ -15,7 +15,7 @@ import torch
 
 from ..common.geometry import orthonormalize
 from ..common.lie_torch import se3_exp
-from ..common.radiance.field import FieldSpec, VMField, resolution_schedule
+from ..common.radiance.field import VMField, resolution_schedule
 from ..common.radiance.rays import camera_rays
 from ..common.radiance.volume import SamplingSpec, render_rays
 from .losses import normalised_depth_loss, photometric_loss, psnr_from_mse
@@ -109,7 +109,7 @@ class PoseSet(torch.nn.Module):
     def forward(self, index: torch.Tensor) -> torch.Tensor:
         return self.base[index] @ se3_exp(torch.cat([self.rho[index], self.omega[index]], -1))
 
-    def freeze(self) -> "PoseSet":
+    def freeze(self) -> PoseSet:
         self.rho.requires_grad_(False)
         self.omega.requires_grad_(False)
         return self
@@ -216,8 +216,18 @@ class FieldTrainer:
         generator: numpy generator for ray selection.
     """
 
-    def __init__(self, field: VMField, poses: PoseSet, intrinsics: np.ndarray, store: FrameStore, alignment: DepthAlignment,
-                 spec: TrainSpec, sampling: SamplingSpec, generator: np.random.Generator, use_depth_guide: bool = True) -> None:
+    def __init__(
+        self,
+        field: VMField,
+        poses: PoseSet,
+        intrinsics: np.ndarray,
+        store: FrameStore,
+        alignment: DepthAlignment,
+        spec: TrainSpec,
+        sampling: SamplingSpec,
+        generator: np.random.Generator,
+        use_depth_guide: bool = True,
+    ) -> None:
         self.field, self.poses, self.store, self.alignment = field, poses, store, alignment
         self.spec, self.sampling = spec, sampling
         self.K = torch.as_tensor(np.asarray(intrinsics, np.float32), device=store.device)
@@ -225,7 +235,13 @@ class FieldTrainer:
         self.use_depth_guide = use_depth_guide
         self.step_count = 0
         self.log = StepLog()
-        self.upsample_steps = {max(1, int(round(f * spec.iters))): n for f, n in zip(spec.upsample_at, resolution_schedule(min(spec.start_res, spec.final_res) ** 3, spec.final_res, len(spec.upsample_at)))}
+        self.upsample_steps = {
+            max(1, int(round(f * spec.iters))): n
+            for f, n in zip(
+                spec.upsample_at,
+                resolution_schedule(min(spec.start_res, spec.final_res) ** 3, spec.final_res, len(spec.upsample_at)),
+            )
+        }
         self.occupancy_steps = {max(1, int(round(f * spec.iters))) for f in spec.occupancy_at}
         self._make_optimizer()
 
@@ -233,8 +249,16 @@ class FieldTrainer:
         scale = self.spec.lr_decay ** (self.step_count / max(self.spec.iters, 1))
         self.optimizer = torch.optim.Adam(
             [
-                {"params": self.field.factor_parameters(), "lr": self.spec.lr_factors * scale, "base": self.spec.lr_factors},
-                {"params": self.field.network_parameters(), "lr": self.spec.lr_network * scale, "base": self.spec.lr_network},
+                {
+                    "params": self.field.factor_parameters(),
+                    "lr": self.spec.lr_factors * scale,
+                    "base": self.spec.lr_factors,
+                },
+                {
+                    "params": self.field.network_parameters(),
+                    "lr": self.spec.lr_network * scale,
+                    "base": self.spec.lr_network,
+                },
             ],
             betas=(0.9, 0.999),
         )
@@ -244,7 +268,9 @@ class FieldTrainer:
         spec, store = self.spec, self.store
         per_frame = max(1, spec.rays // spec.frames_per_batch)
         recent = recent[: spec.frames_per_batch]
-        others = self.rng.choice(frames, size=spec.frames_per_batch - len(recent), replace=len(frames) < spec.frames_per_batch)
+        others = self.rng.choice(
+            frames, size=spec.frames_per_batch - len(recent), replace=len(frames) < spec.frames_per_batch
+        )
         chosen = np.concatenate([np.asarray(recent, dtype=np.int64), others.astype(np.int64)])
         pixels = self.rng.integers(0, store.width * store.height, size=(len(chosen), per_frame))
         device = store.device
@@ -310,7 +336,11 @@ class FieldTrainer:
                 loss = loss + spec.depth_weight * depth
                 losses["depth"] = float(depth.detach())
             settled = (out["acc"] > 0.9) & confident.reshape(-1)
-            self.alignment.observe(batch["index"][settled].cpu().numpy(), batch["prior"][settled].cpu().numpy(), rendered_inv[settled].detach().cpu().numpy())
+            self.alignment.observe(
+                batch["index"][settled].cpu().numpy(),
+                batch["prior"][settled].cpu().numpy(),
+                rendered_inv[settled].detach().cpu().numpy(),
+            )
         if spec.tv_weight > 0:
             loss = loss + spec.tv_weight * self.field.tv_loss()
         if spec.l1_weight > 0:

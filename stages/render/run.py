@@ -102,7 +102,9 @@ def read_scene(path: Path, device: str = "cpu") -> Scene:
         if "fields" not in f or not len(f["fields"]):
             raise DpsrInputError(f"{Path(path).name} holds no field")
         fields = [VMField.read(f["fields"][key], device) for key in sorted(f["fields"])]
-        ranges = np.array([f["fields"][key].attrs["frame_range"] for key in sorted(f["fields"])], np.int64).reshape(-1, 2)
+        ranges = np.array([f["fields"][key].attrs["frame_range"] for key in sorted(f["fields"])], np.int64).reshape(
+            -1, 2
+        )
         sampling = SamplingSpec(**json.loads(f.attrs["config"])["sampling"])
         K = Intrinsics(*read_array(f, "fit/intrinsics").tolist())
         width, height = int(f["frames/intrinsics"].attrs["width"]), int(f["frames/intrinsics"].attrs["height"])
@@ -142,9 +144,14 @@ def _run(config: RenderConfig, fit: Path, out: Path, poses: Path | None, video: 
     scene = read_scene(fit, device)
     if config.path not in (None, "smooth"):
         raise DpsrInputError(f"--path must be smooth, got {config.path!r}")
-    views = smooth_path(scene.c2w, config.path_sigma) if config.path == "smooth" else _views(scene, config.frames, poses)
+    views = (
+        smooth_path(scene.c2w, config.path_sigma) if config.path == "smooth" else _views(scene, config.frames, poses)
+    )
     if not views.names:
-        raise DpsrInputError(f"--frames {config.frames} selects no frame of {Path(fit).name} (it holds {len(scene.names)}, {int(scene.test.sum())} held out)")
+        raise DpsrInputError(
+            f"--frames {config.frames} selects no frame of {Path(fit).name} (it holds {len(scene.names)}, "
+            f"{int(scene.test.sum())} held out)"
+        )
     width, height = config.size or (scene.width, scene.height)
     K = scene.intrinsics.scaled(width / scene.width, height / scene.height)
     intr = torch.as_tensor(K.as_array(), dtype=torch.float32, device=device)
@@ -171,13 +178,28 @@ def _run(config: RenderConfig, fit: Path, out: Path, poses: Path | None, video: 
     path = out / "render.h5"
     with create_artifact(path, STAGE, config, inputs=[InputRef.of(Path(fit))], schema_version=SCHEMA_VERSION) as f:
         g = f.create_group("render")
-        g.attrs.update({"selection": "poses file" if poses is not None else config.frames, "wall_s": wall, "width": width, "height": height})
+        g.attrs.update(
+            {
+                "selection": "poses file" if poses is not None else config.frames,
+                "wall_s": wall,
+                "width": width,
+                "height": height,
+            }
+        )
         g.create_dataset("names", data=np.array(views.names, dtype=object), dtype=h5py.string_dtype())
         sha = g.create_dataset("sha1", data=np.array(views.sha1, dtype=object), dtype=h5py.string_dtype())
-        sha.attrs["meaning"] = "sha1 of the frame file each view reproduces (as in the fit's /frames/sha1); empty for --poses views"
-        g.create_dataset("rgb", data=rgb, chunks=(1, height, width, 3), compression="gzip").attrs["units"] = "sRGB uint8"
-        g.create_dataset("depth", data=depth.astype(np.float16), chunks=(1, height, width), compression="gzip").attrs["units"] = "z-depth, world units of the fit"
-        g.create_dataset("acc", data=acc.astype(np.float16), chunks=(1, height, width), compression="gzip").attrs["meaning"] = "opacity reached before the far bound"
+        sha.attrs["meaning"] = (
+            "sha1 of the frame file each view reproduces (as in the fit's /frames/sha1); empty for --poses views"
+        )
+        g.create_dataset("rgb", data=rgb, chunks=(1, height, width, 3), compression="gzip").attrs["units"] = (
+            "sRGB uint8"
+        )
+        g.create_dataset("depth", data=depth.astype(np.float16), chunks=(1, height, width), compression="gzip").attrs[
+            "units"
+        ] = "z-depth, world units of the fit"
+        g.create_dataset("acc", data=acc.astype(np.float16), chunks=(1, height, width), compression="gzip").attrs[
+            "meaning"
+        ] = "opacity reached before the far bound"
         ds = g.create_dataset("c2w", data=views.c2w)
         ds.attrs["convention"] = "camera-to-world, OpenCV camera axes"
         g.create_dataset("intrinsics", data=K.as_array()).attrs["order"] = "fx fy cx cy"

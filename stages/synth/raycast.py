@@ -46,7 +46,11 @@ def cast(scene: Scene, origin: np.ndarray, dirs: np.ndarray, n_bins: int = 96) -
     dz = dirs[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         t_floor = np.where(dz < -_EPS, -origin[2] / dz, np.inf)
-        t_ceil = np.where(dz > _EPS, (scene.ceiling - origin[2]) / dz, np.inf) if scene.ceiling is not None else np.full(n, np.inf)
+        t_ceil = (
+            np.where(dz > _EPS, (scene.ceiling - origin[2]) / dz, np.inf)
+            if scene.ceiling is not None
+            else np.full(n, np.inf)
+        )
     better = t_floor < t_best
     t_best[better], kind[better] = t_floor[better], FLOOR
     better = t_ceil < t_best
@@ -113,8 +117,15 @@ def _hit_tops(scene, origin, d, chunk, boxes, t_best, kind, index) -> None:
     t_best[rows], kind[rows], index[rows] = t_top[better], TOP, boxes[k[better]]
 
 
-def shade(scene: Scene, mips: tx.MipPyramid, poster_mips: tx.MipPyramid, origin: np.ndarray, dirs: np.ndarray,
-          hits: Hits, focal_px: float) -> np.ndarray:
+def shade(
+    scene: Scene,
+    mips: tx.MipPyramid,
+    poster_mips: tx.MipPyramid,
+    origin: np.ndarray,
+    dirs: np.ndarray,
+    hits: Hits,
+    focal_px: float,
+) -> np.ndarray:
     """Colour ``float32 [N, 3]`` of each ray's hit: albedo x tint x (ambient + diffuse), sky where nothing."""
     n = len(dirs)
     colour = np.empty((n, 3), np.float32)
@@ -195,7 +206,9 @@ class Renderer:
         self.mips = tx.MipPyramid(scene.textures)
         self.poster_mips = tx.MipPyramid(scene.posters)
 
-    def render(self, c2w: np.ndarray, K: Intrinsics, width: int, height: int, exposure: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    def render(
+        self, c2w: np.ndarray, K: Intrinsics, width: int, height: int, exposure: float = 1.0
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Return ``uint8 [H, W, 3]`` RGB and ``float32 [H, W]`` z-depth in metres (0 where nothing was hit)."""
         ss = self.supersample
         origin = c2w[:3, 3]

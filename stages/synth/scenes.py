@@ -126,8 +126,10 @@ class Plan:
             lines = boundary.shape[0] if axis == 0 else boundary.shape[1]
             for line in range(lines):
                 edge = boundary[line] if axis == 0 else boundary[:, line]
-                keys = np.stack([side[line], reg[line], wall_h[line]], -1) if axis == 0 else np.stack(
-                    [side[:, line], reg[:, line], wall_h[:, line]], -1
+                keys = (
+                    np.stack([side[line], reg[line], wall_h[line]], -1)
+                    if axis == 0
+                    else np.stack([side[:, line], reg[:, line], wall_h[:, line]], -1)
                 )
                 k = 0
                 n = len(edge)
@@ -152,7 +154,9 @@ class Plan:
         return self._cut(pieces, rng, poster_count, poster_prob, patch_prob)
 
     def _cut(self, runs, rng, poster_count, poster_prob, patch_prob) -> Walls:
-        cols: dict[str, list] = {k: [] for k in ("p0", "p1", "z1", "normal", "material", "tint", "u0", "poster", "rect")}
+        cols: dict[str, list] = {
+            k: [] for k in ("p0", "p1", "z1", "normal", "material", "tint", "u0", "poster", "rect")
+        }
         for p0, p1, h, normal, reg in runs:
             length = float(np.linalg.norm(p1 - p0))
             count = max(1, int(np.ceil(length / MAX_PIECE_M)))
@@ -204,8 +208,16 @@ def _tint(rng: np.random.Generator, strength: float = 0.18) -> np.ndarray:
 
 def _box_faces(lo: np.ndarray, hi: np.ndarray, index: int, tint: np.ndarray, rng: np.random.Generator) -> list[tuple]:
     (x0, y0, _), (x1, y1, z1) = lo, hi
-    corners = [((x0, y0), (x1, y0), (0, -1)), ((x1, y0), (x1, y1), (1, 0)), ((x1, y1), (x0, y1), (0, 1)), ((x0, y1), (x0, y0), (-1, 0))]
-    return [(np.array(a, float), np.array(b, float), z1, np.array(n, float), index, tint, rng.uniform(0, 20)) for a, b, n in corners]
+    corners = [
+        ((x0, y0), (x1, y0), (0, -1)),
+        ((x1, y0), (x1, y1), (1, 0)),
+        ((x1, y1), (x0, y1), (0, 1)),
+        ((x0, y1), (x0, y0), (-1, 0)),
+    ]
+    return [
+        (np.array(a, float), np.array(b, float), z1, np.array(n, float), index, tint, rng.uniform(0, 20))
+        for a, b, n in corners
+    ]
 
 
 def _distance_to_path(points: np.ndarray, path: np.ndarray) -> np.ndarray:
@@ -217,7 +229,9 @@ def _distance_to_path(points: np.ndarray, path: np.ndarray) -> np.ndarray:
     return best
 
 
-def _place_boxes(plan: Plan, path: np.ndarray, rng: np.random.Generator, count: int, clearance: float) -> tuple[np.ndarray, np.ndarray]:
+def _place_boxes(
+    plan: Plan, path: np.ndarray, rng: np.random.Generator, count: int, clearance: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Boxes on free floor, away from the path and from walls' corners, not overlapping each other."""
     free_cells = np.argwhere(plan.free)
     lo_list, hi_list = [], []
@@ -235,17 +249,25 @@ def _place_boxes(plan: Plan, path: np.ndarray, rng: np.random.Generator, count: 
         corners = np.array([[x0, y0], [x0 + sx, y0], [x0, y0 + sy], [x0 + sx, y0 + sy], [x0 + sx / 2, y0 + sy / 2]])
         if _distance_to_path(corners, path).min() < clearance:
             continue
-        if any(x0 < hi[0] + 0.1 and lo[0] < x0 + sx + 0.1 and y0 < hi[1] + 0.1 and lo[1] < y0 + sy + 0.1 for lo, hi in zip(lo_list, hi_list)):
+        if any(
+            x0 < hi[0] + 0.1 and lo[0] < x0 + sx + 0.1 and y0 < hi[1] + 0.1 and lo[1] < y0 + sy + 0.1
+            for lo, hi in zip(lo_list, hi_list)
+        ):
             continue
         lo_list.append(np.array([x0, y0, 0.0]))
         hi_list.append(np.array([x0 + sx, y0 + sy, h]))
     return np.array(lo_list).reshape(-1, 3), np.array(hi_list).reshape(-1, 3)
 
 
-def _with_box_faces(walls: Walls, box_lo: np.ndarray, box_hi: np.ndarray, material: int, first_index: int,
-                    rng: np.random.Generator) -> Walls:
+def _with_box_faces(
+    walls: Walls, box_lo: np.ndarray, box_hi: np.ndarray, material: int, first_index: int, rng: np.random.Generator
+) -> Walls:
     """``walls`` with the four faces of each box appended (box indices from ``first_index``)."""
-    faces = [f for b, (lo, hi) in enumerate(zip(box_lo, box_hi)) for f in _box_faces(lo, hi, first_index + b, _tint(rng, 0.25), rng)]
+    faces = [
+        f
+        for b, (lo, hi) in enumerate(zip(box_lo, box_hi))
+        for f in _box_faces(lo, hi, first_index + b, _tint(rng, 0.25), rng)
+    ]
     if not faces:
         return walls
     m = len(faces)
@@ -264,8 +286,9 @@ def _with_box_faces(walls: Walls, box_lo: np.ndarray, box_hi: np.ndarray, materi
     )
 
 
-def with_object(scene: Scene, centre: np.ndarray, size: float, height: float, clear_radius: float,
-                rng: np.random.Generator) -> Scene:
+def with_object(
+    scene: Scene, centre: np.ndarray, size: float, height: float, clear_radius: float, rng: np.random.Generator
+) -> Scene:
     """The scene with a brick-textured box of ``size`` x ``size`` x ``height`` metres standing at ``centre``
     (xy), and no other box within ``clear_radius`` of it: something for an orbit to circle, in plain view."""
     middle = (scene.box_lo[:, :2] + scene.box_hi[:, :2]) / 2
@@ -278,7 +301,12 @@ def with_object(scene: Scene, centre: np.ndarray, size: float, height: float, cl
     lo = np.array([[centre[0] - size / 2, centre[1] - size / 2, 0.0]])
     hi = np.array([[centre[0] + size / 2, centre[1] + size / 2, height]])
     walls = _with_box_faces(walls, lo, hi, tx.BRICK, int(kept.sum()), rng)
-    return replace(scene, walls=walls, box_lo=np.concatenate([scene.box_lo[kept], lo]), box_hi=np.concatenate([scene.box_hi[kept], hi]))
+    return replace(
+        scene,
+        walls=walls,
+        box_lo=np.concatenate([scene.box_lo[kept], lo]),
+        box_hi=np.concatenate([scene.box_hi[kept], hi]),
+    )
 
 
 def wall_clearance(scene: Scene, points: np.ndarray, min_height: float = 1.2) -> np.ndarray:
@@ -290,8 +318,18 @@ def wall_clearance(scene: Scene, points: np.ndarray, min_height: float = 1.2) ->
     return best
 
 
-def _finish(name: str, plan: Plan, path: np.ndarray, rng: np.random.Generator, *, ceiling: float | None,
-            n_boxes: int, clearance: float, doors, poster_prob: float) -> Scene:
+def _finish(
+    name: str,
+    plan: Plan,
+    path: np.ndarray,
+    rng: np.random.Generator,
+    *,
+    ceiling: float | None,
+    n_boxes: int,
+    clearance: float,
+    doors,
+    poster_prob: float,
+) -> Scene:
     textures = tx.make_textures(rng)
     posters = tx.make_posters(rng)
     walls = plan.walls(rng, len(posters), poster_prob, patch_prob=0.12)
@@ -300,8 +338,21 @@ def _finish(name: str, plan: Plan, path: np.ndarray, rng: np.random.Generator, *
     # Solid cells have region -1, which picks the appended last entry.
     floor_material = np.array(plan.region_floor + [tx.CONCRETE])[plan.region]
     floor_tint = np.concatenate([np.array(plan.region_tint).reshape(-1, 3), np.ones((1, 3))])[plan.region]
-    return Scene(name, walls, box_lo, box_hi, ceiling, plan.cell, floor_material, floor_tint, plan.origin, path,
-                 doors, textures, posters)
+    return Scene(
+        name,
+        walls,
+        box_lo,
+        box_hi,
+        ceiling,
+        plan.cell,
+        floor_material,
+        floor_tint,
+        plan.origin,
+        path,
+        doors,
+        textures,
+        posters,
+    )
 
 
 def _turning_path(rng: np.random.Generator, total: float, section_range: tuple[float, float]) -> np.ndarray:
@@ -365,14 +416,28 @@ def corridor(rng: np.random.Generator, length: float = 120.0) -> Scene:
             q1 = far + direction * 0.5 + normal * side * 0.5
             if not plan.is_solid((min(q0[0], q1[0]), min(q0[1], q1[1]), max(q0[0], q1[0]), max(q0[1], q1[1]))):
                 continue
-            region = plan.add_region(int(rng.choice([tx.PLASTER, tx.WOOD, tx.BRICK, tx.FLAT])), int(rng.choice([tx.WOOD, tx.TILES, tx.CONCRETE])), _tint(rng, 0.3))
+            region = plan.add_region(
+                int(rng.choice([tx.PLASTER, tx.WOOD, tx.BRICK, tx.FLAT])),
+                int(rng.choice([tx.WOOD, tx.TILES, tx.CONCRETE])),
+                _tint(rng, 0.3),
+            )
             plan.carve(rect, region)
             door_c = a + direction * (s + 0.5 + room_w / 2) + normal * side * (half + 0.125)
             d0 = door_c - direction * door_w / 2 - normal * 0.2
             d1 = door_c + direction * door_w / 2 + normal * 0.2
             plan.carve((min(d0[0], d1[0]), min(d0[1], d1[1]), max(d0[0], d1[0]), max(d0[1], d1[1])), region)
             doors.append((door_c, normal * side))
-    return _finish("corridor", plan, path, rng, ceiling=wall_h, n_boxes=int(length / 3), clearance=0.9, doors=doors, poster_prob=0.3)
+    return _finish(
+        "corridor",
+        plan,
+        path,
+        rng,
+        ceiling=wall_h,
+        n_boxes=int(length / 3),
+        clearance=0.9,
+        doors=doors,
+        poster_prob=0.3,
+    )
 
 
 def rooms(rng: np.random.Generator, length: float = 120.0) -> Scene:
@@ -387,7 +452,11 @@ def rooms(rng: np.random.Generator, length: float = 120.0) -> Scene:
     for r in range(rows):
         for c in range(cols):
             x0, y0 = c * pitch, r * pitch
-            region = plan.add_region(int(rng.choice([tx.PLASTER, tx.BRICK, tx.WOOD, tx.FLAT])), int(rng.choice([tx.WOOD, tx.TILES, tx.CONCRETE])), _tint(rng, 0.3))
+            region = plan.add_region(
+                int(rng.choice([tx.PLASTER, tx.BRICK, tx.WOOD, tx.FLAT])),
+                int(rng.choice([tx.WOOD, tx.TILES, tx.CONCRETE])),
+                _tint(rng, 0.3),
+            )
             plan.carve((x0, y0, x0 + size, y0 + size), region)
             centres[(r, c)] = (np.array([x0 + size / 2, y0 + size / 2]), region)
     for r in range(rows):
@@ -404,7 +473,17 @@ def rooms(rng: np.random.Generator, length: float = 120.0) -> Scene:
         plan.carve((min(d0[0], d1[0]), min(d0[1], d1[1]), max(d0[0], d1[0]), max(d0[1], d1[1])), region)
         path += [door_c, b]
         doors.append((door_c, direction))
-    return _finish("rooms", plan, np.array(path), rng, ceiling=wall_h, n_boxes=int(n_rooms * 2.5), clearance=1.0, doors=[], poster_prob=0.35)
+    return _finish(
+        "rooms",
+        plan,
+        np.array(path),
+        rng,
+        ceiling=wall_h,
+        n_boxes=int(n_rooms * 2.5),
+        clearance=1.0,
+        doors=[],
+        poster_prob=0.35,
+    )
 
 
 def outdoor(rng: np.random.Generator, length: float = 150.0) -> Scene:
@@ -429,7 +508,9 @@ def outdoor(rng: np.random.Generator, length: float = 150.0) -> Scene:
         region = plan.add_region(region_materials[k % len(region_materials)], tx.ASPHALT, _tint(rng, 0.2))
         rect = (min(a[0], b[0]) - half, min(a[1], b[1]) - half, max(a[0], b[0]) + half, max(a[1], b[1]) + half)
         plan.carve(rect, region)
-    return _finish("outdoor", plan, path, rng, ceiling=None, n_boxes=int(length / 4), clearance=2.0, doors=[], poster_prob=0.15)
+    return _finish(
+        "outdoor", plan, path, rng, ceiling=None, n_boxes=int(length / 4), clearance=2.0, doors=[], poster_prob=0.15
+    )
 
 
 def build_scene(name: str, rng: np.random.Generator, length: float | None = None) -> Scene:

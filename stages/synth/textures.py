@@ -46,12 +46,16 @@ def make_textures(rng: np.random.Generator) -> np.ndarray:
     tex = np.zeros((N_MATERIALS, n, n, 3), np.float32)
     rows = np.arange(n)[:, None]
 
-    tex[PLASTER] = _colourise(0.78 + 0.06 * fractal_noise(rng, n, 1.6) + 0.03 * fractal_noise(rng, n, 0.8), (1.0, 0.97, 0.9))
+    tex[PLASTER] = _colourise(
+        0.78 + 0.06 * fractal_noise(rng, n, 1.6) + 0.03 * fractal_noise(rng, n, 0.8), (1.0, 0.97, 0.9)
+    )
 
     # Bricks 24 x 7 cm with 1 cm mortar, every other course shifted by half a brick.
     course = (rows // 6) % 2
     brick_w, brick_h = 20, 6  # texels: 25 cm and 7.5 cm
-    mortar = np.maximum(_grid_lines(n, brick_w, 1, offset=course * brick_w / 2), (rows % brick_h < 1).astype(np.float32))
+    mortar = np.maximum(
+        _grid_lines(n, brick_w, 1, offset=course * brick_w / 2), (rows % brick_h < 1).astype(np.float32)
+    )
     brick_id = (rows // brick_h) * 1000 + (np.arange(n)[None, :] + course * brick_w // 2) // brick_w
     jitter = rng.uniform(0.75, 1.15, size=int(brick_id.max()) + 1)[brick_id]
     brick = jitter * (0.62 + 0.05 * fractal_noise(rng, n, 1.0))
@@ -69,11 +73,15 @@ def make_textures(rng: np.random.Generator) -> np.ndarray:
     grain = fractal_noise(rng, n, 1.4, shape=(n, n))
     grain = cv2.resize(grain[:, : n // 8], (n, n), interpolation=cv2.INTER_CUBIC)  # stretched along u
     tex[WOOD] = _colourise(0.6 + 0.1 * grain + 0.04 * fractal_noise(rng, n, 0.9), (0.8, 0.58, 0.38))
-    tex[CONCRETE] = _colourise(0.6 + 0.07 * fractal_noise(rng, n, 0.7) + 0.05 * fractal_noise(rng, n, 1.8), (0.9, 0.9, 0.88))
+    tex[CONCRETE] = _colourise(
+        0.6 + 0.07 * fractal_noise(rng, n, 0.7) + 0.05 * fractal_noise(rng, n, 1.8), (0.9, 0.9, 0.88)
+    )
 
     panel = 48  # 60 cm ceiling panels
     seams = np.maximum(_grid_lines(n, panel, 1), (rows % panel < 1).astype(np.float32))
-    tex[CEILING] = np.where(seams[..., None] > 0, 0.55, _colourise(0.86 + 0.01 * fractal_noise(rng, n, 1.5), (1, 1, 0.98)))
+    tex[CEILING] = np.where(
+        seams[..., None] > 0, 0.55, _colourise(0.86 + 0.01 * fractal_noise(rng, n, 1.5), (1, 1, 0.98))
+    )
     tex[CARDBOARD] = _colourise(0.66 + 0.08 * fractal_noise(rng, n, 1.1) + 0.05 * grain, (0.82, 0.64, 0.42))
 
     # Facades: 1.6 m x 3.2 m bays with a dark window in each.
@@ -82,7 +90,9 @@ def make_textures(rng: np.random.Generator) -> np.ndarray:
     window = (u > 30) & (u < 98) & (v > 70) & (v < 190)
     facade = 0.7 + 0.06 * fractal_noise(rng, n, 1.3)
     glass = 0.18 + 0.08 * fractal_noise(rng, n, 2.2)
-    tex[FACADE] = np.where(window[..., None], _colourise(glass, (0.7, 0.85, 1.0)), _colourise(facade, (0.9, 0.84, 0.75)))
+    tex[FACADE] = np.where(
+        window[..., None], _colourise(glass, (0.7, 0.85, 1.0)), _colourise(facade, (0.9, 0.84, 0.75))
+    )
     tex[ASPHALT] = _colourise(0.38 + 0.05 * fractal_noise(rng, n, 0.5) + 0.04 * fractal_noise(rng, n, 1.5), (1, 1, 1))
     return np.clip(tex, 0.0, 1.0)
 
@@ -125,7 +135,9 @@ class MipPyramid:
         self.offsets = np.cumsum([0] + [lv[..., 0].size for lv in levels[:-1]]).astype(np.int64)
         self.table = np.concatenate([lv.reshape(-1, 3) for lv in levels])
 
-    def sample(self, material: np.ndarray, u: np.ndarray, v: np.ndarray, footprint: np.ndarray, texel_m: float | np.ndarray) -> np.ndarray:
+    def sample(
+        self, material: np.ndarray, u: np.ndarray, v: np.ndarray, footprint: np.ndarray, texel_m: float | np.ndarray
+    ) -> np.ndarray:
         """Albedo at surface coordinates ``(u, v)`` (metres, or texels when ``texel_m`` is 1),
         from the level whose texels best match ``footprint`` (same units)."""
         ratio = np.maximum(footprint / texel_m, 1.0)

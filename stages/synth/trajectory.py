@@ -53,7 +53,9 @@ def _look_at(position: np.ndarray, yaw: float, pitch: float, roll: float) -> np.
     return T
 
 
-def walk(scene: Scene, n_frames: int, rng: np.random.Generator, distance: float | None = None, glance_prob: float = 0.4) -> np.ndarray:
+def walk(
+    scene: Scene, n_frames: int, rng: np.random.Generator, distance: float | None = None, glance_prob: float = 0.4
+) -> np.ndarray:
     """``[n_frames, 4, 4]`` c2w poses at equal spacing over ``distance`` metres (default: the whole path)."""
     dense = _dense_path(scene.path)
     seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)
@@ -100,8 +102,13 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
     return 0.5 - 0.5 * np.cos(np.pi * np.clip(x, 0.0, 1.0))
 
 
-def handheld(scene: Scene, n_frames: int, rng: np.random.Generator, rate_hz: float = FRAME_RATES_HZ["handheld"],
-             max_rate_deg_s: float = 60.0) -> np.ndarray:
+def handheld(
+    scene: Scene,
+    n_frames: int,
+    rng: np.random.Generator,
+    rate_hz: float = FRAME_RATES_HZ["handheld"],
+    max_rate_deg_s: float = 60.0,
+) -> np.ndarray:
     """``[n_frames, 4, 4]`` c2w poses of a camera held at a point of the path and turned in bursts about all three
     axes, as in TUM fr1/rpy: each burst turns smoothly to a new angle (within :data:`HANDHELD_LIMITS_DEG` of the
     rest) over 0.4-1.5 s, and the bursts are scaled so that the fastest turn is ``max_rate_deg_s``. The camera
@@ -144,17 +151,23 @@ def orbit_site(scene: Scene, rng: np.random.Generator) -> tuple[np.ndarray, floa
     """A centre (xy) in the open and a radius within :data:`ORBIT_RADII_M` that keeps an orbit
     :data:`ORBIT_WALL_MARGIN_M` from every wall; raises ``ValueError`` where the scene has no such space."""
     dense = _dense_path(scene.path)
-    candidates = [dense[::10]] + [np.stack([door + into * d for d in (1.5, 2.0, 2.5, 3.0)]) for door, into in scene.doors]
+    candidates = [dense[::10]] + [
+        np.stack([door + into * d for d in (1.5, 2.0, 2.5, 3.0)]) for door, into in scene.doors
+    ]
     points = np.concatenate(candidates)
     room = wall_clearance(scene, points) - ORBIT_WALL_MARGIN_M
     usable = np.flatnonzero(room >= ORBIT_RADII_M[0])
     if not len(usable):
-        raise ValueError(f"the {scene.name} scene has no open space for an orbit of at least {ORBIT_RADII_M[0]} m radius")
+        raise ValueError(
+            f"the {scene.name} scene has no open space for an orbit of at least {ORBIT_RADII_M[0]} m radius"
+        )
     pick = int(rng.choice(usable))
     return points[pick], float(rng.uniform(ORBIT_RADII_M[0], min(ORBIT_RADII_M[1], room[pick])))
 
 
-def orbit(centre: np.ndarray, radius: float, target_height: float, n_frames: int, rng: np.random.Generator) -> np.ndarray:
+def orbit(
+    centre: np.ndarray, radius: float, target_height: float, n_frames: int, rng: np.random.Generator
+) -> np.ndarray:
     """``[n_frames, 4, 4]`` c2w poses circling ``centre`` (xy) at ``radius`` metres, looking at the point
     ``target_height`` above it, with a fixed step of 5-15 degrees a frame, a little jitter in radius, height and
     aim, as a photographer walking round an object."""

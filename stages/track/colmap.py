@@ -28,8 +28,7 @@ from ..common.geometry import Intrinsics
 log = logging.getLogger("dpsr")
 
 # Video at CPU resolution: small images and short baselines. COLMAP's defaults (peak threshold 1/150, a 16 degree
-# initial triangulation angle) find too few features and initial pairs there; on synthetic corridor walks at
-# 160x120 these values took registration from 87-100 % with ATE up to 11 % of the path to 100 % and under 0.4 %.
+# initial triangulation angle) find too few features and initial pairs there (measured: docs/track.md, COLMAP).
 SIFT_PEAK_THRESHOLD = 0.002
 MAPPER_OPTIONS = {"init_min_tri_angle": 8.0, "init_min_num_inliers": 50, "abs_pose_min_num_inliers": 15}
 
@@ -63,7 +62,9 @@ def _capture_native_stderr(path: Path) -> Iterator[None]:
             os.close(saved)
 
 
-def run_colmap(frames: FrameSet, known_intrinsics: bool, overlap: int = 10, seed: int = 0, threads: int = -1) -> ColmapResult:
+def run_colmap(
+    frames: FrameSet, known_intrinsics: bool, overlap: int = 10, seed: int = 0, threads: int = -1
+) -> ColmapResult:
     """Run COLMAP's sparse pipeline on ``frames`` (at their working resolution, undistorted)."""
     import pycolmap
 
@@ -79,7 +80,9 @@ def run_colmap(frames: FrameSet, known_intrinsics: bool, overlap: int = 10, seed
             reader = pycolmap.ImageReaderOptions(camera_model="PINHOLE", camera_params=f"{K.fx},{K.fy},{K.cx},{K.cy}")
         else:
             reader = pycolmap.ImageReaderOptions(camera_model="SIMPLE_RADIAL", camera_params=f"{K.fx},{K.cx},{K.cy},0")
-        extraction = pycolmap.FeatureExtractionOptions(num_threads=threads, max_image_size=max(frames.width, frames.height))
+        extraction = pycolmap.FeatureExtractionOptions(
+            num_threads=threads, max_image_size=max(frames.width, frames.height)
+        )
         extraction.sift.peak_threshold = SIFT_PEAK_THRESHOLD
         database = work / "database.db"
         log_path = work / "colmap.log"
@@ -87,15 +90,25 @@ def run_colmap(frames: FrameSet, known_intrinsics: bool, overlap: int = 10, seed
         start = time.perf_counter()
         log.info("COLMAP: extracting SIFT features from %d frames", len(frames))
         with _capture_native_stderr(log_path):
-            pycolmap.extract_features(database, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
-                                      extraction_options=extraction, device=pycolmap.Device.cpu)
+            pycolmap.extract_features(
+                database,
+                images,
+                camera_mode=pycolmap.CameraMode.SINGLE,
+                reader_options=reader,
+                extraction_options=extraction,
+                device=pycolmap.Device.cpu,
+            )
         timings["extract_s"] = time.perf_counter() - start
         log.info("COLMAP: sequential matching (overlap %d, no loop detection)", overlap)
         t0 = time.perf_counter()
         pairing = pycolmap.SequentialPairingOptions(overlap=overlap, loop_detection=False)
         with _capture_native_stderr(log_path):
-            pycolmap.match_sequential(database, matching_options=pycolmap.FeatureMatchingOptions(num_threads=threads),
-                                      pairing_options=pairing, device=pycolmap.Device.cpu)
+            pycolmap.match_sequential(
+                database,
+                matching_options=pycolmap.FeatureMatchingOptions(num_threads=threads),
+                pairing_options=pairing,
+                device=pycolmap.Device.cpu,
+            )
         timings["match_s"] = time.perf_counter() - t0
         log.info("COLMAP: incremental mapping")
         t0 = time.perf_counter()

@@ -27,7 +27,12 @@ class Level:
 
 
 def _block(cin: int, cout: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(cout, cout, 3, padding=1), nn.ReLU(inplace=True))
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, padding=1),
+        nn.ReLU(inplace=True),
+        nn.Conv2d(cout, cout, 3, padding=1),
+        nn.ReLU(inplace=True),
+    )
 
 
 class UNetFeatures(nn.Module):
@@ -37,14 +42,18 @@ class UNetFeatures(nn.Module):
     def __init__(self, dims: tuple[int, int, int] = (32, 32, 16), width: int = 16):
         super().__init__()
         w = width
-        self.enc = nn.ModuleList([_block(3, w), _block(w, 2 * w), _block(2 * w, 4 * w), _block(4 * w, 4 * w), _block(4 * w, 8 * w)])
+        self.enc = nn.ModuleList(
+            [_block(3, w), _block(w, 2 * w), _block(2 * w, 4 * w), _block(4 * w, 4 * w), _block(4 * w, 8 * w)]
+        )
         # Decoder from stride 16 up to stride 1, with skip connections.
         self.dec16 = _block(8 * w, 4 * w)
         self.dec4 = _block(4 * w + 4 * w, 2 * w)  # up from 16 to 4 (via 8), plus the stride-4 skip
         self.up8 = _block(4 * w + 4 * w, 4 * w)
         self.dec2 = _block(2 * w + 2 * w, w)
         self.dec1 = _block(w + w, w)
-        self.heads = nn.ModuleList([nn.Conv2d(4 * w, dims[0] + 1, 1), nn.Conv2d(2 * w, dims[1] + 1, 1), nn.Conv2d(w, dims[2] + 1, 1)])
+        self.heads = nn.ModuleList(
+            [nn.Conv2d(4 * w, dims[0] + 1, 1), nn.Conv2d(2 * w, dims[1] + 1, 1), nn.Conv2d(w, dims[2] + 1, 1)]
+        )
 
     def forward(self, image: torch.Tensor) -> list[Level]:
         x = image - 0.5
@@ -73,7 +82,7 @@ class ImagePyramid(nn.Module):
     """Classical direct alignment: Gaussian-pyramid levels of normalised intensity and its gradients."""
 
     def forward(self, image: torch.Tensor) -> list[Level]:
-        gray = (0.299 * image[:, 0:1] + 0.587 * image[:, 1:2] + 0.114 * image[:, 2:3])
+        gray = 0.299 * image[:, 0:1] + 0.587 * image[:, 1:2] + 0.114 * image[:, 2:3]
         gray = (gray - gray.mean(dim=(2, 3), keepdim=True)) / (gray.std(dim=(2, 3), keepdim=True) + 1e-6)
         levels = []
         g, current = gray, 1
@@ -84,8 +93,13 @@ class ImagePyramid(nn.Module):
             by_stride[stride] = g
         for stride in STRIDES:
             g = by_stride[stride]
-            gx = (F.pad(g, (0, 2, 0, 0), mode="replicate")[..., 2:] - F.pad(g, (2, 0, 0, 0), mode="replicate")[..., :-2]) / 2
-            gy = (F.pad(g, (0, 0, 0, 2), mode="replicate")[..., 2:, :] - F.pad(g, (0, 0, 2, 0), mode="replicate")[..., :-2, :]) / 2
+            gx = (
+                F.pad(g, (0, 2, 0, 0), mode="replicate")[..., 2:] - F.pad(g, (2, 0, 0, 0), mode="replicate")[..., :-2]
+            ) / 2
+            gy = (
+                F.pad(g, (0, 0, 0, 2), mode="replicate")[..., 2:, :]
+                - F.pad(g, (0, 0, 2, 0), mode="replicate")[..., :-2, :]
+            ) / 2
             feats = torch.cat([g, gx, gy], 1)
             levels.append(Level(feats, torch.ones_like(g), stride))
         return levels

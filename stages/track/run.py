@@ -60,7 +60,9 @@ class TrackConfig:
     threads: int = -1
 
 
-def run(config: TrackConfig, frames_path: Path, out: Path, depth: Path | None = None, export_tum: Path | None = None) -> Path:
+def run(
+    config: TrackConfig, frames_path: Path, out: Path, depth: Path | None = None, export_tum: Path | None = None
+) -> Path:
     """Track the frames in ``frames_path`` and write ``out`` (a track artifact); return ``out``.
 
     ``depth`` (a depth artifact of the same frames) is required by ``fba``. ``export_tum`` also writes the
@@ -76,12 +78,15 @@ def run(config: TrackConfig, frames_path: Path, out: Path, depth: Path | None = 
     if not 0.0 <= config.fba.shape_gate < 1.0:
         raise DpsrInputError(f"--shape-gate must be in [0, 1) (0: off), got {config.fba.shape_gate}")
     if config.global_ba.corners < 0 or config.global_ba.stride < 1:
-        raise DpsrInputError(f"the global bundle adjustment needs corners >= 0 (0: off) and a stride >= 1, got {config.global_ba.corners} and {config.global_ba.stride}")
+        raise DpsrInputError(
+            "the global bundle adjustment needs corners >= 0 (0: off) and a stride >= 1, got "
+            f"{config.global_ba.corners} and {config.global_ba.stride}"
+        )
     if config.features not in FEATURES:
         raise DpsrInputError(f"--features must be one of {', '.join(FEATURES)}, got {config.features!r}")
     if config.method == "fba" and depth is None:
         raise DpsrInputError("--method fba needs --depth depth.h5 (from dpsr depth on the same frames)")
-    with reserved(Path(out)), (reserved(Path(export_tum), "poses.txt") if export_tum is not None else nullcontext()):
+    with reserved(Path(out)), reserved(Path(export_tum), "poses.txt") if export_tum is not None else nullcontext():
         return _run(config, frames_path, Path(out), depth, export_tum)
 
 
@@ -111,10 +116,19 @@ def _run_colmap(config: TrackConfig, frames: FrameSet, out: Path) -> None:
 
     known = frames.intrinsics_known
     start = time.perf_counter()
-    result = run_colmap(frames, known_intrinsics=known, overlap=config.overlap, seed=config.seed, threads=config.threads)
+    result = run_colmap(
+        frames, known_intrinsics=known, overlap=config.overlap, seed=config.seed, threads=config.threads
+    )
     wall = time.perf_counter() - start
     n_reg = int(result.registered.sum())
-    log.info("COLMAP registered %d of %d frames (%d models, %d points) in %.1f s", n_reg, len(frames), result.n_models, result.n_points3d, wall)
+    log.info(
+        "COLMAP registered %d of %d frames (%d models, %d points) in %.1f s",
+        n_reg,
+        len(frames),
+        result.n_models,
+        result.n_points3d,
+        wall,
+    )
     with create_artifact(out, STAGE, config, frames=frames, schema_version=SCHEMA_VERSION) as f:
         _write_poses(f, result.c2w, result.registered)
         track = _track_group(f, config.method, wall, n_reg, len(frames))
@@ -145,7 +159,10 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
         conf = read_array(f, "depth/confidence").astype(np.float32)
         prior_model = str(f["depth"].attrs.get("model", ""))
     if inv.shape[1:] != (frames.height, frames.width):
-        raise DpsrInputError(f"{depth.name} is {inv.shape[2]}x{inv.shape[1]}; these frames load at {frames.width}x{frames.height} (use the same --size/--max-side)")
+        raise DpsrInputError(
+            f"{depth.name} is {inv.shape[2]}x{inv.shape[1]}; these frames load at {frames.width}x{frames.height} "
+            "(use the same --size/--max-side)"
+        )
     seed_everything(config.seed)
     inputs = [InputRef.of(depth)]
     weights_sha = ""
@@ -163,11 +180,16 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
     fba_wall = time.perf_counter() - start
     counts = {name: int((result.state == k).sum()) for k, name in enumerate(FRAME_STATES)}
     failed = counts["lost"]
-    log.info("FBA (%s features) at %.1f frames/s: %s", config.features, len(frames) / fba_wall,
-             ", ".join(f"{count} {name}" for name, count in counts.items()))
+    log.info(
+        "FBA (%s features) at %.1f frames/s: %s",
+        config.features,
+        len(frames) / fba_wall,
+        ", ".join(f"{count} {name}" for name, count in counts.items()),
+    )
     if len(frames) > 1 and counts["tracked"] <= 1:
         raise DpsrInputError(
-            f"no frame of {frames.source} could be tracked with depth ({counts['rotation-only']} rotation-only, {failed} lost): "
+            f"no frame of {frames.source} could be tracked with depth ({counts['rotation-only']} rotation-only, "
+            f"{failed} lost): "
             "the camera must translate (a static camera or a pure rotation has no depth), and the frames need texture"
         )
     c2w, relative, depth_scale = result.c2w, result.relative, result.depth_scale
@@ -190,21 +212,30 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
         for name, count in counts.items():
             track.attrs[f"n_{name.replace('-', '_')}"] = count
         ds = track.create_dataset("state", data=result.state)
-        ds.attrs["meaning"] = ("per frame: 0 tracked (pose from its depth and features), 1 rotation-only (no depth to "
-                               "solve the translation: the rotation is measured, the translation a fading motion model), "
-                               "2 lost (no solve converged: the pose is a motion-model guess, /poses/registered false)")
+        ds.attrs["meaning"] = (
+            "per frame: 0 tracked (pose from its depth and features), 1 rotation-only (no depth to "
+            "solve the translation: the rotation is measured, the translation a fading motion model), "
+            "2 lost (no solve converged: the pose is a motion-model guess, /poses/registered false)"
+        )
         track.attrs["fba_wall_s"] = fba_wall
         for name in ("converged", "cost", "iterations", "inlier_ratio", "keyframe"):
             track.create_dataset(name, data=getattr(result, name))
         _write_global_ba(track, refined, result.c2w, wall - fba_wall)
         ds = track.create_dataset("depth_scale", data=depth_scale)
-        ds.attrs["meaning"] = "alpha, beta of inv_depth_aligned = alpha * inv_depth_prior ** depth_exponent + beta (1 / scene unit)"
+        ds.attrs["meaning"] = (
+            "alpha, beta of inv_depth_aligned = alpha * inv_depth_prior ** depth_exponent + beta (1 / scene unit)"
+        )
         ds = track.create_dataset("depth_exponent", data=result.depth_exponent)
         ds.attrs["meaning"] = "exponent each frame's prior was raised to (1 unless --window calibrated it; unitless)"
         ds = track.create_dataset("prior_slope", data=result.prior_slope)
-        ds.attrs["meaning"] = "robust slope of log(aligned prior) against the log inverse depths the previous frame's points predict (1: the map's shape; unitless)"
+        ds.attrs["meaning"] = (
+            "robust slope of log(aligned prior) against the log inverse depths the previous frame's points predict "
+            "(1: the map's shape; unitless)"
+        )
         ds = track.create_dataset("prior_carried", data=result.prior_carried)
-        ds.attrs["meaning"] = "slope below --shape-gate: the frame's points were carried on from the previous frame instead of its prior"
+        ds.attrs["meaning"] = (
+            "slope below --shape-gate: the frame's points were carried on from the previous frame instead of its prior"
+        )
         k = track.create_dataset("intrinsics", data=frames.intrinsics.as_array())
         k.attrs["order"] = "fx fy cx cy"
 
@@ -221,7 +252,10 @@ def _write_global_ba(track, refined: GlobalBAResult | None, fba_c2w: np.ndarray,
     ds = track.create_dataset("fba_c2w", data=fba_c2w)
     ds.attrs["meaning"] = "the FBA tracker's camera-to-world poses before the global bundle adjustment (scene units)"
     ds = track.create_dataset("global_ba_observations", data=refined.observations)
-    ds.attrs["meaning"] = "point-track observations per frame in the global bundle adjustment (frames with fewer than min_frame_observations followed their neighbours)"
+    ds.attrs["meaning"] = (
+        "point-track observations per frame in the global bundle adjustment (frames with fewer than "
+        "min_frame_observations followed their neighbours)"
+    )
 
 
 def _write_poses(f, c2w: np.ndarray, registered: np.ndarray) -> None:

@@ -26,7 +26,9 @@ runner = CliRunner()
 def abs_rel(frames, inv_depths, scene):
     gt = load_ground_truth(scene)
     preds = [inverse_to_depth(inv, (frames.height, frames.width)) for inv in inv_depths]
-    return evaluate_depth("x", frames.names, preds, [gt.depth_m(k) for k in range(len(frames))], "median").mean("abs_rel")
+    return evaluate_depth("x", frames.names, preds, [gt.depth_m(k) for k in range(len(frames))], "median").mean(
+        "abs_rel"
+    )
 
 
 def test_geometric_prior_beats_constant_depth(tiny_scene):
@@ -48,7 +50,7 @@ def test_multi_view_pose_refinement_sharpens_the_prior(tiny_scene):
     for rounds in (0, 5):
         prior = GeometricDepth(frames, GeometricConfig(pose_rounds=rounds))
         out = [prior.predict(k) for k in range(len(frames))]
-        for inv, conf, _, _ in out:
+        for inv, _, _, _ in out:
             assert np.isfinite(inv).all() and (inv >= 0).all() and np.median(inv) == pytest.approx(1.0, rel=0.05)
         scores[rounds] = abs_rel(frames, [o[0] for o in out], tiny_scene)
     assert scores[5] < scores[0], scores
@@ -95,7 +97,9 @@ def test_fast_turn_flow_is_found_against_the_rotation_prewarp(tmp_path):
     points = prior._rays * depths[0][..., None]
     T = invert_pose(poses[1]) @ poses[0]
     moved = points @ T[:3, :3].T + T[:3, 3]
-    truth = np.stack([K.fx * moved[..., 0] / moved[..., 2] + K.cx, K.fy * moved[..., 1] / moved[..., 2] + K.cy], -1) - uv
+    truth = (
+        np.stack([K.fx * moved[..., 0] / moved[..., 2] + K.cx, K.fy * moved[..., 1] / moved[..., 2] + K.cy], -1) - uv
+    )
     seen = (depths[0] > 0) & (prior.texture(0) > 0.1)
     raw = np.median(np.linalg.norm(prior._flow_of(prior._image(0), prior._image(1)) - truth, axis=-1)[seen])
     prewarped = np.median(np.linalg.norm(prior.flow(0, 1) - truth, axis=-1)[seen])
@@ -159,8 +163,25 @@ def test_network_model_through_the_stage(tiny_scene, tmp_path, monkeypatch):
         for p in model.parameters():
             p.add_(torch.randn_like(p) * 0.05)
     torch.save(model.state_dict(), weights)
-    result = runner.invoke(app, ["-q", "depth", str(tiny_scene), "-o", str(tmp_path / "d.h5"), "--model", "tiny-da2",
-                                 "--weights", str(weights), "--batch-size", "5", "--bf16", "--device", "cpu"])
+    result = runner.invoke(
+        app,
+        [
+            "-q",
+            "depth",
+            str(tiny_scene),
+            "-o",
+            str(tmp_path / "d.h5"),
+            "--model",
+            "tiny-da2",
+            "--weights",
+            str(weights),
+            "--batch-size",
+            "5",
+            "--bf16",
+            "--device",
+            "cpu",
+        ],
+    )
     assert result.exit_code == 0, result.output
     with open_artifact(tmp_path / "d.h5", "depth") as (f, header):
         inv = f["depth/inv_depth"][()]
@@ -176,15 +197,27 @@ def assert_input_error(result, fragment):
 def test_bad_input(tiny_scene, tmp_path, monkeypatch):
     monkeypatch.delenv("DPSR_WEIGHTS_DIR", raising=False)
     out = str(tmp_path / "d.h5")
-    assert_input_error(runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--model", "dpt-hybrid"]), "DPSR_WEIGHTS_DIR")
+    assert_input_error(
+        runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--model", "dpt-hybrid"]), "DPSR_WEIGHTS_DIR"
+    )
     wrong = tmp_path / "dpt_hybrid-midas-501f0c75.pt"
     torch.save({"some.weight": torch.zeros(3)}, wrong)
-    assert_input_error(runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--model", "dpt-hybrid", "--weights", str(wrong)]),
-                       "first missing key pretrained.model.cls_token")
+    assert_input_error(
+        runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--model", "dpt-hybrid", "--weights", str(wrong)]),
+        "first missing key pretrained.model.cls_token",
+    )
     monkeypatch.setenv("DPSR_WEIGHTS_DIR", str(tmp_path))
-    assert_input_error(runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--model", "dpt-hybrid"]), "first unexpected key some.weight")
-    assert_input_error(runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--model", "midas-v9"]), "--model must be one of")
-    assert_input_error(runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--pose-rounds", "-1"]), "--pose-rounds must be 0 or more")
+    assert_input_error(
+        runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--model", "dpt-hybrid"]),
+        "first unexpected key some.weight",
+    )
+    assert_input_error(
+        runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--model", "midas-v9"]), "--model must be one of"
+    )
+    assert_input_error(
+        runner.invoke(app, ["depth", str(tiny_scene), "-o", out, "--pose-rounds", "-1"]),
+        "--pose-rounds must be 0 or more",
+    )
     bare = tmp_path / "bare"
     write_images(bare, 3)
     assert_input_error(runner.invoke(app, ["depth", str(bare), "-o", out]), "needs intrinsics")

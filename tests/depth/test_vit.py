@@ -2,16 +2,29 @@
 
 from dataclasses import replace
 
-import numpy as np
 import pytest
 import torch
 
 from stages.common.errors import DpsrInputError
 from stages.depth.vit import SPECS, VitSpec, build_model, load_model, preprocess
 
-TINY_HYBRID = VitSpec("midas-hybrid", 64, 4, 2, 16, 4, (0, 1, 2, 3), (256, 512, 64, 64), 32, resnet_layers=(1, 1, 1), input_size=64)
-TINY_DA2 = VitSpec("depth-anything-v2", 32, 4, 2, 14, 4, (0, 1, 2, 3), (8, 16, 32, 32), 16, input_size=56,
-                   mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225))
+TINY_HYBRID = VitSpec(
+    "midas-hybrid", 64, 4, 2, 16, 4, (0, 1, 2, 3), (256, 512, 64, 64), 32, resnet_layers=(1, 1, 1), input_size=64
+)
+TINY_DA2 = VitSpec(
+    "depth-anything-v2",
+    32,
+    4,
+    2,
+    14,
+    4,
+    (0, 1, 2, 3),
+    (8, 16, 32, 32),
+    16,
+    input_size=56,
+    mean=(0.485, 0.456, 0.406),
+    std=(0.229, 0.224, 0.225),
+)
 
 
 def midas_hybrid_layout() -> dict[str, tuple[int, ...]]:
@@ -64,13 +77,19 @@ def midas_hybrid_layout() -> dict[str, tuple[int, ...]]:
     return k
 
 
-def depth_anything_v2_layout(dim: int, depth: int, out_channels: tuple[int, ...], features: int) -> dict[str, tuple[int, ...]]:
+def depth_anything_v2_layout(
+    dim: int, depth: int, out_channels: tuple[int, ...], features: int
+) -> dict[str, tuple[int, ...]]:
     """depth_anything_v2_vit{s,b,l}.pth: DINOv2 (patch 14, 37x37 grid, LayerScale) under ``pretrained`` and the
     DPT head under ``depth_head`` (projections, resize layers, fusion, output_conv1/output_conv2)."""
     k: dict[str, tuple[int, ...]] = {
-        "pretrained.cls_token": (1, 1, dim), "pretrained.pos_embed": (1, 1370, dim), "pretrained.mask_token": (1, dim),
-        "pretrained.patch_embed.proj.weight": (dim, 3, 14, 14), "pretrained.patch_embed.proj.bias": (dim,),
-        "pretrained.norm.weight": (dim,), "pretrained.norm.bias": (dim,),
+        "pretrained.cls_token": (1, 1, dim),
+        "pretrained.pos_embed": (1, 1370, dim),
+        "pretrained.mask_token": (1, dim),
+        "pretrained.patch_embed.proj.weight": (dim, 3, 14, 14),
+        "pretrained.patch_embed.proj.bias": (dim,),
+        "pretrained.norm.weight": (dim,),
+        "pretrained.norm.bias": (dim,),
     }
     for i in range(depth):
         p = f"pretrained.blocks.{i}."
@@ -89,7 +108,10 @@ def depth_anything_v2_layout(dim: int, depth: int, out_channels: tuple[int, ...]
     k[h + "resize_layers.1.weight"], k[h + "resize_layers.1.bias"] = (c1, c1, 2, 2), (c1,)
     k[h + "resize_layers.3.weight"], k[h + "resize_layers.3.bias"] = (c3, c3, 3, 3), (c3,)
     _dpt_decoder(k, h + "scratch.", out_channels, features)
-    k[h + "scratch.output_conv1.weight"], k[h + "scratch.output_conv1.bias"] = (features // 2, features, 3, 3), (features // 2,)
+    k[h + "scratch.output_conv1.weight"], k[h + "scratch.output_conv1.bias"] = (
+        (features // 2, features, 3, 3),
+        (features // 2,),
+    )
     k[h + "scratch.output_conv2.0.weight"], k[h + "scratch.output_conv2.0.bias"] = (32, features // 2, 3, 3), (32,)
     k[h + "scratch.output_conv2.2.weight"], k[h + "scratch.output_conv2.2.bias"] = (1, 32, 1, 1), (1,)
     return k
@@ -148,7 +170,9 @@ def test_loader_errors_name_the_problem(tmp_path):
         load_model(TINY_HYBRID, tmp_path / "missing.pt")
     wrong = tmp_path / "wrong.pt"
     torch.save(build_model(TINY_DA2).state_dict(), wrong)
-    with pytest.raises(DpsrInputError, match=r"first missing key pretrained\.model\..*first unexpected key pretrained\."):
+    with pytest.raises(
+        DpsrInputError, match=r"first missing key pretrained\.model\..*first unexpected key pretrained\."
+    ):
         load_model(TINY_HYBRID, wrong)
     bigger = tmp_path / "bigger.pt"
     torch.save(build_model(replace(TINY_DA2, features=24)).state_dict(), bigger)

@@ -24,7 +24,9 @@ def test_psnr_known_value():
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_ssim_matches_scikit_image(seed):
     a, b = images(seed)
-    ref = structural_similarity(a, b, gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1, channel_axis=-1)
+    ref = structural_similarity(
+        a, b, gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1, channel_axis=-1
+    )
     assert ssim(a, b) == pytest.approx(ref, abs=1e-4)
     assert ssim(a, a) == pytest.approx(1.0)
 
@@ -36,8 +38,10 @@ def random_lpips_file(path, seed=0):
     params = {"AlexNet_0": {}}
     for k, s in enumerate(shapes):
         fan_in = s[0] * s[1] * s[2]
-        params["AlexNet_0"][f"Conv_{k}"] = {"kernel": rng.normal(0, np.sqrt(2 / fan_in), s).astype(np.float32),
-                                            "bias": np.zeros(s[3], np.float32)}
+        params["AlexNet_0"][f"Conv_{k}"] = {
+            "kernel": rng.normal(0, np.sqrt(2 / fan_in), s).astype(np.float32),
+            "bias": np.zeros(s[3], np.float32),
+        }
         params[f"NetLinLayer_{k}"] = {"Conv_0": {"kernel": rng.random((1, 1, s[3], 1)).astype(np.float32) / s[3]}}
     path.write_bytes(pickle.dumps(params))
     return path

@@ -18,13 +18,30 @@ from stages.synth.run import SynthConfig
 from stages.synth.run import run as synth
 
 runner = CliRunner()
-FAST = ["--iters", "200", "--rays", "512", "--samples", "32", "--surface-samples", "8", "--final-res", "48", "--holdout", "4", "--device", "cpu"]
+FAST = [
+    "--iters",
+    "200",
+    "--rays",
+    "512",
+    "--samples",
+    "32",
+    "--surface-samples",
+    "8",
+    "--final-res",
+    "48",
+    "--holdout",
+    "4",
+    "--device",
+    "cpu",
+]
 
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("fit")
-    folder = synth(SynthConfig(frames=8, width=48, height=36, distance=1.0, exposure_drift=0.0, workers=1, seed=5), root / "scene")
+    folder = synth(
+        SynthConfig(frames=8, width=48, height=36, distance=1.0, exposure_drift=0.0, workers=1, seed=5), root / "scene"
+    )
     depth = depth_run(DepthConfig(frames=FrameOptions()), folder, root / "depth.h5")
     return folder, depth, root
 
@@ -33,7 +50,9 @@ def scene(tmp_path_factory):
 def fitted(scene):
     folder, depth, root = scene
     out = root / "fit.h5"
-    result = runner.invoke(app, ["-q", "fit", str(folder), "--poses", "gt", "--depth", str(depth), "-o", str(out), *FAST])
+    result = runner.invoke(
+        app, ["-q", "fit", str(folder), "--poses", "gt", "--depth", str(depth), "-o", str(out), *FAST]
+    )
     assert result.exit_code == 0, result.output
     return out
 
@@ -61,7 +80,9 @@ def test_fit_lowers_the_loss_and_beats_the_mean_colour_on_held_out_frames(scene,
 def test_render_round_trips_and_evaluates(scene, fitted, tmp_path):
     folder, _, _ = scene
     out = tmp_path / "renders"
-    result = runner.invoke(app, ["-q", "render", str(fitted), "-o", str(out), "--video", str(tmp_path / "v.mp4"), "--device", "cpu"])
+    result = runner.invoke(
+        app, ["-q", "render", str(fitted), "-o", str(out), "--video", str(tmp_path / "v.mp4"), "--device", "cpu"]
+    )
     assert result.exit_code == 0, result.output
     with open_artifact(out / "render.h5", "render") as (f, header):
         names = [n.decode() for n in f["render/names"][()]]
@@ -75,13 +96,20 @@ def test_render_round_trips_and_evaluates(scene, fitted, tmp_path):
     assert (out / "depth" / f"{names[1].rsplit('.', 1)[0]}.png").is_file()
     assert (tmp_path / "v.mp4").stat().st_size > 0
     report = tmp_path / "report"
-    result = runner.invoke(app, ["-q", "evaluate", "--render", str(out / "render.h5"), "--gt", str(folder), "-o", str(report)])
+    result = runner.invoke(
+        app, ["-q", "evaluate", "--render", str(out / "render.h5"), "--gt", str(folder), "-o", str(report)]
+    )
     assert result.exit_code == 0, result.output
     import json
 
     views = [m for m in json.loads((report / "metrics.json").read_text())["methods"] if "psnr" in m["results"]][0]
     frames = FrameOptions().load(folder)
-    expected = np.mean([-10 * math.log10(float(((rgb[k] / 255.0 - frames.read_float(frames.names.index(n))) ** 2).mean())) for k, n in enumerate(names)])
+    expected = np.mean(
+        [
+            -10 * math.log10(float(((rgb[k] / 255.0 - frames.read_float(frames.names.index(n))) ** 2).mean()))
+            for k, n in enumerate(names)
+        ]
+    )
     assert views["results"]["psnr"] == pytest.approx(expected, abs=1e-3)
 
 
@@ -91,7 +119,9 @@ def test_render_of_arbitrary_poses_and_sizes(scene, fitted, tmp_path):
     path = tmp_path / "path.txt"
     write_tum_trajectory(path, np.arange(3) * 0.1, c2w[:3])
     out = tmp_path / "r"
-    result = runner.invoke(app, ["-q", "render", str(fitted), "-o", str(out), "--poses", str(path), "--size", "24x18", "--device", "cpu"])
+    result = runner.invoke(
+        app, ["-q", "render", str(fitted), "-o", str(out), "--poses", str(path), "--size", "24x18", "--device", "cpu"]
+    )
     assert result.exit_code == 0, result.output
     with h5py.File(out / "render.h5") as f:
         assert f["render/rgb"].shape == (3, 18, 24, 3)

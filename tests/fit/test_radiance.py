@@ -2,17 +2,30 @@
 
 import h5py
 import numpy as np
-import pytest
 import torch
 import torch.nn.functional as F
 
-from stages.common.radiance.field import FieldSpec, VMField, contract, dense_volume, resolution_schedule, vm_features, vm_features_separate
+from stages.common.radiance.field import (
+    FieldSpec,
+    VMField,
+    contract,
+    dense_volume,
+    resolution_schedule,
+    vm_features,
+    vm_features_separate,
+)
 from stages.common.radiance.rays import camera_rays, stratified_samples, surface_samples, unit_box_exit
 from stages.common.radiance.volume import SamplingSpec, composite, render_rays
 
 
 def _field(resolution=9, seed=0):
-    return VMField(FieldSpec(density_rank=3, app_rank=4, hidden=16), resolution, np.zeros(3), 1.0, torch.Generator().manual_seed(seed))
+    return VMField(
+        FieldSpec(density_rank=3, app_rank=4, hidden=16),
+        resolution,
+        np.zeros(3),
+        1.0,
+        torch.Generator().manual_seed(seed),
+    )
 
 
 def test_vm_factors_equal_the_dense_grid_they_stand_for():
@@ -95,7 +108,7 @@ def test_a_surface_placed_in_the_factors_renders_at_its_depth():
         # Pair (x, y) x line z: a slab at field z = 0.5 (factor coordinate 0.25).
         field.density_planes[0, 0] = 1.0
         z = torch.linspace(-1, 1, 33)
-        field.density_lines[0, 0, :, 0] = 30.0 * torch.exp(-((z - 0.25) / 0.03) ** 2)
+        field.density_lines[0, 0, :, 0] = 30.0 * torch.exp(-(((z - 0.25) / 0.03) ** 2))
     o, d = torch.zeros(4, 3), torch.tensor([[0.0, 0.0, 1.0]]).repeat(4, 1)
     out = render_rays(field, o, d, SamplingSpec(strat=256, surface=0, bf16=False))
     # The slab is one voxel (0.125 field units) either side of z = 0.5; the ray stops in its front half.
@@ -108,7 +121,9 @@ def test_upsampling_keeps_the_field_and_occupancy_skips_empty_space():
     coords = torch.rand(200, 3) * 1.6 - 0.8
     before = field.density(coords)
     field.upsample(33)
-    assert field.density_planes.shape[-1] == 33 and field.density_planes.is_contiguous(memory_format=torch.channels_last)
+    assert field.density_planes.shape[-1] == 33 and field.density_planes.is_contiguous(
+        memory_format=torch.channels_last
+    )
     assert torch.allclose(field.density(coords), before, rtol=0.05, atol=1e-4)
     with torch.no_grad():
         field.density_planes.zero_()

@@ -24,15 +24,39 @@ from stages.synth.run import run as synth
 
 runner = CliRunner()
 DEPTH_DATA = ("inv_depth", "confidence", "low_parallax", "neighbour_offset")
-SLOW_FIT = ["--init-iters", "10", "--iters-per-frame", "10", "--refine-iters", "10", "--rays", "128", "--samples", "12",
-            "--surface-samples", "4", "--final-res", "24", "--max-window", "6", "--overlap", "2", "--holdout", "5", "--device", "cpu"]
+SLOW_FIT = [
+    "--init-iters",
+    "10",
+    "--iters-per-frame",
+    "10",
+    "--refine-iters",
+    "10",
+    "--rays",
+    "128",
+    "--samples",
+    "12",
+    "--surface-samples",
+    "4",
+    "--final-res",
+    "24",
+    "--max-window",
+    "6",
+    "--overlap",
+    "2",
+    "--holdout",
+    "5",
+    "--device",
+    "cpu",
+]
 
 
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory) -> Path:
     """24 frames at 64x48: long enough that a run can be caught in the middle."""
-    return synth(SynthConfig(frames=24, width=64, height=48, distance=4.0, exposure_drift=0.0, workers=1, seed=5),
-                 tmp_path_factory.mktemp("faults") / "scene")
+    return synth(
+        SynthConfig(frames=24, width=64, height=48, distance=4.0, exposure_drift=0.0, workers=1, seed=5),
+        tmp_path_factory.mktemp("faults") / "scene",
+    )
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +67,9 @@ def clean_depth(scene, tmp_path_factory) -> Path:
 
 
 def _dpsr(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "dpsr_cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [sys.executable, "-m", "dpsr_cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
 
 
 def _same_depth(a: Path, b: Path) -> None:
@@ -72,7 +98,10 @@ def test_a_second_run_on_the_same_output_is_refused_and_the_first_finishes(scene
         time.sleep(0.05)
     second = runner.invoke(app, ["-q", "depth", str(scene), "-o", str(out)])
     assert second.exit_code == 2
-    assert f"being written by another process (pid {first.pid})" in second.stderr and len(second.stderr.strip().splitlines()) == 1
+    assert (
+        f"being written by another process (pid {first.pid})" in second.stderr
+        and len(second.stderr.strip().splitlines()) == 1
+    )
     assert first.wait(120) == 0, first.stderr.read()
     _same_depth(out, clean_depth)
     assert not lock.exists()
@@ -91,7 +120,8 @@ def test_a_full_disk_is_one_line_and_the_resumed_run_equals_a_clean_one(scene, c
     monkeypatch.setattr(depth_stage, "write_frame", full_after_five)
     result = runner.invoke(app, ["-q", "depth", str(scene), "-o", str(out)])
     assert result.exit_code == 1 and result.stderr.strip().splitlines() == [
-        "error: no space left on device; free some and rerun (a resumable stage continues where it stopped)"]
+        "error: no space left on device; free some and rerun (a resumable stage continues where it stopped)"
+    ]
     assert not out.exists() and out.with_name(out.name + ".tmp").exists()
     monkeypatch.setattr(depth_stage, "write_frame", original)
     assert runner.invoke(app, ["-q", "depth", str(scene), "-o", str(out)]).exit_code == 0
@@ -123,12 +153,20 @@ def test_a_real_full_disk(scene, clean_depth, tmp_path):
         (mount / "filler").write_bytes(b"\0" * (free - 24_000))
         out = mount / "d.h5"
         # In processes of their own, as a Makefile runs them: HDF5 does not recover from a failed write in-process.
-        failed = subprocess.run([sys.executable, "-m", "dpsr_cli", "-q", "depth", str(scene), "-o", str(out)], capture_output=True, text=True)
+        failed = subprocess.run(
+            [sys.executable, "-m", "dpsr_cli", "-q", "depth", str(scene), "-o", str(out)],
+            capture_output=True,
+            text=True,
+        )
         assert failed.returncode == 1 and failed.stderr.strip().splitlines() == [
-            "error: no space left on device; free some and rerun (a resumable stage continues where it stopped)"]
+            "error: no space left on device; free some and rerun (a resumable stage continues where it stopped)"
+        ]
         assert not out.exists()
         (mount / "filler").unlink()
-        assert subprocess.run([sys.executable, "-m", "dpsr_cli", "-q", "depth", str(scene), "-o", str(out)]).returncode == 0
+        assert (
+            subprocess.run([sys.executable, "-m", "dpsr_cli", "-q", "depth", str(scene), "-o", str(out)]).returncode
+            == 0
+        )
         _same_depth(out, clean_depth)
     finally:
         subprocess.run(["umount", "--lazy", str(mount)], capture_output=True)
@@ -148,8 +186,24 @@ def test_kill_9_of_depth_then_rerun_is_bit_identical(scene, clean_depth, tmp_pat
 
 def test_kill_9_of_fit_mid_field_then_resume_matches(scene, clean_depth, tmp_path):
     track = tmp_path / "track.h5"
-    assert runner.invoke(app, ["-q", "track", str(scene), "--depth", str(clean_depth), "--features", "image", "--no-global-ba",
-                               "-o", str(track)]).exit_code == 0
+    assert (
+        runner.invoke(
+            app,
+            [
+                "-q",
+                "track",
+                str(scene),
+                "--depth",
+                str(clean_depth),
+                "--features",
+                "image",
+                "--no-global-ba",
+                "-o",
+                str(track),
+            ],
+        ).exit_code
+        == 0
+    )
     args = ["fit", str(scene), "--track", str(track), "--depth", str(clean_depth), *SLOW_FIT]
     full, part = tmp_path / "full.h5", tmp_path / "part.h5"
     assert runner.invoke(app, ["-q", *args, "-o", str(full)]).exit_code == 0
@@ -165,7 +219,10 @@ def test_kill_9_of_fit_mid_field_then_resume_matches(scene, clean_depth, tmp_pat
         # The documented tolerance of a resumed fit (README, dpsr fit): float32 noise.
         assert np.abs(a["poses/c2w"][()] - b["poses/c2w"][()]).max() < 1e-4
         last = sorted(a["fields"])[-1]
-        assert np.abs(a[f"fields/{last}/params/density_planes"][()] - b[f"fields/{last}/params/density_planes"][()]).max() < 1e-3
+        assert (
+            np.abs(a[f"fields/{last}/params/density_planes"][()] - b[f"fields/{last}/params/density_planes"][()]).max()
+            < 1e-3
+        )
 
 
 def test_depth_and_track_are_bit_identical_between_runs(scene, clean_depth, tmp_path):
@@ -175,7 +232,9 @@ def test_depth_and_track_are_bit_identical_between_runs(scene, clean_depth, tmp_
     poses = []
     for k in range(2):
         out = tmp_path / f"track{k}.h5"
-        assert runner.invoke(app, ["-q", "track", str(scene), "--depth", str(clean_depth), "-o", str(out)]).exit_code == 0
+        assert (
+            runner.invoke(app, ["-q", "track", str(scene), "--depth", str(clean_depth), "-o", str(out)]).exit_code == 0
+        )
         with h5py.File(out) as f:
             poses.append((f["poses/c2w"][()], f["track/state"][()]))
     assert np.array_equal(poses[0][0], poses[1][0]) and np.array_equal(poses[0][1], poses[1][1])

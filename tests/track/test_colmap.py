@@ -36,7 +36,9 @@ def test_colmap_registers_the_walk_accurately(walk):
     assert registered.mean() >= 0.9
     assert (track.parent / "colmap.h5.colmap.log").is_file()
     assert header.config["method"] == "colmap"
-    result = runner.invoke(app, ["-q", "evaluate", "--gt", str(scene), "--poses", str(track), "-o", str(track.parent / "report")])
+    result = runner.invoke(
+        app, ["-q", "evaluate", "--gt", str(scene), "--poses", str(track), "-o", str(track.parent / "report")]
+    )
     assert result.exit_code == 0, result.output
     metrics = json.loads((track.parent / "report" / "metrics.json").read_text())
     r = metrics["methods"][0]["results"]
@@ -55,8 +57,23 @@ def test_evaluate_against_colmap_reuses_the_artifact_and_writes_the_report(walk,
     write_tum_trajectory(traj, gt.timestamps, noisy)
     before = track.stat().st_mtime_ns
     out = tmp_path / "report"
-    result = runner.invoke(app, ["-q", "evaluate", "--gt", str(scene), "--poses", str(traj), "--against", "colmap",
-                                 "--colmap", str(track), "-o", str(out)])
+    result = runner.invoke(
+        app,
+        [
+            "-q",
+            "evaluate",
+            "--gt",
+            str(scene),
+            "--poses",
+            str(traj),
+            "--against",
+            "colmap",
+            "--colmap",
+            str(track),
+            "-o",
+            str(out),
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert track.stat().st_mtime_ns == before
     metrics = json.loads((out / "metrics.json").read_text())
@@ -91,8 +108,12 @@ def assert_input_error(result, fragment):
 
 def test_bad_inputs(walk, tmp_path):
     scene, track = walk
-    assert_input_error(runner.invoke(app, ["evaluate", "--poses", str(track), "-o", str(tmp_path / "r")]), "--gt is required")
-    other = synth(SynthConfig(frames=4, width=32, height=24, distance=1.0, workers=1, seed=2, scene="rooms"), tmp_path / "other")
+    assert_input_error(
+        runner.invoke(app, ["evaluate", "--poses", str(track), "-o", str(tmp_path / "r")]), "--gt is required"
+    )
+    other = synth(
+        SynthConfig(frames=4, width=32, height=24, distance=1.0, workers=1, seed=2, scene="rooms"), tmp_path / "other"
+    )
     renamed = tmp_path / "renamed.json"
     gt_other = load_ground_truth(other)
     write_transforms_json(renamed, [f"other_{k}.png" for k in range(4)], gt_other.c2w, gt_other.calibration)
@@ -105,11 +126,36 @@ def test_bad_inputs(walk, tmp_path):
     with create_artifact(stranger, "track", {}, frames=load_frames(other)) as f:
         f["poses/c2w"] = np.tile(np.eye(4), (4, 1, 1))
         f["poses/registered"] = np.ones(4, bool)
-    result = runner.invoke(app, ["evaluate", "--gt", str(scene), "--poses", str(track), "--against", "colmap", "--colmap", str(stranger), "-o", str(tmp_path / "r")])
+    result = runner.invoke(
+        app,
+        [
+            "evaluate",
+            "--gt",
+            str(scene),
+            "--poses",
+            str(track),
+            "--against",
+            "colmap",
+            "--colmap",
+            str(stranger),
+            "-o",
+            str(tmp_path / "r"),
+        ],
+    )
     assert_input_error(result, "was computed from other frames")
-    assert_input_error(runner.invoke(app, ["evaluate", "--gt", str(scene), "-o", str(tmp_path / "r")]), "nothing to evaluate")
-    assert_input_error(runner.invoke(app, ["evaluate", "--gt", str(scene), "--poses", str(track), "--align", "affine", "-o", str(tmp_path / "r")]), "--align")
-    assert_input_error(runner.invoke(app, ["track", str(scene), "-o", str(tmp_path / "t.h5"), "--method", "magic"]), "--method must be one of")
+    assert_input_error(
+        runner.invoke(app, ["evaluate", "--gt", str(scene), "-o", str(tmp_path / "r")]), "nothing to evaluate"
+    )
+    assert_input_error(
+        runner.invoke(
+            app, ["evaluate", "--gt", str(scene), "--poses", str(track), "--align", "affine", "-o", str(tmp_path / "r")]
+        ),
+        "--align",
+    )
+    assert_input_error(
+        runner.invoke(app, ["track", str(scene), "-o", str(tmp_path / "t.h5"), "--method", "magic"]),
+        "--method must be one of",
+    )
     assert not (tmp_path / "t.h5").exists()
     assert read_header(track).stage == "track"
 
@@ -120,8 +166,23 @@ def test_against_colmap_runs_the_track_stage_when_no_artifact_is_found(walk, tmp
     traj = tmp_path / "gt.txt"
     write_tum_trajectory(traj, gt.timestamps, gt.c2w)
     out = tmp_path / "report"
-    result = runner.invoke(app, ["-q", "evaluate", "--gt", str(scene), "--poses", str(traj), "--against", "colmap",
-                                 "--frames", str(scene), "-o", str(out)])
+    result = runner.invoke(
+        app,
+        [
+            "-q",
+            "evaluate",
+            "--gt",
+            str(scene),
+            "--poses",
+            str(traj),
+            "--against",
+            "colmap",
+            "--frames",
+            str(scene),
+            "-o",
+            str(out),
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert read_header(out / "colmap.h5").stage == "track"
     methods = json.loads((out / "metrics.json").read_text())["methods"]

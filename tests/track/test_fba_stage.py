@@ -28,12 +28,30 @@ def depth_of_tiny(tiny_scene, tmp_path_factory):
     return depth_run(DepthConfig(frames=FrameOptions()), tiny_scene, tmp_path_factory.mktemp("fba") / "depth.h5")
 
 
-@pytest.mark.parametrize("features, window, global_ba", [("image", 0, False), ("learned", 0, True), ("learned", 4, True)])
+@pytest.mark.parametrize(
+    "features, window, global_ba", [("image", 0, False), ("learned", 0, True), ("learned", 4, True)]
+)
 def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features, window, global_ba):
     out, tum = tmp_path / "track.h5", tmp_path / "traj.txt"
-    result = runner.invoke(app, ["-q", "track", str(tiny_scene), "--depth", str(depth_of_tiny), "--features", features,
-                                 "--window", str(window), "-o", str(out), "--export-tum", str(tum)]
-                           + ([] if global_ba else ["--no-global-ba"]))
+    result = runner.invoke(
+        app,
+        [
+            "-q",
+            "track",
+            str(tiny_scene),
+            "--depth",
+            str(depth_of_tiny),
+            "--features",
+            features,
+            "--window",
+            str(window),
+            "-o",
+            str(out),
+            "--export-tum",
+            str(tum),
+        ]
+        + ([] if global_ba else ["--no-global-ba"]),
+    )
     assert result.exit_code == 0, result.output
     with open_artifact(out, "track") as (f, header):
         c2w = f["poses/c2w"][()]
@@ -45,7 +63,17 @@ def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features, wi
             np.testing.assert_allclose(relative[1:], np.linalg.inv(c2w[1:]) @ c2w[:-1], atol=1e-9)
         else:
             assert "fba_c2w" not in f["track"]
-        for name in ("converged", "cost", "iterations", "inlier_ratio", "keyframe", "depth_scale", "depth_exponent", "prior_slope", "prior_carried"):
+        for name in (
+            "converged",
+            "cost",
+            "iterations",
+            "inlier_ratio",
+            "keyframe",
+            "depth_scale",
+            "depth_exponent",
+            "prior_slope",
+            "prior_carried",
+        ):
             assert len(f["track"][name]) == 12
         exponent = f["track/depth_exponent"][()]
         assert np.all(exponent == 1.0) if window == 0 else np.all((exponent >= 0.5) & (exponent <= 2.0))
@@ -79,7 +107,7 @@ def test_shipped_weights_load_and_are_small():
     assert isinstance(model, UNetFeatures)
     assert DEFAULT_WEIGHTS.stat().st_size < 5e6
     levels = model(torch.rand(1, 3, 48, 64))
-    assert [l.stride for l in levels] == [16, 4, 1]
+    assert [level.stride for level in levels] == [16, 4, 1]
     assert torch.allclose(levels[2].features.norm(dim=1), torch.ones(1, 48, 64), atol=1e-4)
 
 
@@ -87,7 +115,10 @@ def test_learned_features_converge_from_wider_perturbations(tmp_path):
     """On held-out synthetic pairs (a seed the weights never saw), the shipped features reach the true pose
     more often than the intensity pyramid from a wide start: up to 30 degrees and 40 % of the median depth,
     wider than the training range (12 degrees, 25 %)."""
-    scene = synth(SynthConfig(scene="corridor", frames=40, width=160, height=120, distance=6.0, seed=777, workers=1), tmp_path / "heldout")
+    scene = synth(
+        SynthConfig(scene="corridor", frames=40, width=160, height=120, distance=6.0, seed=777, workers=1),
+        tmp_path / "heldout",
+    )
     from stages.common.datasets import load_ground_truth
     from stages.common.frames import load_frames
 
@@ -112,17 +143,36 @@ def test_bad_input(tiny_scene, depth_of_tiny, tmp_path):
     out = str(tmp_path / "t.h5")
     assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "-o", out]), "needs --depth")
     other = synth(SynthConfig(frames=3, width=96, height=72, distance=1.0, workers=1, seed=9), tmp_path / "other")
-    assert_input_error(runner.invoke(app, ["track", str(other), "--depth", str(depth_of_tiny), "-o", out]), "was computed from 12 frames")
+    assert_input_error(
+        runner.invoke(app, ["track", str(other), "--depth", str(depth_of_tiny), "-o", out]),
+        "was computed from 12 frames",
+    )
     bare = tmp_path / "bare"
     write_images(bare, 3)
-    assert_input_error(runner.invoke(app, ["track", str(bare), "--depth", str(depth_of_tiny), "-o", out]), "needs intrinsics")
+    assert_input_error(
+        runner.invoke(app, ["track", str(bare), "--depth", str(depth_of_tiny), "-o", out]), "needs intrinsics"
+    )
     single = tmp_path / "single"
     write_images(single, 1)
-    assert_input_error(runner.invoke(app, ["track", str(single), "--depth", str(depth_of_tiny), "-o", out]), "at least 2 frames")
-    assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--features", "sift", "-o", out]), "--features")
-    assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--window", "2", "-o", out]), "--window")
-    assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--shape-gate", "1.5", "-o", out]), "--shape-gate")
+    assert_input_error(
+        runner.invoke(app, ["track", str(single), "--depth", str(depth_of_tiny), "-o", out]), "at least 2 frames"
+    )
+    assert_input_error(
+        runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--features", "sift", "-o", out]),
+        "--features",
+    )
+    assert_input_error(
+        runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--window", "2", "-o", out]),
+        "--window",
+    )
+    assert_input_error(
+        runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--shape-gate", "1.5", "-o", out]),
+        "--shape-gate",
+    )
     bad = tmp_path / "w.pt"
     bad.write_bytes(b"nope")
-    assert_input_error(runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--weights", str(bad), "-o", out]), "cannot read FBA feature weights")
+    assert_input_error(
+        runner.invoke(app, ["track", str(tiny_scene), "--depth", str(depth_of_tiny), "--weights", str(bad), "-o", out]),
+        "cannot read FBA feature weights",
+    )
     assert not (tmp_path / "t.h5").exists()

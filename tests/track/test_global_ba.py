@@ -7,8 +7,16 @@ import pytest
 
 from stages.common.frames import FrameOptions
 from stages.common.geometry import Intrinsics, invert_pose, se3_exp, so3_exp
-from stages.track.global_ba import (GlobalBAConfig, PointTracks, _jacobians, _ReducedSystem, bundle_adjust,
-                                    reprojection, track_corners, triangulate)
+from stages.track.global_ba import (
+    GlobalBAConfig,
+    PointTracks,
+    _jacobians,
+    _ReducedSystem,
+    bundle_adjust,
+    reprojection,
+    track_corners,
+    triangulate,
+)
 
 K = Intrinsics(80.0, 80.0, 48.0, 36.0)
 WIDTH, HEIGHT = 96, 72
@@ -71,14 +79,14 @@ def test_reduced_step_matches_the_dense_damped_normal_equations():
     for o in range(n_obs):
         s = slot[tracks.frame[o]]
         if s >= 0:
-            J[2 * o:2 * o + 2, 6 * s:6 * s + 6] = Jc[o]
-        J[2 * o:2 * o + 2, 6 * n_cam + 3 * tracks.point[o]:6 * n_cam + 3 * tracks.point[o] + 3] = Jp[o]
+            J[2 * o : 2 * o + 2, 6 * s : 6 * s + 6] = Jc[o]
+        J[2 * o : 2 * o + 2, 6 * n_cam + 3 * tracks.point[o] : 6 * n_cam + 3 * tracks.point[o] + 3] = Jp[o]
     Wd = np.repeat(weights, 2)
     H = J.T @ (Wd[:, None] * J)
     g = J.T @ (Wd * r.reshape(-1))
     step = -np.linalg.solve(H + damping * np.diag(np.diag(H)) + 1e-9 * np.eye(len(H)), g)
-    np.testing.assert_allclose(d_cam.reshape(-1), step[:6 * n_cam], rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(d_point.reshape(-1), step[6 * n_cam:], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(d_cam.reshape(-1), step[: 6 * n_cam], rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(d_point.reshape(-1), step[6 * n_cam :], rtol=1e-6, atol=1e-9)
 
 
 def test_bundle_adjustment_undoes_a_scale_walk():
@@ -127,4 +135,9 @@ def test_a_negative_corner_count_is_refused(tmp_path):
     from stages.track.run import TrackConfig, run
 
     with pytest.raises(DpsrInputError, match="corners"):
-        run(TrackConfig(global_ba=GlobalBAConfig(corners=-1)), tmp_path, tmp_path / "track.h5", depth=tmp_path / "depth.h5")
+        run(
+            TrackConfig(global_ba=GlobalBAConfig(corners=-1)),
+            tmp_path,
+            tmp_path / "track.h5",
+            depth=tmp_path / "depth.h5",
+        )

@@ -71,11 +71,16 @@ def test_an_orbit_pair_converges_from_the_feature_start(tmp_path):
     poses = orbit(centre, 1.5, 0.5, 40, np.random.default_rng(3))
     steps = [motion(invert_pose(poses[k + 1]) @ poses[k])[1] for k in range(len(poses) - 1)]
     k = int(np.argmin(np.abs(np.array(steps) - 12.0)))
-    frames, depths = _render(tmp_path / "orbit", scene, poses[k:k + 2])
+    frames, depths = _render(tmp_path / "orbit", scene, poses[k : k + 2])
     inv = 1.0 / np.maximum(depths, 1e-3)
     inv /= np.median(inv, axis=(1, 2), keepdims=True)
-    tracker = Tracker(frames, inv.astype(np.float32), np.ones_like(inv, dtype=np.float32), load_unet(),
-                      FBAConfig(window=WindowConfig(keyframes=0)))
+    tracker = Tracker(
+        frames,
+        inv.astype(np.float32),
+        np.ones_like(inv, dtype=np.float32),
+        load_unet(),
+        FBAConfig(window=WindowConfig(keyframes=0)),
+    )
     truth = invert_pose(poses[k + 1]) @ poses[k]
     anchor = tracker.anchor(0, 1.0, 0.0)
     start = tracker._feature_start(anchor, 1)
@@ -124,7 +129,9 @@ def test_a_static_camera_is_refused_not_invented(tmp_path):
         cv2.imwrite(str(folder / f"{k}.png"), image)
     depth = tmp_path / "depth.h5"
     assert runner.invoke(app, ["-q", "depth", str(folder), "--fov", "60", "-o", str(depth)]).exit_code == 0
-    result = runner.invoke(app, ["-q", "track", str(folder), "--fov", "60", "--depth", str(depth), "-o", str(tmp_path / "t.h5")])
+    result = runner.invoke(
+        app, ["-q", "track", str(folder), "--fov", "60", "--depth", str(depth), "-o", str(tmp_path / "t.h5")]
+    )
     assert result.exit_code == 2
     assert "could be tracked with depth" in result.output and "Traceback" not in result.output
     assert not (tmp_path / "t.h5").exists()
@@ -132,7 +139,9 @@ def test_a_static_camera_is_refused_not_invented(tmp_path):
 
 @pytest.mark.parametrize("motion_name", ["handheld", "orbit"])
 def test_synth_motions_have_their_stated_rates(tmp_path, motion_name):
-    config = SynthConfig(scene="rooms", motion=motion_name, frames=45, width=32, height=24, supersample=1, workers=1, seed=2)
+    config = SynthConfig(
+        scene="rooms", motion=motion_name, frames=45, width=32, height=24, supersample=1, workers=1, seed=2
+    )
     folder = synth(config, tmp_path / motion_name)
     gt, scene = load_ground_truth(folder), json.loads((folder / "scene.json").read_text())
     rate_hz = 1.0 / np.median(np.diff(gt.timestamps))

@@ -108,35 +108,82 @@ def test_a_pair_keeps_the_best_pose_seen_and_tries_the_identity_only_when_needed
     tracker._feature_start = lambda anchor, b: feature_start
 
     def kind_of(T: np.ndarray) -> str:
-        named = {**{f"{k} solved": v for k, v in solved.items()}, "velocity start": velocity, "accelerated start": turned}
+        named = {
+            **{f"{k} solved": v for k, v in solved.items()},
+            "velocity start": velocity,
+            "accelerated start": turned,
+        }
         return next(name for name, pose in named.items() if np.allclose(T, pose))
 
     def scripted(costs: dict[str, float], inliers: dict[str, float], tried: list[str]):
         def align(anchor, b, T0, config):
-            kind = ("identity" if np.allclose(T0, np.eye(4)) else "feature" if np.allclose(T0, feature_start)
-                    else "finest" if config.iterations[1] == 0
-                    else "accelerated" if np.allclose(T0, turned) else "fine" if config.iterations[0] == 0 else "full")
+            kind = (
+                "identity"
+                if np.allclose(T0, np.eye(4))
+                else "feature"
+                if np.allclose(T0, feature_start)
+                else "finest"
+                if config.iterations[1] == 0
+                else "accelerated"
+                if np.allclose(T0, turned)
+                else "fine"
+                if config.iterations[0] == 0
+                else "full"
+            )
             tried.append(kind)
-            return AlignResult(torch.tensor(solved[kind], dtype=torch.float32), costs[f"{kind} solved"], 1.0, 10,
-                               inliers.get(kind, 0.9), [])
+            return AlignResult(
+                torch.tensor(solved[kind], dtype=torch.float32),
+                costs[f"{kind} solved"],
+                1.0,
+                10,
+                inliers.get(kind, 0.9),
+                [],
+            )
 
         def shared(anchor, b, poses):
             return np.array([costs[kind_of(T.double().numpy())] for T in poses])
+
         return align, shared
 
-    costs = {"full solved": 0.02, "fine solved": 0.01, "accelerated solved": 0.005, "finest solved": 0.004,
-             "identity solved": 0.001, "feature solved": 0.0005, "velocity start": 0.03, "accelerated start": 0.03}
+    costs = {
+        "full solved": 0.02,
+        "fine solved": 0.01,
+        "accelerated solved": 0.005,
+        "finest solved": 0.004,
+        "identity solved": 0.001,
+        "feature solved": 0.0005,
+        "velocity start": 0.03,
+        "accelerated start": 0.03,
+    }
     cases = [  # (costs, inlier shares, the accelerated guess) -> the pose kept, the solves tried
         (costs, {}, None, "fine", ["full", "fine"]),
         (costs, {}, turned, "accelerated", ["full", "fine", "accelerated"]),
         (costs, {}, velocity, "fine", ["full", "fine"]),  # no different from the velocity guess: not solved again
-        ({**costs, "full solved": 0.005, "accelerated solved": 0.02}, {}, turned, "full", ["full", "fine", "accelerated"]),
+        (
+            {**costs, "full solved": 0.005, "accelerated solved": 0.02},
+            {},
+            turned,
+            "full",
+            ["full", "fine", "accelerated"],
+        ),
         ({**costs, "accelerated start": 0.003}, {}, turned, "finest", ["full", "fine", "accelerated", "finest"]),
         ({**costs, "velocity start": 0.002}, {}, None, "finest", ["full", "fine", "finest"]),
         (costs, {"fine": 0.2}, None, "identity", ["full", "fine", "identity"]),
-        ({**costs, "identity solved": 0.05, "feature solved": 0.06}, {"fine": 0.2}, None, "fine", ["full", "fine", "identity", "feature"]),
+        (
+            {**costs, "identity solved": 0.05, "feature solved": 0.06},
+            {"fine": 0.2},
+            None,
+            "fine",
+            ["full", "fine", "identity", "feature"],
+        ),
         ({**costs, "identity solved": 0.05}, {"fine": 0.2}, None, "feature", ["full", "fine", "identity", "feature"]),
-        ({**costs, "identity solved": 0.05}, {"fine": 0.2, "identity": 0.2}, None, "feature", ["full", "fine", "identity", "feature"]),
+        (
+            {**costs, "identity solved": 0.05},
+            {"fine": 0.2, "identity": 0.2},
+            None,
+            "feature",
+            ["full", "fine", "identity", "feature"],
+        ),
     ]
     for costs_, inliers, accelerated, kept, starts in cases:
         tried: list[str] = []

@@ -22,8 +22,20 @@ def _linear_window(n=3):
         uv = rng.uniform(40, 120, (15, 2)) * [1.0, 0.75]
         rays = torch.tensor(np.c_[(uv[:, 0] - 80) / 50, (uv[:, 1] - 60) / 50, np.ones(15)])
         eta = torch.tensor(-np.log(rng.uniform(2, 4, 15)))
-        w2c = se3_exp(torch.tensor([0.02 * k, -0.01 * k, 0.02 * k, 0.004 * k, -0.006 * k, 0.003 * k], dtype=torch.float64)).numpy()
-        frames.append(WindowFrame(k, w2c, rays, eta, [torch.zeros(15, 4, dtype=torch.float64)], [torch.ones(15, dtype=torch.float64)], maps))
+        w2c = se3_exp(
+            torch.tensor([0.02 * k, -0.01 * k, 0.02 * k, 0.004 * k, -0.006 * k, 0.003 * k], dtype=torch.float64)
+        ).numpy()
+        frames.append(
+            WindowFrame(
+                k,
+                w2c,
+                rays,
+                eta,
+                [torch.zeros(15, 4, dtype=torch.float64)],
+                [torch.ones(15, dtype=torch.float64)],
+                maps,
+            )
+        )
     return frames
 
 
@@ -47,8 +59,10 @@ def test_window_jacobians_match_finite_differences():
                 plus, minus = (_observe(window, [h], t, m, eta, 0, K, (160, 120)).r for m in moved)
                 numeric[..., k] = (plus - minus) / (2 * eps)
             assert ((numeric[inside] - J[inside]).norm() / numeric[inside].norm()) < 1e-5
-        plus, minus = (_observe(window, [h], t, T, [e + d if k == h else e for k, e in enumerate(eta)], 0, K, (160, 120)).r
-                       for d in (eps, -eps))
+        plus, minus = (
+            _observe(window, [h], t, T, [e + d if k == h else e for k, e in enumerate(eta)], 0, K, (160, 120)).r
+            for d in (eps, -eps)
+        )
         numeric = (plus - minus) / (2 * eps)
         assert ((numeric[inside] - o.J_eta[inside]).norm() / numeric[inside].norm()) < 1e-5
 
@@ -78,17 +92,32 @@ def test_bundle_adjustment_recovers_poses_and_the_prior_compression(tiny_scene):
         rays = torch.tensor(np.c_[(uv[:, 0] - K.cx) / K.fx, (uv[:, 1] - K.cy) / K.fy, np.ones(len(ys))])
         eta = -np.log(gt.depth_m(k)[ys, xs].astype(np.float64))
         truth.append(eta)
-        compressed = np.median(eta) + 0.8 * (eta - np.median(eta)) + (0.1 if n == 3 else 0.0) + rng.normal(0, 0.02, len(ys))
+        compressed = (
+            np.median(eta) + 0.8 * (eta - np.median(eta)) + (0.1 if n == 3 else 0.0) + rng.normal(0, 0.02, len(ys))
+        )
         w2c = invert_pose(gt.c2w[k])
         if n >= 2:
             w2c = se3_exp(torch.tensor([0.025, -0.015, 0.025, 0.006, -0.008, 0.004], dtype=torch.float64)).numpy() @ w2c
-        window.append(WindowFrame(k, w2c, rays, torch.tensor(compressed),
-                                  [sample(l.features[0], uvt, 96, 72) for l in levels],
-                                  [sample(l.confidence[0], uvt, 96, 72)[:, 0] for l in levels], prepare(levels)))
+        window.append(
+            WindowFrame(
+                k,
+                w2c,
+                rays,
+                torch.tensor(compressed),
+                [sample(level.features[0], uvt, 96, 72) for level in levels],
+                [sample(level.confidence[0], uvt, 96, 72)[:, 0] for level in levels],
+                prepare(levels),
+            )
+        )
 
     def pose_errors():
-        return [(np.degrees(np.linalg.norm(so3_log((f.w2c @ gt.c2w[k])[:3, :3]))), np.linalg.norm((f.w2c @ gt.c2w[k])[:3, 3]))
-                for f, k in zip(window[2:], keys[2:])]
+        return [
+            (
+                np.degrees(np.linalg.norm(so3_log((f.w2c @ gt.c2w[k])[:3, :3]))),
+                np.linalg.norm((f.w2c @ gt.c2w[k])[:3, 3]),
+            )
+            for f, k in zip(window[2:], keys[2:])
+        ]
 
     def depth_error():
         return float(np.median(np.concatenate([np.abs(f.eta.numpy() - e) for f, e in zip(window, truth)])))
@@ -96,8 +125,13 @@ def test_bundle_adjustment_recovers_poses_and_the_prior_compression(tiny_scene):
     poses_before, depth_before = pose_errors(), depth_error()
     fixed = [f.w2c.copy() for f in window[:2]]
     median_depths = [float(np.median(np.exp(-f.eta.numpy()))) for f in window]
-    stepped, gamma = bundle_adjust(window, torch.tensor(K.as_array()), (96, 72), WindowConfig(keyframes=4, iterations=20, tolerance=1e-6),
-                                   median_depths)
+    stepped, gamma = bundle_adjust(
+        window,
+        torch.tensor(K.as_array()),
+        (96, 72),
+        WindowConfig(keyframes=4, iterations=20, tolerance=1e-6),
+        median_depths,
+    )
     assert stepped
     poses_after, depth_after = pose_errors(), depth_error()
     for (rot0, trans0), (rot1, trans1) in zip(poses_before, poses_after):
@@ -131,17 +165,20 @@ def test_normal_equations_match_the_dense_jacobian():
     n_pose, n = 12, 12 + 4 + 1
     centred = [e - e.median() for e in eta]
     c2 = 0.3**2
-    obs = [_observe(window, [h for h in range(4) if h != t and (h in slot or t in slot)], t, T, eta, 0, K, (160, 120)) for t in range(4)]
+    obs = [
+        _observe(window, [h for h in range(4) if h != t and (h in slot or t in slot)], t, T, eta, 0, K, (160, 120))
+        for t in range(4)
+    ]
     H, g = _normal_equations(obs, n, n_pose, slot, centred, c2)
     norm = sum(float(o.w.sum()) for o in obs)
     H_ref, g_ref = torch.zeros(n, n, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
     for o in obs:
         J = torch.zeros(*o.r.shape, n, dtype=torch.float64)
         if o.target in slot:
-            J[..., slot[o.target]:slot[o.target] + 6] = o.J_t
+            J[..., slot[o.target] : slot[o.target] + 6] = o.J_t
         for h, first, end in o.hosts:
             if h in slot:
-                J[first:end, :, slot[h]:slot[h] + 6] = o.J_h[first:end]
+                J[first:end, :, slot[h] : slot[h] + 6] = o.J_h[first:end]
             J[first:end, :, n_pose + h] = o.J_eta[first:end]
             J[first:end, :, n - 1] = o.J_eta[first:end] * centred[h][:, None]
         w = o.w / (1 + o.s / c2) / norm

@@ -77,9 +77,9 @@ def _plane_and_line_grids(coords: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
 def vm_features(planes: torch.Tensor, lines: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
     """Per-pair, per-rank VM products ``[3, R, N]`` at ``coords [N, 3]`` (in [-1, 1]), from stacked factors."""
     plane_grid, line_grid = _plane_and_line_grids(coords)
-    p = F.grid_sample(planes, plane_grid.to(planes.dtype), mode="bilinear", align_corners=True)[..., 0]
-    l = F.grid_sample(lines, line_grid.to(lines.dtype), mode="bilinear", align_corners=True)[..., 0]
-    return p * l
+    on_planes = F.grid_sample(planes, plane_grid.to(planes.dtype), mode="bilinear", align_corners=True)[..., 0]
+    on_lines = F.grid_sample(lines, line_grid.to(lines.dtype), mode="bilinear", align_corners=True)[..., 0]
+    return on_planes * on_lines
 
 
 def vm_features_separate(planes: torch.Tensor, lines: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
@@ -88,9 +88,9 @@ def vm_features_separate(planes: torch.Tensor, lines: torch.Tensor, coords: torc
     for m, (axes, axis) in enumerate(zip(PLANE_AXES, LINE_AXIS)):
         pg = coords[:, list(axes)].reshape(1, -1, 1, 2)
         lg = torch.stack([torch.zeros_like(coords[:, axis]), coords[:, axis]], -1).reshape(1, -1, 1, 2)
-        p = F.grid_sample(planes[m : m + 1].contiguous(), pg, mode="bilinear", align_corners=True)[0, :, :, 0]
-        l = F.grid_sample(lines[m : m + 1].contiguous(), lg, mode="bilinear", align_corners=True)[0, :, :, 0]
-        out.append(p * l)
+        on_plane = F.grid_sample(planes[m : m + 1].contiguous(), pg, mode="bilinear", align_corners=True)[0, :, :, 0]
+        on_line = F.grid_sample(lines[m : m + 1].contiguous(), lg, mode="bilinear", align_corners=True)[0, :, :, 0]
+        out.append(on_plane * on_line)
     return torch.stack(out)
 
 
@@ -108,7 +108,9 @@ def dense_volume(planes: torch.Tensor, lines: torch.Tensor) -> torch.Tensor:
     )
 
 
-def _init_factors(rank: int, n: int, scale: float, generator: torch.Generator | None) -> tuple[nn.Parameter, nn.Parameter]:
+def _init_factors(
+    rank: int, n: int, scale: float, generator: torch.Generator | None
+) -> tuple[nn.Parameter, nn.Parameter]:
     planes = scale * torch.randn(3, rank, n, n, generator=generator)
     lines = scale * torch.randn(3, rank, n, 1, generator=generator)
     return nn.Parameter(planes.contiguous(memory_format=torch.channels_last)), nn.Parameter(lines)
@@ -121,11 +123,25 @@ class Shader(nn.Module):
         super().__init__()
         self.spec = spec
         width = spec.app_dim * (1 + 2 * spec.feature_pe) + 3 * (1 + 2 * spec.view_pe)
-        self.mlp = nn.Sequential(nn.Linear(width, spec.hidden), nn.ReLU(True), nn.Linear(spec.hidden, spec.hidden), nn.ReLU(True), nn.Linear(spec.hidden, 3))
+        self.mlp = nn.Sequential(
+            nn.Linear(width, spec.hidden),
+            nn.ReLU(True),
+            nn.Linear(spec.hidden, spec.hidden),
+            nn.ReLU(True),
+            nn.Linear(spec.hidden, 3),
+        )
         nn.init.constant_(self.mlp[-1].bias, 0.0)
 
     def forward(self, features: torch.Tensor, viewdirs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
-        x = torch.cat([features, positional_encoding(features, self.spec.feature_pe), viewdirs, positional_encoding(viewdirs, self.spec.view_pe)], -1)
+        x = torch.cat(
+            [
+                features,
+                positional_encoding(features, self.spec.feature_pe),
+                viewdirs,
+                positional_encoding(viewdirs, self.spec.view_pe),
+            ],
+            -1,
+        )
         if bf16 and x.device.type == "cpu":
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 return torch.sigmoid(self.mlp(x).float())
@@ -143,7 +159,14 @@ class VMField(nn.Module):
         generator: seeds the factor initialisation.
     """
 
-    def __init__(self, spec: FieldSpec, resolution: int, centre: np.ndarray, radius: float, generator: torch.Generator | None = None) -> None:
+    def __init__(
+        self,
+        spec: FieldSpec,
+        resolution: int,
+        centre: np.ndarray,
+        radius: float,
+        generator: torch.Generator | None = None,
+    ) -> None:
         super().__init__()
         self.spec = spec
         self.resolution = int(resolution)
@@ -199,7 +222,9 @@ class VMField(nn.Module):
         self.resolution = resolution
 
     @torch.no_grad()
-    def update_occupancy(self, cells: int = 128, threshold: float = 1e-4, min_share: float = 2e-3, chunk: int = 1 << 18) -> float:
+    def update_occupancy(
+        self, cells: int = 128, threshold: float = 1e-4, min_share: float = 2e-3, chunk: int = 1 << 18
+    ) -> float:
         """Mark cells whose density could matter; later queries skip the rest. Returns the occupied share.
 
         A cell is kept when ``1 - exp(-sigma * size)`` at its centre exceeds ``threshold``, with ``size`` the
@@ -229,9 +254,9 @@ class VMField(nn.Module):
 
     def tv_loss(self) -> torch.Tensor:
         """Total variation of the density planes and lines (mean squared neighbour difference)."""
-        p, l = self.density_planes, self.density_lines
+        p, line = self.density_planes, self.density_lines
         tv = (p[..., 1:, :] - p[..., :-1, :]).square().mean() + (p[..., :, 1:] - p[..., :, :-1]).square().mean()
-        return tv + (l[:, :, 1:] - l[:, :, :-1]).square().mean()
+        return tv + (line[:, :, 1:] - line[:, :, :-1]).square().mean()
 
     def l1_loss(self) -> torch.Tensor:
         """Mean absolute value of the density factors (sparsity)."""
@@ -253,12 +278,14 @@ class VMField(nn.Module):
             group.create_dataset("occupancy", data=self.occupancy.cpu().numpy(), compression="gzip")
 
     @classmethod
-    def read(cls, group: h5py.Group, device: str = "cpu") -> "VMField":
+    def read(cls, group: h5py.Group, device: str = "cpu") -> VMField:
         """Rebuild a field written by :meth:`write`."""
         import json
 
         spec = FieldSpec(**json.loads(group.attrs["spec"]))
-        field = cls(spec, int(group.attrs["resolution"]), np.asarray(group.attrs["centre"]), float(group.attrs["radius"]))
+        field = cls(
+            spec, int(group.attrs["resolution"]), np.asarray(group.attrs["centre"]), float(group.attrs["radius"])
+        )
         state = {name: torch.from_numpy(group["params"][name][()]) for name in _walk(group["params"])}
         state["centre"] = field.centre
         field.load_state_dict(state)  # copies into the channels-last parameters, keeping their layout

@@ -60,7 +60,9 @@ def stratified_samples(near: torch.Tensor, mid: torch.Tensor, far: float, count:
     return torch.cat([t_in, t_out], -1)
 
 
-def surface_samples(centre: torch.Tensor, relative_sigma: float, count: int, near: torch.Tensor, far: float, random: bool) -> torch.Tensor:
+def surface_samples(
+    centre: torch.Tensor, relative_sigma: float, count: int, near: torch.Tensor, far: float, random: bool
+) -> torch.Tensor:
     """``count`` depths per ray from ``N(centre, (relative_sigma * centre)^2)``: the depth-guided samples.
 
     ``random`` draws them (training); otherwise they sit at evenly spaced quantiles of the same Gaussian, so

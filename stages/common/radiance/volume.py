@@ -38,7 +38,9 @@ class SamplingSpec:
     bf16: bool = True
 
 
-def composite(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, step_scale: torch.Tensor) -> dict[str, torch.Tensor]:
+def composite(
+    sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, step_scale: torch.Tensor
+) -> dict[str, torch.Tensor]:
     """Alpha-composite samples ``[B, S]`` (``rgb [B, S, 3]``) at sorted depths ``t``.
 
     ``step_scale [B]`` converts a depth step into a distance in field units (``|d| / radius``). The last
@@ -94,14 +96,18 @@ def render_rays(
         if missing.any():
             centre = centre.clone()
             centre[missing] = _field_depth(field, o_f[missing], d_f[missing], t[missing], step_scale[missing])
-        t = torch.sort(torch.cat([t, surface_samples(centre, spec.surface_sigma, spec.surface, near, far, training)], -1), -1).values
+        t = torch.sort(
+            torch.cat([t, surface_samples(centre, spec.surface_sigma, spec.surface, near, far, training)], -1), -1
+        ).values
     out = _shade(field, o_f, d_f, t, step_scale, spec)
     out["t"] = t
     return out
 
 
 @torch.no_grad()
-def _field_depth(field: VMField, o_f: torch.Tensor, d_f: torch.Tensor, t: torch.Tensor, step_scale: torch.Tensor) -> torch.Tensor:
+def _field_depth(
+    field: VMField, o_f: torch.Tensor, d_f: torch.Tensor, t: torch.Tensor, step_scale: torch.Tensor
+) -> torch.Tensor:
     """Expected depth from density alone (no shading); the weights' normalised mean, or mid-ray if empty."""
     sigma = _density(field, _coords(field, o_f, d_f, t), t.shape)
     weights = composite(sigma, torch.zeros(*t.shape, 3, device=t.device), t, step_scale)["weights"][:, :-1]
@@ -124,7 +130,9 @@ def _density(field: VMField, coords: torch.Tensor, shape: torch.Size) -> torch.T
     return sigma.reshape(shape)
 
 
-def _shade(field: VMField, o_f: torch.Tensor, d_f: torch.Tensor, t: torch.Tensor, step_scale: torch.Tensor, spec: SamplingSpec) -> dict[str, torch.Tensor]:
+def _shade(
+    field: VMField, o_f: torch.Tensor, d_f: torch.Tensor, t: torch.Tensor, step_scale: torch.Tensor, spec: SamplingSpec
+) -> dict[str, torch.Tensor]:
     batch, samples = t.shape
     coords = _coords(field, o_f, d_f, t)
     sigma = _density(field, coords, t.shape)
@@ -140,7 +148,15 @@ def _shade(field: VMField, o_f: torch.Tensor, d_f: torch.Tensor, t: torch.Tensor
 
 
 @torch.no_grad()
-def render_image(field: VMField, intrinsics: torch.Tensor, c2w: torch.Tensor, width: int, height: int, spec: SamplingSpec, chunk: int = 4096) -> dict[str, torch.Tensor]:
+def render_image(
+    field: VMField,
+    intrinsics: torch.Tensor,
+    c2w: torch.Tensor,
+    width: int,
+    height: int,
+    spec: SamplingSpec,
+    chunk: int = 4096,
+) -> dict[str, torch.Tensor]:
     """Render a whole ``height x width`` view of camera ``c2w [4, 4]``: ``rgb [H, W, 3]``, ``depth``, ``acc [H, W]``."""
     uv = pixel_grid(width, height, device=c2w.device)
     parts: dict[str, list[torch.Tensor]] = {"rgb": [], "depth": [], "acc": []}
