@@ -10,6 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .camera import backproject, in_front, project
 from .geometry import Intrinsics, pixel_centres
 
 DIS_PRESETS = {
@@ -93,9 +94,7 @@ def forward_backward_error(uv: np.ndarray, forward: np.ndarray, backward: np.nda
 
 def normalised_rays(uv: np.ndarray, K: Intrinsics) -> np.ndarray:
     """Rays ``[..., 3]`` with ``z = 1`` through pixels ``uv [..., 2]``."""
-    return np.stack(
-        [(uv[..., 0] - K.cx) / K.fx, (uv[..., 1] - K.cy) / K.fy, np.ones(uv.shape[:-1], np.float32)], -1
-    ).astype(np.float32)
+    return backproject(uv, np.ones(uv.shape[:-1], np.float32), K).astype(np.float32)
 
 
 def triangulate_along_rays(
@@ -116,9 +115,6 @@ def triangulate_along_rays(
     b = np.cross(np.broadcast_to(t.astype(np.float32), d_b.shape), d_b)
     z = -(a * b).sum(-1) / np.maximum((a * a).sum(-1), 1e-12)
     point_b = rot * z[..., None] + t.astype(np.float32)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        proj = np.stack(
-            [K.fx * point_b[..., 0] / point_b[..., 2] + K.cx, K.fy * point_b[..., 1] / point_b[..., 2] + K.cy], -1
-        )
-        error = np.where(point_b[..., 2] > 0, np.linalg.norm(proj - target_uv, axis=-1), np.inf)
+    proj, z_b = project(point_b, K)
+    error = np.where(in_front(z_b), np.linalg.norm(proj - target_uv, axis=-1), np.inf)
     return z, error

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..common.camera import project
 from ..common.flow import DenseFlow, forward_backward_error, normalised_rays, triangulate_along_rays
 from ..common.frames import FrameSet
 from ..common.geometry import pixel_centres
@@ -299,9 +300,7 @@ class GeometricDepth:
     def _residuals(self, R: np.ndarray, target: np.ndarray) -> np.ndarray:
         """Per pixel, the distance between its flow target and where rotation ``R`` alone would move it."""
         K = self.K
-        rot = self._rays @ R.T.astype(np.float32)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = np.stack([K.fx * rot[..., 0] / rot[..., 2] + K.cx, K.fy * rot[..., 1] / rot[..., 2] + K.cy], -1)
+        uv, _ = project(self._rays @ R.T.astype(np.float32), K)
         return np.linalg.norm(target - uv, axis=-1)
 
     @staticmethod

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..common.camera import project
 from ..common.flow import DenseFlow, forward_backward_error, normalised_rays, triangulate_along_rays
 from ..common.geometry import Intrinsics, invert_pose, pixel_centres
 
@@ -67,11 +68,7 @@ def _ratio(
     err, inside = forward_backward_error(uv, fwd, bwd)
     target = uv + fwd
     R, t = a_to_b[:3, :3], a_to_b[:3, 3]
-    rotated = rays @ R.T.astype(np.float32)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rot_uv = np.stack(
-            [K.fx * rotated[..., 0] / rotated[..., 2] + K.cx, K.fy * rotated[..., 1] / rotated[..., 2] + K.cy], -1
-        )
+    rot_uv, _ = project(rays @ R.T.astype(np.float32), K)
     parallax = np.linalg.norm(target - rot_uv, axis=-1)
     z, reproj = triangulate_along_rays(rays, target, K, R, t)
     good = (

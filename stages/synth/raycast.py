@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..common.geometry import Intrinsics
+from ..common.camera import backproject
+from ..common.geometry import Intrinsics, pixel_centres
 from . import textures as tx
 from .scenes import Scene
 
@@ -189,9 +190,8 @@ def shade(
 
 def camera_rays(c2w: np.ndarray, K: Intrinsics, width: int, height: int) -> np.ndarray:
     """World directions with unit camera-z through every pixel centre, ``[H * W, 3]`` row-major."""
-    u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)
-    x = ((u - K.cx) / K.fx).reshape(-1, 1)
-    y = ((v - K.cy) / K.fy).reshape(-1, 1)
+    d = backproject(pixel_centres(width, height).reshape(-1, 2), np.ones(width * height), K)
+    x, y = d[:, :1], d[:, 1:2]
     R = c2w[:3, :3]
     # Written out rather than as a matmul: BLAS threads would fight the rendering worker processes.
     return x * R[:, 0] + y * R[:, 1] + R[:, 2]

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ..common import progress
-from ..common.camera import backproject, projection_jacobian
+from ..common.camera import backproject, project, projection_jacobian
 from ..common.frames import FrameSet
 from ..common.geometry import Intrinsics, blend_poses, invert_pose, orthonormalize, se3_exp, so3_log
 
@@ -203,9 +203,7 @@ def triangulate(c2w: np.ndarray, tracks: PointTracks, K: Intrinsics) -> tuple[np
 def reprojection(w2c: np.ndarray, X: np.ndarray, tracks: PointTracks, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Camera-frame points ``[n, 3]`` and reprojection residuals ``[n, 2]`` (projection minus observation, pixels)."""
     P = np.einsum("nij,nj->ni", w2c[tracks.frame, :3, :3], X[tracks.point]) + w2c[tracks.frame, :3, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.stack([K.fx * P[:, 0] / P[:, 2] + K.cx, K.fy * P[:, 1] / P[:, 2] + K.cy], 1)
-    return P, uv - tracks.uv
+    return P, project(P, K)[0] - tracks.uv
 
 
 def _thin(tracks: PointTracks, most: int) -> PointTracks:

@@ -11,14 +11,15 @@ import math
 
 import torch
 
+from ..camera import backproject
+
 
 def camera_rays(intrinsics: torch.Tensor, c2w: torch.Tensor, uv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Origins and z-unit directions ``[B, 3]`` (world) of pixels ``uv [B, 2]`` seen by cameras ``c2w [B, 4, 4]``.
 
     ``intrinsics`` is ``fx, fy, cx, cy``; ``c2w`` is camera-to-world in OpenCV axes and may carry gradients.
     """
-    fx, fy, cx, cy = intrinsics
-    d_cam = torch.stack([(uv[:, 0] - cx) / fx, (uv[:, 1] - cy) / fy, torch.ones_like(uv[:, 0])], -1)
+    d_cam = backproject(uv, torch.ones_like(uv[:, 0]), intrinsics)
     dirs = (c2w[:, :3, :3] @ d_cam[..., None])[..., 0]
     return c2w[:, :3, 3], dirs
 
