@@ -39,3 +39,37 @@ def write_images(
         cv2.imwrite(str(path), rng.integers(0, 256, (height, width, 3), dtype=np.uint8))
         paths.append(path)
     return paths
+
+
+# dpsr fit on fixed poses, sized for tests: a few seconds on 2 cores, enough to beat the mean colour.
+FIXED_POSE_FIT = ["--iters", "200", "--rays", "512", "--samples", "32", "--surface-samples", "8", "--final-res", "48"]
+FIXED_POSE_FIT += ["--holdout", "4", "--device", "cpu"]
+
+
+@pytest.fixture(scope="session")
+def fit_scene(tmp_path_factory) -> tuple[Path, Path, Path]:
+    """An 8-frame, 48x36 scene, its geometric depth artifact, and the folder holding both."""
+    from stages.common.frames import FrameOptions
+    from stages.depth.run import DepthConfig
+    from stages.depth.run import run as depth_run
+
+    root = tmp_path_factory.mktemp("fit")
+    folder = run(
+        SynthConfig(frames=8, width=48, height=36, distance=1.0, exposure_drift=0.0, workers=1, seed=5), root / "scene"
+    )
+    return folder, depth_run(DepthConfig(frames=FrameOptions()), folder, root / "depth.h5"), root
+
+
+@pytest.fixture(scope="session")
+def fixed_pose_fit(fit_scene) -> Path:
+    """A fit artifact of ``fit_scene`` on its ground-truth poses (frames 0 and 4 held out), through the CLI."""
+    from typer.testing import CliRunner
+
+    from dpsr_cli.main import app
+
+    folder, depth, root = fit_scene
+    out = root / "fit.h5"
+    args = ["-q", "fit", str(folder), "--poses", "gt", "--depth", str(depth), "-o", str(out), *FIXED_POSE_FIT]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    return out
