@@ -20,7 +20,7 @@ from ..common.datasets import write_tum_trajectory
 from ..common.device import seed_everything
 from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
-from ..common.geometry import invert_pose
+from ..common.geometry import invert_pose, motion
 from .global_ba import GlobalBAConfig, GlobalBAResult, refine_track
 from .tracker import FRAME_STATES, LOST, FBAConfig
 
@@ -30,6 +30,7 @@ STAGE = "track"
 SCHEMA_VERSION = 1
 METHODS = ("fba", "colmap")
 FEATURES = ("learned", "image")
+MIN_TURN_DEG = 1.0  # a sequence turning less, with no frame tracked with depth, is a static camera
 
 
 @dataclass
@@ -187,10 +188,20 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
         ", ".join(f"{count} {name}" for name, count in counts.items()),
     )
     if len(frames) > 1 and counts["tracked"] <= 1:
-        raise DpsrInputError(
-            f"no frame of {frames.source} could be tracked with depth ({counts['rotation-only']} rotation-only, "
-            f"{failed} lost): "
-            "the camera must translate (a static camera or a pure rotation has no depth), and the frames need texture"
+        # Without translation the rotations are still measured; only a camera that did not turn either has
+        # nothing to report (a static camera, a blank wall), and identity poses would be invented.
+        posed = result.state != LOST
+        turned = max((motion(invert_pose(result.c2w[posed][0]) @ T)[1] for T in result.c2w[posed]), default=0.0)
+        if turned < MIN_TURN_DEG:
+            raise DpsrInputError(
+                f"the camera did not move in {frames.source}: no frame could be tracked with depth "
+                f"({counts['rotation-only']} rotation-only, {failed} lost) and it turned {turned:.2f} deg at most; "
+                "a static camera or a blank wall gives no trajectory"
+            )
+        log.warning(
+            "no frame translated observably (%d rotation-only): the poses are measured rotations about one centre, "
+            "their translations a motion model's (a camera turning in place has no depth to fix them)",
+            counts["rotation-only"],
         )
     c2w, relative, depth_scale = result.c2w, result.relative, result.depth_scale
     refined = refine_track(frames, c2w, config.global_ba) if config.global_ba.corners > 0 else None

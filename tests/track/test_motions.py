@@ -133,8 +133,30 @@ def test_a_static_camera_is_refused_not_invented(tmp_path):
         app, ["-q", "track", str(folder), "--fov", "60", "--depth", str(depth), "-o", str(tmp_path / "t.h5")]
     )
     assert result.exit_code == 2
-    assert "could be tracked with depth" in result.output and "Traceback" not in result.output
+    assert "did not move" in result.output and "Traceback" not in result.output
     assert not (tmp_path / "t.h5").exists()
+
+
+def test_a_camera_turning_in_place_gets_its_rotations_through_the_cli(tmp_path):
+    """No frame has parallax: depth is flat, every frame after the first is rotation-only, rotations measured."""
+    scene = build_scene("corridor", np.random.default_rng(0))
+    start = np.array([scene.path[0][0] + 3.0, scene.path[0][1], 1.5])
+    angles = [(np.radians(2.0 * k), np.radians(-0.8 * k), np.radians(0.5 * k)) for k in range(6)]
+    poses = [_look_at(start, *a) for a in angles]
+    frames, _ = _render(tmp_path / "spin", scene, poses)
+    K = ",".join(f"{v:.6f}" for v in frames.intrinsics.as_array())
+    depth, track = tmp_path / "depth.h5", tmp_path / "track.h5"
+    common = ["--intrinsics", K, "--max-side", "0"]
+    assert runner.invoke(app, ["-q", "depth", str(tmp_path / "spin"), *common, "-o", str(depth)]).exit_code == 0
+    result = runner.invoke(app, ["track", str(tmp_path / "spin"), *common, "--depth", str(depth), "-o", str(track)])
+    assert result.exit_code == 0, result.output
+    assert "no frame translated observably" in result.output
+    with open_artifact(track, "track") as (f, _):
+        state, c2w = f["track/state"][()], f["poses/c2w"][()]
+    assert state.tolist() == [TRACKED] + [ROTATION_ONLY] * 5
+    for k in range(1, 6):
+        truth = invert_pose(poses[k]) @ poses[0]
+        assert _rotation_error_deg(invert_pose(c2w[k]) @ c2w[0], truth) < 0.3
 
 
 @pytest.mark.parametrize("motion_name", ["handheld", "orbit"])
