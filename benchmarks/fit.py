@@ -23,15 +23,15 @@ import torch
 
 from stages.common import progress
 from stages.common.frames import FrameOptions
-from stages.common.radiance.field import FieldSpec, VMField, vm_features, vm_features_separate
-from stages.common.radiance.volume import SamplingSpec
+from stages.common.radiance.field import FieldConfig, VMField, vm_features, vm_features_separate
+from stages.common.radiance.volume import SamplingConfig
 from stages.depth.run import DepthConfig
 from stages.depth.run import run as depth_run
 from stages.evaluate.run import EvaluateConfig
 from stages.evaluate.run import run as evaluate
 from stages.fit.run import FitConfig
 from stages.fit.run import run as fit
-from stages.fit.trainer import TrainSpec
+from stages.fit.trainer import FieldTrainingConfig
 from stages.render.run import RenderConfig
 from stages.render.run import run as render
 from stages.synth.run import SynthConfig
@@ -39,7 +39,7 @@ from stages.synth.run import run as synth
 
 
 def layout_timing(resolution: int = 128, points: int = 1024 * 64, repeats: int = 5) -> list[tuple[str, float]]:
-    field = VMField(FieldSpec(), resolution, torch.zeros(3).numpy(), 1.0)
+    field = VMField(FieldConfig(), resolution, torch.zeros(3).numpy(), 1.0)
     coords = torch.rand(points, 3) * 2 - 1
     rows = []
     for name, fn in (
@@ -57,18 +57,18 @@ def layout_timing(resolution: int = 128, points: int = 1024 * 64, repeats: int =
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--iters", type=int, default=TrainSpec.iters)
+    parser.add_argument("--iters", type=int, default=FieldTrainingConfig.iters)
     args = parser.parse_args()
     progress.set_enabled(False)
     torch.set_num_threads(os.cpu_count() or 1)
     print(
         f"cores: {os.cpu_count()}, date: {time.strftime('%Y-%m-%d')}, iters: {args.iters}, rays/step: "
-        f"{TrainSpec.rays}\n"
+        f"{FieldTrainingConfig.rays}\n"
     )
     variants = {
         "depth-guided + depth loss (default)": FitConfig(),
-        "no depth-guided sampling": FitConfig(sampling=SamplingSpec(strat=64, surface=0)),
-        "no depth loss": FitConfig(train=TrainSpec(depth_weight=0.0)),
+        "no depth-guided sampling": FitConfig(sampling=SamplingConfig(strat=64, surface=0)),
+        "no depth loss": FitConfig(train=FieldTrainingConfig(depth_weight=0.0)),
     }
     print("| variant | PSNR | SSIM | LPIPS | train rays/s | fit wall s |")
     print("|---|---|---|---|---|---|")

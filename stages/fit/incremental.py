@@ -20,7 +20,9 @@ the same chain and, once their field is frozen, are optimised against it with th
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -30,10 +32,13 @@ from ..common.camera import backproject
 from ..common.device import trim_memory
 from ..common.flow import DenseFlow, forward_backward_error
 from ..common.geometry import Intrinsics, invert_pose, pixel_centres
-from ..common.radiance.field import FieldSpec, VMField
-from ..common.radiance.volume import SamplingSpec, render_image
+from ..common.radiance.field import VMField
+from ..common.radiance.volume import render_image
 from .losses import fba_consistency_loss, induced_flow_loss, photometric_loss
-from .trainer import DepthAlignment, FieldTrainer, FrameStore, PoseSet, TrainSpec
+from .trainer import DepthAlignment, FieldTrainer, FieldTrainingConfig, FrameStore, PoseSet
+
+if TYPE_CHECKING:
+    from .run import FitConfig  # run imports this module; the type is only named here
 
 log = logging.getLogger("dpsr")
 
@@ -44,7 +49,7 @@ TRIM_EVERY = 25
 
 
 @dataclass
-class IncrementalSpec:
+class IncrementalConfig:
     """Schedule and losses of the incremental loop.
 
     Attributes:
@@ -98,43 +103,52 @@ class ClosedField:
     log: dict[str, list[float]]
 
 
-class IncrementalFit:
-    """Runs the loop over frames ``0..N-1``; the caller supplies frames and persists closed fields.
+@dataclass
+class LoopInputs:
+    """What the loop reads of the frames, and what the track and the prior give it.
 
-    Args:
+    Attributes:
+        n_frames, width, height, K: the frames' count, working size and intrinsics.
         read_frame: ``index -> uint8 RGB [H, W, 3]``; frames are read when they enter a window.
         prior, confidence: ``index -> [H, W]`` arrays, or None without a depth prior.
         track_relative: the tracker's relative motions ``T_{k-1 -> k}`` (camera k-1 to camera k, world units).
         alignment: per-frame prior alignment, seeded from the track's depth scale.
         test: held-out frames.
+        scene_depth: the scene's median depth (track units), which sizes each field.
     """
 
-    def __init__(
-        self,
-        n_frames: int,
-        width: int,
-        height: int,
-        K: Intrinsics,
-        read_frame,
-        prior,
-        confidence,
-        track_relative: np.ndarray,
-        alignment: DepthAlignment,
-        test: np.ndarray,
-        scene_depth: float,
-        spec: IncrementalSpec,
-        train: TrainSpec,
-        sampling: SamplingSpec,
-        field_spec: FieldSpec,
-        device: str,
-        seed: int,
-    ) -> None:
+    n_frames: int
+    width: int
+    height: int
+    K: Intrinsics
+    read_frame: Callable[[int], np.ndarray]
+    prior: Callable[[int], np.ndarray] | None
+    confidence: Callable[[int], np.ndarray] | None
+    track_relative: np.ndarray
+    alignment: DepthAlignment
+    test: np.ndarray
+    scene_depth: float
+
+
+class IncrementalFit:
+    """Runs the loop over frames ``0..N-1``; the caller supplies frames and persists closed fields.
+
+    ``config`` is the fit's: its ``incremental``, ``train``, ``sampling`` and ``field`` parts and ``seed`` are used.
+    """
+
+    def __init__(self, inputs: LoopInputs, config: FitConfig, device: str) -> None:
+        n_frames, width, height, K = inputs.n_frames, inputs.width, inputs.height, inputs.K
         self.n, self.width, self.height, self.K = n_frames, width, height, K
-        self.read_frame, self.prior, self.confidence = read_frame, prior, confidence
-        self.relative = track_relative
-        self.alignment, self.test, self.scene_depth = alignment, test, scene_depth
-        self.spec, self.train, self.sampling, self.field_spec = spec, train, sampling, field_spec
-        self.device, self.seed = device, seed
+        self.read_frame, self.prior, self.confidence = inputs.read_frame, inputs.prior, inputs.confidence
+        self.relative = inputs.track_relative
+        self.alignment, self.test, self.scene_depth = inputs.alignment, inputs.test, inputs.scene_depth
+        self.spec, self.train, self.sampling, self.field_spec = (
+            config.incremental,
+            config.train,
+            config.sampling,
+            config.field,
+        )
+        self.device, self.seed = device, config.seed
         self.poses = PoseSet(np.repeat(np.eye(4)[None], n_frames, 0)).to(device)
         self.frozen = np.zeros(n_frames, bool)
         self.posed = np.zeros(n_frames, bool)
@@ -271,7 +285,7 @@ class IncrementalFit:
             self.device
         )
         life = self.spec.init_iters + self.spec.iters_per_frame * self.spec.max_window + self.spec.refine_iters
-        train = TrainSpec(**{**self.train.__dict__, "iters": life})
+        train = FieldTrainingConfig(**{**self.train.__dict__, "iters": life})
         return FieldTrainer(field, self.poses, self.K.as_array(), self.store, self.alignment, train, self.sampling, rng)
 
     def _steps(self, trainer: FieldTrainer, window: list[int], count: int, recent: list[int]) -> None:

@@ -29,12 +29,12 @@ from ..common.device import resolve_device, seed_everything, trim_memory
 from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
 from ..common.geometry import Intrinsics, invert_pose
-from ..common.radiance.field import FieldSpec, VMField
-from ..common.radiance.volume import SamplingSpec, render_image
-from .incremental import ClosedField, IncrementalFit, IncrementalSpec
+from ..common.radiance.field import FieldConfig, VMField
+from ..common.radiance.volume import SamplingConfig, render_image
+from .incremental import ClosedField, IncrementalConfig, IncrementalFit, LoopInputs
 from .losses import psnr_from_mse
 from .scale import prior_scales
-from .trainer import DepthAlignment, FieldTrainer, FrameStore, PoseSet, TrainSpec
+from .trainer import DepthAlignment, FieldTrainer, FieldTrainingConfig, FrameStore, PoseSet
 
 log = logging.getLogger("dpsr")
 
@@ -60,10 +60,10 @@ class FitConfig:
     """
 
     frames: FrameOptions = field(default_factory=FrameOptions)
-    train: TrainSpec = field(default_factory=TrainSpec)
-    sampling: SamplingSpec = field(default_factory=SamplingSpec)
-    incremental: IncrementalSpec = field(default_factory=IncrementalSpec)
-    field: FieldSpec = field(default_factory=FieldSpec)  # last: the name shadows dataclasses.field below it
+    train: FieldTrainingConfig = field(default_factory=FieldTrainingConfig)
+    sampling: SamplingConfig = field(default_factory=SamplingConfig)
+    incremental: IncrementalConfig = field(default_factory=IncrementalConfig)
+    field: FieldConfig = field(default_factory=FieldConfig)  # last: the name shadows dataclasses.field below it
     holdout: int = 10
     radius: float = 0.0
     device: str = "auto"
@@ -126,14 +126,7 @@ def _run(
 ) -> Path:
     if track is not None:
         return _run_incremental(config, Path(frames_path), Path(out), Path(track), depth, resume)
-    _check(config)
-    device = resolve_device(config.device)
-    frames = config.frames.load(frames_path)
-    inputs = _read_inputs(frames, Path(frames_path), poses, depth)
-    test = test_split(len(frames), config.holdout)
-    if test.all():
-        raise DpsrInputError(f"--holdout {config.holdout} leaves no training frame among {len(frames)}")
-    rng = seed_everything(config.seed)
+    device, frames, inputs, test, rng = _prepare(config, Path(frames_path), poses, depth)
     start = time.perf_counter()
 
     store = FrameStore(frames.width, frames.height, device)
@@ -144,8 +137,7 @@ def _run(
             None if inputs.prior is None else inputs.prior[i],
             None if inputs.confidence is None else inputs.confidence[i],
         )
-    # Network priors are affine-invariant (unknown shift); the geometric prior's inverse depth is not.
-    alignment = DepthAlignment(len(frames), shift=inputs.prior_model != "geometric")
+    alignment = _alignment(inputs)
     centre, radius, scene_depth = _field_frame(config, inputs, store, alignment)
     log.info(
         "field centre %s, radius %.3g (scene depth %.3g, in the poses' units)",
@@ -320,7 +312,7 @@ def _field_frame(
 
 
 def _test_psnr(
-    vm: VMField, poses: PoseSet, K: Intrinsics, store: FrameStore, ids: list[int], sampling: SamplingSpec
+    vm: VMField, poses: PoseSet, K: Intrinsics, store: FrameStore, ids: list[int], sampling: SamplingConfig
 ) -> list[float]:
     """PSNR of each held-out frame, rendered at the store's resolution."""
     psnrs = []
@@ -345,24 +337,38 @@ def _read_track(frames: FrameSet, track: Path, c2w: np.ndarray) -> tuple[np.ndar
     return relative, scale, method
 
 
-def _run_incremental(
-    config: FitConfig, frames_path: Path, out: Path, track: Path, depth: Path | None, resume: bool
-) -> Path:
+def _prepare(
+    config: FitConfig, frames_path: Path, poses: Path | str, depth: Path | None
+) -> tuple[str, FrameSet, Inputs, np.ndarray, np.random.Generator]:
+    """What both fits start with: the checked config, the device, frames and inputs, the held-out split, a seeded
+    generator (``poses`` is the fixed poses, or the track whose poses start the incremental fit)."""
     _check(config)
     device = resolve_device(config.device)
     frames = config.frames.load(frames_path)
-    inputs = _read_inputs(frames, frames_path, track, depth)
+    inputs = _read_inputs(frames, frames_path, poses, depth)
+    test = test_split(len(frames), config.holdout)
+    if test.all():
+        raise DpsrInputError(f"--holdout {config.holdout} leaves no training frame among {len(frames)}")
+    return device, frames, inputs, test, seed_everything(config.seed)
+
+
+def _alignment(inputs: Inputs) -> DepthAlignment:
+    # Network priors are affine-invariant (unknown shift); the geometric prior's inverse depth is not.
+    return DepthAlignment(len(inputs.frames), shift=inputs.prior_model != "geometric")
+
+
+def _run_incremental(
+    config: FitConfig, frames_path: Path, out: Path, track: Path, depth: Path | None, resume: bool
+) -> Path:
+    device, frames, inputs, test, _ = _prepare(config, frames_path, track, depth)
     relative, depth_scale, method = _read_track(frames, track, inputs.c2w)
     track_c2w, K = inputs.c2w, inputs.intrinsics
     n = len(frames)
-    test = test_split(n, config.holdout)
-    seed_everything(config.seed)
-    alignment = DepthAlignment(n, shift=inputs.prior_model != "geometric")
+    alignment = _alignment(inputs)
     scene_depth = _seed_alignment(inputs, track_c2w, depth_scale, alignment)
     log.info("incremental fit of %d frames from the %s track; scene depth %.3g (track units)", n, method, scene_depth)
-    spec = config.incremental
     prior, conf = inputs.prior, inputs.confidence
-    loop = IncrementalFit(
+    loop_inputs = LoopInputs(
         n,
         frames.width,
         frames.height,
@@ -374,13 +380,8 @@ def _run_incremental(
         alignment,
         test,
         scene_depth,
-        spec,
-        config.train,
-        config.sampling,
-        config.field,
-        device,
-        config.seed,
     )
+    loop = IncrementalFit(loop_inputs, config, device)
     tmp = out.with_name(out.name + ".tmp")
     if not resume:
         tmp.unlink(missing_ok=True)
@@ -511,7 +512,7 @@ def _restore(f, loop: IncrementalFit) -> tuple[int, list[int]]:
 
 
 def _incremental_test_psnr(
-    f, loop: IncrementalFit, frames: FrameSet, test: np.ndarray, sampling: SamplingSpec
+    f, loop: IncrementalFit, frames: FrameSet, test: np.ndarray, sampling: SamplingConfig
 ) -> list[float]:
     """PSNR of each held-out frame (in frame order) rendered by the first field that covers it: the one its
     pose was fitted to, as ``dpsr render`` picks it."""

@@ -17,12 +17,12 @@ from ..common.geometry import orthonormalize
 from ..common.lie_torch import se3_exp
 from ..common.radiance.field import VMField, resolution_schedule
 from ..common.radiance.rays import camera_rays
-from ..common.radiance.volume import SamplingSpec, render_rays
+from ..common.radiance.volume import SamplingConfig, render_rays
 from .losses import normalised_depth_loss, photometric_loss, psnr_from_mse
 
 
 @dataclass
-class TrainSpec:
+class FieldTrainingConfig:
     """Optimisation schedule of one field.
 
     Attributes:
@@ -223,8 +223,8 @@ class FieldTrainer:
         intrinsics: np.ndarray,
         store: FrameStore,
         alignment: DepthAlignment,
-        spec: TrainSpec,
-        sampling: SamplingSpec,
+        spec: FieldTrainingConfig,
+        sampling: SamplingConfig,
         generator: np.random.Generator,
         use_depth_guide: bool = True,
     ) -> None:

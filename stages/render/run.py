@@ -30,7 +30,7 @@ from ..common.device import resolve_device
 from ..common.errors import DpsrInputError
 from ..common.geometry import Intrinsics, orthonormalize
 from ..common.radiance.field import VMField
-from ..common.radiance.volume import SamplingSpec, render_image
+from ..common.radiance.volume import SamplingConfig, render_image
 
 log = logging.getLogger("dpsr")
 
@@ -76,7 +76,7 @@ class Scene:
     """What rendering needs from a fit artifact."""
 
     fields: list[VMField]
-    sampling: SamplingSpec
+    sampling: SamplingConfig
     intrinsics: Intrinsics
     width: int
     height: int
@@ -105,7 +105,7 @@ def read_scene(path: Path, device: str = "cpu") -> Scene:
         ranges = np.array([f["fields"][key].attrs["frame_range"] for key in sorted(f["fields"])], np.int64).reshape(
             -1, 2
         )
-        sampling = SamplingSpec(**json.loads(f.attrs["config"])["sampling"])
+        sampling = SamplingConfig(**json.loads(f.attrs["config"])["sampling"])
         K = Intrinsics(*read_array(f, "fit/intrinsics").tolist())
         width, height = int(f["frames/intrinsics"].attrs["width"]), int(f["frames/intrinsics"].attrs["height"])
         c2w = read_array(f, "poses/c2w")

@@ -11,12 +11,13 @@ from typer.testing import CliRunner
 from dpsr_cli.main import app
 from stages.common.camera import backproject, project
 from stages.common.geometry import Intrinsics, se3_exp
-from stages.common.radiance.field import FieldSpec
-from stages.common.radiance.volume import SamplingSpec
+from stages.common.radiance.field import FieldConfig
+from stages.common.radiance.volume import SamplingConfig
 from stages.fit import incremental as incremental_module
-from stages.fit.incremental import IncrementalFit, IncrementalSpec
+from stages.fit.incremental import IncrementalConfig, IncrementalFit, LoopInputs
 from stages.fit.losses import fba_consistency_loss, induced_flow_loss
-from stages.fit.trainer import DepthAlignment, TrainSpec
+from stages.fit.run import FitConfig
+from stages.fit.trainer import DepthAlignment, FieldTrainingConfig
 from stages.synth.run import SynthConfig
 from stages.synth.run import run as synth
 
@@ -58,7 +59,7 @@ def test_bound_test_opens_fields_with_overlapping_windows_and_releases_frames():
     n, w, h = 20, 24, 18
     rng = np.random.default_rng(0)
     images = rng.integers(0, 255, (n, h, w, 3), dtype=np.uint8)
-    spec = IncrementalSpec(
+    spec = IncrementalConfig(
         init_frames=3,
         init_iters=1,
         iters_per_frame=1,
@@ -69,7 +70,7 @@ def test_bound_test_opens_fields_with_overlapping_windows_and_releases_frames():
         test_pose_iters=0,
         flow_pixels=32,
     )
-    loop = IncrementalFit(
+    inputs = LoopInputs(
         n,
         w,
         h,
@@ -81,13 +82,15 @@ def test_bound_test_opens_fields_with_overlapping_windows_and_releases_frames():
         DepthAlignment(n, shift=False),
         np.zeros(n, bool),
         1.0,
-        spec,
-        TrainSpec(rays=64, frames_per_batch=2, final_res=16, upsample_at=(), occupancy_at=()),
-        SamplingSpec(strat=8, surface=0, bf16=False),
-        FieldSpec(density_rank=2, app_rank=2, hidden=8),
-        "cpu",
-        0,
     )
+    config = FitConfig(
+        incremental=spec,
+        train=FieldTrainingConfig(rays=64, frames_per_batch=2, final_res=16, upsample_at=(), occupancy_at=()),
+        sampling=SamplingConfig(strat=8, surface=0, bf16=False),
+        field=FieldConfig(density_rank=2, app_rank=2, hidden=8),
+        seed=0,
+    )
+    loop = IncrementalFit(inputs, config, "cpu")
     closed, held = [], []
     loop.run(on_close=lambda c, lp, tr: (closed.append(c), held.append(list(lp.store.indices))))
     assert len(closed) >= 3

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from stages.common.radiance.field import (
-    FieldSpec,
+    FieldConfig,
     VMField,
     contract,
     dense_volume,
@@ -15,12 +15,12 @@ from stages.common.radiance.field import (
     vm_features_separate,
 )
 from stages.common.radiance.rays import camera_rays, stratified_samples, surface_samples, unit_box_exit
-from stages.common.radiance.volume import SamplingSpec, composite, render_rays
+from stages.common.radiance.volume import SamplingConfig, composite, render_rays
 
 
 def _field(resolution=9, seed=0):
     return VMField(
-        FieldSpec(density_rank=3, app_rank=4, hidden=16),
+        FieldConfig(density_rank=3, app_rank=4, hidden=16),
         resolution,
         np.zeros(3),
         1.0,
@@ -110,7 +110,7 @@ def test_a_surface_placed_in_the_factors_renders_at_its_depth():
         z = torch.linspace(-1, 1, 33)
         field.density_lines[0, 0, :, 0] = 30.0 * torch.exp(-(((z - 0.25) / 0.03) ** 2))
     o, d = torch.zeros(4, 3), torch.tensor([[0.0, 0.0, 1.0]]).repeat(4, 1)
-    out = render_rays(field, o, d, SamplingSpec(strat=256, surface=0, bf16=False))
+    out = render_rays(field, o, d, SamplingConfig(strat=256, surface=0, bf16=False))
     # The slab is one voxel (0.125 field units) either side of z = 0.5; the ray stops in its front half.
     assert ((out["depth"] > 0.375) & (out["depth"] < 0.51)).all()
     assert (out["acc"] > 0.99).all()

@@ -33,7 +33,7 @@ def contract(x: torch.Tensor) -> torch.Tensor:
 
 
 @dataclass
-class FieldSpec:
+class FieldConfig:
     """Shape of a field; stored with it so a reader can rebuild it.
 
     Attributes:
@@ -119,7 +119,7 @@ def _init_factors(
 class Shader(nn.Module):
     """TensoRF's feature shader: basis features, their encoding and the view direction's, through an MLP."""
 
-    def __init__(self, spec: FieldSpec) -> None:
+    def __init__(self, spec: FieldConfig) -> None:
         super().__init__()
         self.spec = spec
         width = spec.app_dim * (1 + 2 * spec.feature_pe) + 3 * (1 + 2 * spec.view_pe)
@@ -161,7 +161,7 @@ class VMField(nn.Module):
 
     def __init__(
         self,
-        spec: FieldSpec,
+        spec: FieldConfig,
         resolution: int,
         centre: np.ndarray,
         radius: float,
@@ -282,7 +282,7 @@ class VMField(nn.Module):
         """Rebuild a field written by :meth:`write`."""
         import json
 
-        spec = FieldSpec(**json.loads(group.attrs["spec"]))
+        spec = FieldConfig(**json.loads(group.attrs["spec"]))
         field = cls(
             spec, int(group.attrs["resolution"]), np.asarray(group.attrs["centre"]), float(group.attrs["radius"])
         )

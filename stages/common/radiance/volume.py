@@ -16,7 +16,7 @@ from .rays import camera_rays, pixel_grid, stratified_samples, surface_samples, 
 
 
 @dataclass
-class SamplingSpec:
+class SamplingConfig:
     """How rays are sampled and shaded.
 
     Attributes:
@@ -68,7 +68,7 @@ def render_rays(
     field: VMField,
     origins: torch.Tensor,
     dirs: torch.Tensor,
-    spec: SamplingSpec,
+    spec: SamplingConfig,
     guide: torch.Tensor | None = None,
     training: bool = False,
 ) -> dict[str, torch.Tensor]:
@@ -131,7 +131,12 @@ def _density(field: VMField, coords: torch.Tensor, shape: torch.Size) -> torch.T
 
 
 def _shade(
-    field: VMField, o_f: torch.Tensor, d_f: torch.Tensor, t: torch.Tensor, step_scale: torch.Tensor, spec: SamplingSpec
+    field: VMField,
+    o_f: torch.Tensor,
+    d_f: torch.Tensor,
+    t: torch.Tensor,
+    step_scale: torch.Tensor,
+    spec: SamplingConfig,
 ) -> dict[str, torch.Tensor]:
     batch, samples = t.shape
     coords = _coords(field, o_f, d_f, t)
@@ -154,7 +159,7 @@ def render_image(
     c2w: torch.Tensor,
     width: int,
     height: int,
-    spec: SamplingSpec,
+    spec: SamplingConfig,
     chunk: int = 4096,
 ) -> dict[str, torch.Tensor]:
     """Render a whole ``height x width`` view of camera ``c2w [4, 4]``: ``rgb [H, W, 3]``, ``depth``, ``acc [H, W]``."""
