@@ -44,7 +44,7 @@ def project(points: Any, K: Any) -> tuple[Any, Any]:
     fx, fy, cx, cy = _focal_and_centre(K)
     z = points[..., 2]
     safe = _at_least(z, MIN_DEPTH)
-    return _stack([points[..., 0] / safe * fx + cx, points[..., 1] / safe * fy + cy], points), z
+    return _stack([fx * points[..., 0] / safe + cx, fy * points[..., 1] / safe + cy], points), z
 
 
 def in_front(z: Any) -> Any:

@@ -106,6 +106,25 @@ class TrackResult:
     keyframe: np.ndarray
     state: np.ndarray  # [N] uint8: TRACKED, ROTATION_ONLY or LOST (see FRAME_STATES)
 
+    @classmethod
+    def start(cls, n: int, depth_scale: np.ndarray) -> TrackResult:
+        """The result before tracking: identity poses, every frame tracked; ``depth_scale`` is filled in place."""
+        eye = np.tile(np.eye(4), (n, 1, 1))
+        return cls(
+            c2w=eye,
+            relative=eye.copy(),
+            converged=np.ones(n, bool),
+            cost=np.zeros(n),
+            iterations=np.zeros(n, np.int64),
+            inlier_ratio=np.ones(n),
+            depth_scale=depth_scale,
+            depth_exponent=np.ones(n),
+            prior_slope=np.ones(n),
+            prior_carried=np.zeros(n, bool),
+            keyframe=np.zeros(n, bool),
+            state=np.full(n, TRACKED, np.uint8),
+        )
+
 
 def _as_pose(T: torch.Tensor) -> np.ndarray:
     """A float32 solver pose as a rigid float64 transform."""
@@ -173,22 +192,13 @@ def _robust_slope(x: np.ndarray, y: np.ndarray) -> float:
     return float(_huber_lstsq(A, y, np.linalg.lstsq(A, y, rcond=None)[0])[0])
 
 
-class Tracker:
-    """Tracks a frame set given per-frame relative inverse-depth priors and a feature extractor."""
+class FeatureCache:
+    """Each frame's image, feature levels and prepared maps, extracted once, the next frame's in a worker thread."""
 
-    def __init__(self, frames: FrameSet, inv_prior: np.ndarray, confidence: np.ndarray, features, config: FBAConfig):
-        self.frames, self.prior, self.conf = frames, inv_prior, confidence
-        self.features, self.config = features, config
-        self.K = torch.tensor(frames.intrinsics.as_array(), dtype=torch.float32)
-        self.size = (frames.width, frames.height)
+    def __init__(self, frames: FrameSet, features) -> None:
+        self.frames, self.features = frames, features
         self._extracted: dict[int, tuple[np.ndarray, list[Level], list[Prepared]]] = {}  # image, levels, maps
         self._ahead: dict[int, Future] = {}  # frames whose features a worker thread is extracting
-        self._uv = pixel_centres(frames.width, frames.height)
-        self.exponent = 1.0  # applied to every prior; calibrated by the windowed adjustment
-        self._exponent_estimates: list[float] = []
-        self._scale = np.tile([1.0, 0.0], (len(frames), 1))  # alpha, beta of each frame's prior
-        self._matcher = OrbMatcher()
-        self._keypoints: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
 
     def _extract(self, k: int) -> tuple[np.ndarray, list[Level], list[Prepared]]:
         """Frame k's image, feature levels and prepared maps (pure: safe in the worker thread)."""
@@ -197,27 +207,46 @@ class Tracker:
             levels = self.features(torch.from_numpy(image).permute(2, 0, 1)[None])
             return image, levels, prepare(levels)
 
-    def _get(self, k: int) -> tuple[np.ndarray, list[Level], list[Prepared]]:
+    def get(self, k: int) -> tuple[np.ndarray, list[Level], list[Prepared]]:
         if k not in self._extracted:
             future = self._ahead.pop(k, None)
             self._extracted[k] = future.result() if future is not None else self._extract(k)
         return self._extracted[k]
 
-    def _extract_ahead(self, pool: ThreadPoolExecutor, k: int) -> None:
+    def prefetch(self, pool: ThreadPoolExecutor, k: int) -> None:
+        """Start extracting frame k in ``pool`` (nothing past the last frame, nor twice)."""
         if k < len(self.frames) and k not in self._extracted and k not in self._ahead:
             self._ahead[k] = pool.submit(self._extract, k)
 
+    def forget(self, keep: set[int]) -> None:
+        """Drop every extracted frame but ``keep`` (anchors keep their own samples)."""
+        self._extracted = {k: v for k, v in self._extracted.items() if k in keep}
+
+
+class Tracker:
+    """Tracks a frame set given per-frame relative inverse-depth priors and a feature extractor."""
+
+    def __init__(self, frames: FrameSet, inv_prior: np.ndarray, confidence: np.ndarray, features, config: FBAConfig):
+        self.frames, self.prior, self.conf = frames, inv_prior, confidence
+        self.features, self.config = features, config
+        self.K = torch.tensor(frames.intrinsics.as_array(), dtype=torch.float32)
+        self.size = (frames.width, frames.height)
+        self._features = FeatureCache(frames, features)
+        self._uv = pixel_centres(frames.width, frames.height)
+        self.exponent = 1.0  # applied to every prior; calibrated by the windowed adjustment
+        self._exponent_estimates: list[float] = []
+        self._scale = np.tile([1.0, 0.0], (len(frames), 1))  # alpha, beta of each frame's prior
+        self._matcher = OrbMatcher()
+        self._keypoints: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
+
     def image(self, k: int) -> np.ndarray:
-        return self._get(k)[0]
+        return self._features.get(k)[0]
 
     def levels(self, k: int) -> list[Level]:
-        return self._get(k)[1]
+        return self._features.get(k)[1]
 
     def prepared(self, k: int) -> list[Prepared]:
-        return self._get(k)[2]
-
-    def _forget(self, keep: set[int]) -> None:
-        self._extracted = {k: v for k, v in self._extracted.items() if k in keep}
+        return self._features.get(k)[2]
 
     def shaped_prior(self, k: int) -> np.ndarray:
         """Frame k's prior raised to the current exponent (a median of 1 stays 1)."""
@@ -425,102 +454,94 @@ class Tracker:
 
     def _run(self, pool: ThreadPoolExecutor) -> TrackResult:
         n, cfg = len(self.frames), self.config
-        c2w = np.tile(np.eye(4), (n, 1, 1))
-        relative = np.tile(np.eye(4), (n, 1, 1))
-        converged = np.ones(n, bool)
-        state = np.full(n, TRACKED, np.uint8)
-        cost, iters, inliers = np.zeros(n), np.zeros(n, np.int64), np.ones(n)
-        scale = self._scale
-        exponent = np.ones(n)
-        slope, carried = np.ones(n), np.zeros(n, bool)
-        keyframe = np.zeros(n, bool)
-        self._extract_ahead(pool, 1)
-        prev = self.anchor_or_bearings(0, scale[0], 1.0)
+        r = TrackResult.start(n, self._scale)
+        self._features.prefetch(pool, 1)
+        prev = self.anchor_or_bearings(0, r.depth_scale[0], 1.0)
         keys: list[_Anchor] = [prev] if prev is not None and prev.has_depth else []
-        keyframe[0] = bool(keys)
-        state[0] = LOST if prev is None else TRACKED  # frame 0 defines the world frame
+        r.keyframe[0] = bool(keys)
+        r.state[0] = LOST if prev is None else TRACKED  # frame 0 defines the world frame
         steps: list[tuple[float, float]] = []  # recent good motions: translation, rotation (degrees)
         window: list[tuple[_Anchor, WindowFrame]] = []
         if keys and cfg.window.keyframes:
-            window = self._adjust(window, prev, 0, c2w)
+            window = self._adjust(window, prev, 0, r.c2w)
         lm = cfg.lm
         fine_only = replace(lm, iterations=(0,) + tuple(lm.iterations[1:]))
         median_depth = prev.median_depth if keys else 1.0  # the map's, in scene units
         for b in progress.track(range(1, n), "tracking (FBA)", total=n - 1):
             a = b - 1
-            self._extract_ahead(pool, b + 1)
-            velocity = relative[a]
-            guess = velocity if state[a] == TRACKED else _decayed(velocity)
+            self._features.prefetch(pool, b + 1)
+            velocity = r.relative[a]
+            guess = velocity if r.state[a] == TRACKED else _decayed(velocity)
             located = None  # (depth anchor, its pose to b) when b was tracked with depth
             best = None
             if prev is not None:
                 # Constant acceleration: the velocity changed once more by its last change (two good pairs needed).
                 accelerated = (
-                    velocity @ velocity @ invert_pose(relative[a - 1])
-                    if a >= 2 and state[a] == state[a - 1] == TRACKED
+                    velocity @ velocity @ invert_pose(r.relative[a - 1])
+                    if a >= 2 and r.state[a] == r.state[a - 1] == TRACKED
                     else None
                 )
                 best = self._solve_pair(prev, b, guess, lm, fine_only, accelerated)
                 T_ab = _as_pose(best.T)
                 ok = self._good(best) and not motion_jumps(T_ab, steps, median_depth, cfg, not prev.has_depth)
                 if ok and prev.has_depth:
-                    T_ab = self._refine_on_map(prev, keys, c2w, b, T_ab, best, steps, fine_only)
+                    T_ab = self._refine_on_map(prev, keys, r.c2w, b, T_ab, best, steps, fine_only)
                     located = (prev, T_ab)
                 elif ok:
                     # Only the rotation is known: the translation keeps the motion model's, fading.
                     T_ab[:3, 3] = guess[:3, 3]
-                    located = self._locate_on_keyframe(keys, c2w, a, b, T_ab, steps, median_depth, fine_only)
+                    located = self._locate_on_keyframe(keys, r.c2w, a, b, T_ab, steps, median_depth, fine_only)
             if located is None and (best is None or not ok):
-                located = self._relocalise(keys, c2w, a, b, guess, lm)
+                located = self._relocalise(keys, r.c2w, a, b, guess, lm)
                 ok = located is not None
                 T_ab = guess
             if located is not None:
                 key, T_kb = located
-                c2w[b] = orthonormalize(c2w[key.index] @ invert_pose(T_kb))
-                state[b] = TRACKED
+                r.c2w[b] = orthonormalize(r.c2w[key.index] @ invert_pose(T_kb))
+                r.state[b] = TRACKED
             else:
-                c2w[b] = orthonormalize(c2w[a] @ invert_pose(T_ab))
-                state[b] = ROTATION_ONLY if ok else LOST
-            relative[b] = orthonormalize(invert_pose(c2w[b]) @ c2w[a])
-            converged[b] = state[b] != LOST
+                r.c2w[b] = orthonormalize(r.c2w[a] @ invert_pose(T_ab))
+                r.state[b] = ROTATION_ONLY if ok else LOST
+            r.relative[b] = orthonormalize(invert_pose(r.c2w[b]) @ r.c2w[a])
+            r.converged[b] = r.state[b] != LOST
             if best is not None:
-                cost[b], iters[b], inliers[b] = best.cost, best.iterations, best.inlier_ratio
-            if state[b] == TRACKED and prev is not None and prev.has_depth:
-                steps.append(motion(relative[b]))
+                r.cost[b], r.iterations[b], r.inlier_ratio[b] = best.cost, best.iterations, best.inlier_ratio
+            if r.state[b] == TRACKED and prev is not None and prev.has_depth:
+                steps.append(motion(r.relative[b]))
             # b's prior to the map's scale, from the depth anchor that located b, else from the last keyframe.
             if located is not None and located[0] is prev:
-                reference = (prev, relative[b])
+                reference = (prev, r.relative[b])
             elif located is not None or not keys:
                 reference = located
             else:
-                reference = (keys[-1], invert_pose(c2w[b]) @ c2w[keys[-1].index])
+                reference = (keys[-1], invert_pose(r.c2w[b]) @ r.c2w[keys[-1].index])
             if reference is not None:
-                (scale[b], slope[b]) = self._fit_scale(reference[0], reference[1], b, scale[a])
+                (r.depth_scale[b], r.prior_slope[b]) = self._fit_scale(reference[0], reference[1], b, r.depth_scale[a])
             else:
-                scale[b] = scale[a]
-            exponent[b] = self.exponent
-            gated = state[b] == TRACKED and located[0] is prev and cfg.shape_gate and slope[b] < cfg.shape_gate
-            moved_on = self._carried(prev, relative[b], b) if gated else None
-            carried[b] = moved_on is not None
-            prev = moved_on if moved_on is not None else self.anchor_or_bearings(b, scale[b], median_depth)
+                r.depth_scale[b] = r.depth_scale[a]
+            r.depth_exponent[b] = self.exponent
+            gated = (
+                r.state[b] == TRACKED and located[0] is prev and cfg.shape_gate and r.prior_slope[b] < cfg.shape_gate
+            )
+            moved_on = self._carried(prev, r.relative[b], b) if gated else None
+            r.prior_carried[b] = moved_on is not None
+            prev = moved_on if moved_on is not None else self.anchor_or_bearings(b, r.depth_scale[b], median_depth)
             if (
                 prev is not None
                 and prev.has_depth
-                and state[b] == TRACKED
-                and (not keys or self._new_keyframe(keys[-1], c2w[keys[-1].index], c2w[b]))
+                and r.state[b] == TRACKED
+                and (not keys or self._new_keyframe(keys[-1], r.c2w[keys[-1].index], r.c2w[b]))
             ):
                 keys.append(prev)
-                keyframe[b] = True
+                r.keyframe[b] = True
                 median_depth = prev.median_depth
                 keys = keys[-max(cfg.map_keyframes, 1, RELOCALISE_KEYFRAMES) :]
                 if cfg.window.keyframes:
-                    window = self._adjust(window, prev, b, c2w)
+                    window = self._adjust(window, prev, b, r.c2w)
                     first = max(window[0][1].index, 1)  # frames before the window did not move
-                    relative[first : b + 1] = np.linalg.inv(c2w[first : b + 1]) @ c2w[first - 1 : b]
-            self._forget({b})  # anchors keep their own samples; only b's maps are needed next
-        return TrackResult(
-            c2w, relative, converged, cost, iters, inliers, scale, exponent, slope, carried, keyframe, state
-        )
+                    r.relative[first : b + 1] = np.linalg.inv(r.c2w[first : b + 1]) @ r.c2w[first - 1 : b]
+            self._features.forget({b})  # anchors keep their own samples; only b's maps are needed next
+        return r
 
     def _refine_on_map(
         self,
