@@ -48,6 +48,7 @@ bench: install
 	$(BIN)/python benchmarks/track.py
 	$(BIN)/python benchmarks/track_prior_errors.py
 	$(BIN)/python benchmarks/fit.py
+	$(BIN)/python benchmarks/fit_poses.py
 	$(BIN)/python benchmarks/ablation.py --preset fast
 
 # The ablation at the CPU default schedule: hours on 2 cores.
