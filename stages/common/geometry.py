@@ -85,24 +85,23 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     R = np.asarray(R, dtype=np.float64)
     batch = R.shape[:-2]
     R = R.reshape(-1, 3, 3)
+    cos = np.clip((R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1) / 2, -1.0, 1.0)
+    theta = np.arccos(cos)
+    vee = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1)
+    small, near_pi = theta < 1e-4, np.pi - theta < 1e-3
+    general = ~small & ~near_pi
     out = np.empty((R.shape[0], 3))
-    for i, Ri in enumerate(R):
-        cos = np.clip((np.trace(Ri) - 1) / 2, -1.0, 1.0)
-        theta = np.arccos(cos)
-        vee = np.array([Ri[2, 1] - Ri[1, 2], Ri[0, 2] - Ri[2, 0], Ri[1, 0] - Ri[0, 1]])
-        if theta < 1e-4:
-            out[i] = 0.5 * (1 + theta**2 / 6) * vee
-        elif np.pi - theta < 1e-3:
-            # Near pi the antisymmetric part vanishes; read the axis off the symmetric part instead.
-            # Symmetric part: cos(theta) I + (1 - cos(theta)) a a^T.
-            B = ((Ri + Ri.T) / 2 - cos * np.eye(3)) / (1 - cos)
-            k = int(np.argmax(np.diag(B)))
-            axis = B[:, k] / np.sqrt(max(B[k, k], _SMALL_ANGLE))
-            if axis @ vee < 0:
-                axis = -axis
-            out[i] = theta * axis / np.linalg.norm(axis)
-        else:
-            out[i] = theta / (2 * np.sin(theta)) * vee
+    out[small] = (0.5 * (1 + theta[small] ** 2 / 6))[:, None] * vee[small]
+    out[general] = (theta[general] / (2 * np.sin(theta[general])))[:, None] * vee[general]
+    for i in np.nonzero(near_pi & ~small)[0]:
+        # Near pi the antisymmetric part vanishes; read the axis off the symmetric part instead.
+        # Symmetric part: cos(theta) I + (1 - cos(theta)) a a^T.
+        B = ((R[i] + R[i].T) / 2 - cos[i] * np.eye(3)) / (1 - cos[i])
+        k = int(np.argmax(np.diag(B)))
+        axis = B[:, k] / np.sqrt(max(B[k, k], _SMALL_ANGLE))
+        if axis @ vee[i] < 0:
+            axis = -axis
+        out[i] = theta[i] * axis / np.linalg.norm(axis)
     return out.reshape(*batch, 3)
 
 
@@ -192,23 +191,50 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     """Rotation matrices to unit quaternions ``(qx, qy, qz, qw)`` with ``qw >= 0``."""
     R = np.asarray(R, dtype=np.float64)
     batch = R.shape[:-2]
-    R = R.reshape(-1, 3, 3)
-    q = np.empty((R.shape[0], 4))
-    for i, m in enumerate(R):
-        tr = np.trace(m)
-        # Branch on the largest diagonal term so that the square root never sees a tiny number.
-        if tr > 0:
-            s = 2 * np.sqrt(tr + 1)
-            q[i] = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
-        elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-            s = 2 * np.sqrt(1 + m[0, 0] - m[1, 1] - m[2, 2])
-            q[i] = [s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s, (m[2, 1] - m[1, 2]) / s]
-        elif m[1, 1] > m[2, 2]:
-            s = 2 * np.sqrt(1 + m[1, 1] - m[0, 0] - m[2, 2])
-            q[i] = [(m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s, (m[0, 2] - m[2, 0]) / s]
-        else:
-            s = 2 * np.sqrt(1 + m[2, 2] - m[0, 0] - m[1, 1])
-            q[i] = [(m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4, (m[1, 0] - m[0, 1]) / s]
+    m = R.reshape(-1, 3, 3)
+    d0, d1, d2 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
+    tr = d0 + d1 + d2
+    # Branch on the largest diagonal term so that the square root never sees a tiny number.
+    cases = [
+        tr > 0,
+        (tr <= 0) & (d0 > d1) & (d0 > d2),
+        (tr <= 0) & ~((d0 > d1) & (d0 > d2)) & (d1 > d2),
+    ]
+    cases.append(~(cases[0] | cases[1] | cases[2]))
+    q = np.empty((m.shape[0], 4))
+    with np.errstate(invalid="ignore", divide="ignore"):  # each case is computed for every row, kept where it holds
+        s = 2 * np.sqrt(tr + 1)
+        q = np.where(
+            cases[0][:, None],
+            np.stack(
+                [(m[:, 2, 1] - m[:, 1, 2]) / s, (m[:, 0, 2] - m[:, 2, 0]) / s, (m[:, 1, 0] - m[:, 0, 1]) / s, s / 4], -1
+            ),
+            q,
+        )
+        s = 2 * np.sqrt(1 + d0 - d1 - d2)
+        q = np.where(
+            cases[1][:, None],
+            np.stack(
+                [s / 4, (m[:, 0, 1] + m[:, 1, 0]) / s, (m[:, 0, 2] + m[:, 2, 0]) / s, (m[:, 2, 1] - m[:, 1, 2]) / s], -1
+            ),
+            q,
+        )
+        s = 2 * np.sqrt(1 + d1 - d0 - d2)
+        q = np.where(
+            cases[2][:, None],
+            np.stack(
+                [(m[:, 0, 1] + m[:, 1, 0]) / s, s / 4, (m[:, 1, 2] + m[:, 2, 1]) / s, (m[:, 0, 2] - m[:, 2, 0]) / s], -1
+            ),
+            q,
+        )
+        s = 2 * np.sqrt(1 + d2 - d0 - d1)
+        q = np.where(
+            cases[3][:, None],
+            np.stack(
+                [(m[:, 0, 2] + m[:, 2, 0]) / s, (m[:, 1, 2] + m[:, 2, 1]) / s, s / 4, (m[:, 1, 0] - m[:, 0, 1]) / s], -1
+            ),
+            q,
+        )
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     q[q[:, 3] < 0] *= -1
     return q.reshape(*batch, 4)

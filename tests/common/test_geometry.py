@@ -151,3 +151,18 @@ def test_torch_se3_exp_of_one_twist_matches_the_batched_path_and_numpy(scale):
     t = torch.tensor(rng.normal(0, 1, 6) * scale, requires_grad=True)
     se3_exp_torch(t).sum().backward()
     assert torch.isfinite(t.grad).all()
+
+
+def test_so3_log_and_quaternions_of_a_batch_equal_those_of_each_matrix():
+    rng = np.random.default_rng(3)
+    axes = rng.normal(size=(40, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate(
+        [[0.0, 1e-7, 5e-5], rng.uniform(1e-3, 3.0, 31), np.pi - np.array([0, 1e-6, 1e-4, 5e-4, 2e-3, 1e-2])]
+    )
+    R = so3_exp(axes * angles[:, None])
+    batch_log, batch_quat = so3_log(R), rotmat_to_quat(R)
+    for k in range(len(R)):
+        assert np.array_equal(batch_log[k], so3_log(R[k])) and np.array_equal(batch_quat[k], rotmat_to_quat(R[k]))
+    assert np.allclose(so3_exp(batch_log), R, atol=1e-9)  # the log round-trips, near pi included
+    assert np.allclose(quat_to_rotmat(batch_quat), R, atol=1e-9)
