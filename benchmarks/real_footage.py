@@ -2,7 +2,8 @@
 
 Datasets: TUM fr1/rpy (the 300 shared frames: hand-held, turning about all axes, 30 Hz, JPEG with distortion),
 TUM fr2/desk (20 frames, slow translation), and synthetic ``dpsr synth --motion handheld`` (300 frames, 30 Hz,
-corridor) and ``--motion orbit`` (40 frames round an object, rooms), seeds ``--seeds``. No ground truth goes
+corridor) and ``--motion orbit`` (40 frames round an object, rooms), seeds ``--seeds``, and walks of 15 m in the
+other scenes (``rooms``, ``outdoor``) at 35, 50 and 70 degrees of horizontal field of view. No ground truth goes
 into the chain. Columns: ATE after Sim(3) alignment (m, % of the ground-truth path, and over the score of a
 trajectory collapsed to one point: the RMS distance of the true camera centres from their mean), RPE over
 consecutive frames (translation x100 in ground-truth units, rotation in degrees), the frame states (tracked /
@@ -26,6 +27,7 @@ import numpy as np
 from stages.common import progress
 from stages.common.artifacts import open_artifact
 from stages.common.datasets import load_ground_truth
+from stages.common.errors import DpsrInputError
 from stages.common.frames import FrameOptions
 from stages.depth.run import DepthConfig
 from stages.depth.run import run as depth
@@ -52,7 +54,9 @@ def depth_scores(frames_path: Path, artifact: Path) -> str:
     if not scored:
         return f"no ground-truth depth ({100 * confident:.0f} %)"
     names, priors, truths = zip(*scored)
-    prior = evaluate_depth("prior", list(names), [inverse_to_depth(x, t.shape) for x, t in zip(priors, truths)], list(truths), "median")
+    prior = evaluate_depth(
+        "prior", list(names), [inverse_to_depth(x, t.shape) for x, t in zip(priors, truths)], list(truths), "median"
+    )
     constant = evaluate_depth("constant", list(names), [np.ones_like(t) for t in truths], list(truths), "median")
     return f"{prior.mean('abs_rel'):.3f} / {constant.mean('abs_rel'):.3f} ({100 * confident:.0f} %)"
 
@@ -69,7 +73,9 @@ def rows(name: str, frames_path: Path, work: Path, options: FrameOptions, colmap
     scores = depth_scores(frames_path, prior)
     collapsed = collapsed_ate(load_ground_truth(frames_path).c2w)
     out = []
-    methods = [("FBA", TrackConfig(frames=options))] + ([("COLMAP", TrackConfig(method="colmap", frames=options))] if colmap else [])
+    methods = [("FBA", TrackConfig(frames=options))] + (
+        [("COLMAP", TrackConfig(method="colmap", frames=options))] if colmap else []
+    )
     for label, config in methods:
         artifact = work / f"{name}_{label}.h5"
         try:
@@ -87,14 +93,32 @@ def rows(name: str, frames_path: Path, work: Path, options: FrameOptions, colmap
                 registered = int(t.attrs["n_registered"])
                 states = f"{registered} / - / {n - registered}"
             fps = n / float(t.attrs["wall_s"])
-        report = evaluate(EvaluateConfig(), frames_path, work / f"{name}_{label}_report", poses=artifact)
+        try:
+            report = evaluate(EvaluateConfig(), frames_path, work / f"{name}_{label}_report", poses=artifact)
+        except DpsrInputError:
+            # Every centre at one point (a camera turning in place: rotation-only poses) has no Sim(3)
+            # alignment; the rotations are still scored, by RPE, which needs none.
+            report = evaluate(
+                EvaluateConfig(align="none"), frames_path, work / f"{name}_{label}_report", poses=artifact
+            )
+            r = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]
+            out.append(
+                f"| {name} | {label} | no ATE: all centres at one point | | | | {r['rpe_rot_deg']:.3f} | {states} | "
+                f"{fps:.1f} | {scores if label == 'FBA' else ''} | {depth_wall if label == 'FBA' else 0:.0f} |"
+            )
+            continue
         r = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]
         if r.get("ate") is None:
-            out.append(f"| {name} | {label} | no ATE: {r.get('note', 'too few registered frames')} | | | | | {states} | {fps:.1f} | | |")
+            out.append(
+                f"| {name} | {label} | no ATE: {r.get('note', 'too few registered frames')} | | | | | {states} | "
+                f"{fps:.1f} | | |"
+            )
             continue
-        out.append(f"| {name} | {label} | {r['ate']:.4f} | {r['ate_percent_of_path']:.2f} | {r['ate'] / collapsed:.2f} | "
-                   f"{r['rpe_trans_x100']:.3f} | {r['rpe_rot_deg']:.3f} | {states} | {fps:.1f} | "
-                   f"{scores if label == 'FBA' else ''} | {depth_wall if label == 'FBA' else 0:.0f} |")
+        out.append(
+            f"| {name} | {label} | {r['ate']:.4f} | {r['ate_percent_of_path']:.2f} | {r['ate'] / collapsed:.2f} | "
+            f"{r['rpe_trans_x100']:.3f} | {r['rpe_rot_deg']:.3f} | {states} | {fps:.1f} | "
+            f"{scores if label == 'FBA' else ''} | {depth_wall if label == 'FBA' else 0:.0f} |"
+        )
     return out
 
 
@@ -103,12 +127,22 @@ def main() -> None:
     parser.add_argument("--seeds", default="0,1,2", help="comma-separated seeds of the synthetic motions")
     parser.add_argument("--skip-colmap", action="store_true", help="FBA rows only")
     parser.add_argument("--only", default="", help="comma-separated dataset names to run (default: all)")
-    parser.add_argument("--work", type=Path, default=None, help="keep the scenes and artifacts in this folder (default: a temporary one)")
+    parser.add_argument(
+        "--work",
+        type=Path,
+        default=None,
+        help="keep the scenes and artifacts in this folder (default: a temporary one)",
+    )
     args = parser.parse_args()
     progress.set_enabled(False)
-    print(f"cores: {os.cpu_count()}; Sim(3) alignment; states: tracked / rotation-only / lost (COLMAP: registered / - / not)\n")
-    print("| dataset | method | ATE (m) | ATE % path | ATE / collapsed | RPE_t x100 | RPE_r (deg) | states | frames/s | "
-          "depth Abs Rel prior / constant (frames with confidence) | depth s |")
+    print(
+        f"cores: {os.cpu_count()}; Sim(3) alignment; states: tracked / rotation-only / lost (COLMAP: registered / - "
+        "/ not)\n"
+    )
+    print(
+        "| dataset | method | ATE (m) | ATE % path | ATE / collapsed | RPE_t x100 | RPE_r (deg) | states | frames/s | "
+        "depth Abs Rel prior / constant (frames with confidence) | depth s |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     wanted = set(filter(None, args.only.split(",")))
     with tempfile.TemporaryDirectory() as tmp:
@@ -119,10 +153,29 @@ def main() -> None:
             ("tum_fr2_desk", SHARED / "tum_fr2_desk", FrameOptions(max_side=320)),
         ]
         for seed in [int(s) for s in args.seeds.split(",")]:
-            datasets.append((f"handheld{seed}", SynthConfig(scene="corridor", motion="handheld", frames=300, width=160, height=120, seed=seed),
-                             FrameOptions(max_side=0)))
-            datasets.append((f"orbit{seed}", SynthConfig(scene="rooms", motion="orbit", frames=40, width=160, height=120, seed=seed),
-                             FrameOptions(max_side=0)))
+            datasets.append(
+                (
+                    f"handheld{seed}",
+                    SynthConfig(scene="corridor", motion="handheld", frames=300, width=160, height=120, seed=seed),
+                    FrameOptions(max_side=0),
+                )
+            )
+            datasets.append(
+                (
+                    f"orbit{seed}",
+                    SynthConfig(scene="rooms", motion="orbit", frames=40, width=160, height=120, seed=seed),
+                    FrameOptions(max_side=0),
+                )
+            )
+        for scene in ("rooms", "outdoor"):  # other scenes and lenses: walks of 15 m
+            for fov in (35, 50, 70):
+                datasets.append(
+                    (
+                        f"{scene}_fov{fov}",
+                        SynthConfig(scene=scene, frames=150, width=160, height=120, distance=15.0, fov=fov),
+                        FrameOptions(max_side=0),
+                    )
+                )
         for name, source, options in datasets:
             if wanted and name not in wanted:
                 continue
