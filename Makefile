@@ -40,6 +40,7 @@ demo: install $(DEMO)/corridor
 	@echo "stages:   $(DEMO)/out/depth.h5, track.h5 (+ track.txt, TUM), colmap.h5, fit.h5 (dpsr info FILE)"
 	@echo "renders:  $(DEMO)/out/render/rgb/*.png, depth/*.png (held-out views); video $(DEMO)/out/path.mp4 (smoothed path)"
 	@echo "report:   $(DEMO)/out/report/report.md, metrics.json, trajectory.png"
+	@echo "export:   $(DEMO)/out/export/nerfstudio (ns-train splatfacto --data ...), $(DEMO)/out/export/colmap"
 
 bench: install
 	$(BIN)/python benchmarks/synth_speed.py

@@ -85,6 +85,7 @@ SYNTH_FIELDS: FieldMap = {
     "supersample": "supersample",
     "workers": "workers",
 }
+EXPORT_FIELDS: FieldMap = {"format": "format", "text": "text"}
 TRAIN_FBA_FIELDS: FieldMap = {
     "steps": "steps",
     "frames": "frames",

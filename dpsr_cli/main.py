@@ -27,6 +27,7 @@ from stages.common.errors import DpsrInputError
 from .configs import (
     DEPTH_FIELDS,
     EVALUATE_FIELDS,
+    EXPORT_FIELDS,
     FIELDS_OF_FRAMES,
     FIT_FIELDS,
     FRAME_FIELDS,
@@ -549,6 +550,32 @@ def render(
     values = dict(frames=frames, size=parse_size(size), chunk=chunk, fps=fps, path=path, device=device)
     config = override(RenderConfig(), RENDER_FIELDS, values)
     typer.echo(str(run(config, fit, out, poses=poses, video=video)))
+
+
+def _export_defaults():
+    from stages.export.run import ExportConfig
+
+    return ExportConfig(), EXPORT_FIELDS
+
+
+@app.command(cls=config_command(_export_defaults))
+@handle_errors
+def export(
+    artifact: Path = typer.Argument(..., help="A track or fit artifact (a fit exports its refined poses)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder to write (colmap, nerfstudio), or file (tum)."),
+    format: str | None = typer.Option(
+        None, "--format", help="colmap (sparse/0 + images/) | nerfstudio (transforms.json + images/) | tum (a file)."
+    ),
+    text: bool | None = typer.Option(None, "--text/--binary", help="colmap: the model as text files."),
+    frames: Path | None = typer.Option(
+        None, help="The frames, where they are no longer where the artifact says (default: its frames_source)."
+    ),
+) -> None:
+    """Write an artifact's poses (and the frames as the stages saw them) for COLMAP, nerfstudio, gsplat or evo."""
+    from stages.export.run import ExportConfig, run
+
+    config = override(ExportConfig(), EXPORT_FIELDS, dict(format=format, text=text))
+    typer.echo(str(run(config, artifact, out, frames_path=frames)))
 
 
 def _train_fba_defaults():

@@ -31,9 +31,11 @@ STAMP  := $(OUT)/.frames
 # Depth is scored only where the ground truth has depth (a dpsr scene's depth/, a TUM folder's depth.txt).
 DEPTH_EVAL = $(if $(wildcard $(GT)/depth $(GT)/depth.txt),--depth $(OUT)/depth.h5 --depth $(OUT)/fit.h5)
 
-.PHONY: all report colmap-fit clean
-all: report
+.PHONY: all report export colmap-fit clean
+all: report export
 report: $(OUT)/report/metrics.json
+# The fit's refined poses and its frames, for nerfstudio / gsplat (nerfstudio/) and COLMAP (colmap/sparse/0).
+export: $(OUT)/export/colmap/sparse/0/images.bin $(OUT)/export/nerfstudio/transforms.json
 colmap-fit: $(OUT)/report_colmap/metrics.json
 
 corridor:
@@ -73,6 +75,12 @@ $(OUT)/report/metrics.json: $(OUT)/fit.h5 $(OUT)/render/render.h5 $(OUT)/colmap.
 $(OUT)/report_colmap/metrics.json: $(OUT)/fit_colmap.h5 $(OUT)/render_colmap/render.h5
 	$(DPSR) -q evaluate --gt $(GT) --frames $(SCENE) --poses $(OUT)/fit_colmap.h5 --render $(OUT)/render_colmap/render.h5 -o $(OUT)/report_colmap
 	@cat $(OUT)/report_colmap/report.md
+
+$(OUT)/export/colmap/sparse/0/images.bin: $(OUT)/fit.h5
+	$(DPSR) -q export $< --format colmap -o $(OUT)/export/colmap
+
+$(OUT)/export/nerfstudio/transforms.json: $(OUT)/fit.h5
+	$(DPSR) -q export $< --format nerfstudio -o $(OUT)/export/nerfstudio
 
 clean:
 	rm -rf $(OUT)

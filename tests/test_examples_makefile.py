@@ -41,6 +41,8 @@ def test_example_makefile_runs_a_tiny_scene_and_reruns_only_what_changed(tmp_pat
     assert methods["views (test)"]["psnr"] > 10
     assert {"depth: geometric", "depth: fit refined"} <= set(methods)
     assert (out / "path.mp4").stat().st_size > 0 and (out / "track.txt").exists()
+    assert (out / "export" / "colmap" / "sparse" / "0" / "images.bin").is_file()
+    assert (out / "export" / "nerfstudio" / "transforms.json").is_file()
 
     # Nothing changed: nothing to do.
     assert subprocess.run([*make, "-q", "report"]).returncode == 0

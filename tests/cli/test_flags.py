@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 import stages.depth.run
 import stages.evaluate.run
+import stages.export.run
 import stages.fit.run
 import stages.render.run
 import stages.synth.run
@@ -21,6 +22,7 @@ from dpsr_cli.configs import field_value
 from dpsr_cli.main import app
 from stages.depth.run import DepthConfig
 from stages.evaluate.run import EvaluateConfig
+from stages.export.run import ExportConfig
 from stages.fit.presets import fit_preset
 from stages.fit.run import FitConfig
 from stages.render.run import RenderConfig
@@ -143,6 +145,12 @@ COMMANDS = {
             ("--lpips-weights", "a.ckpt", "lpips_weights", Path("a.ckpt")),
             *FRAME_FLAGS,
         ],
+    ),
+    "export": (
+        (stages.export.run, "run"),
+        ExportConfig(),
+        ["export", "fit.h5", "-o", "OUT"],
+        [("--format", "nerfstudio", "format", "nerfstudio"), ("--text", None, "text", True)],
     ),
     "train-fba": (
         (stages.track.train, "train"),

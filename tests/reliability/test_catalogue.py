@@ -453,6 +453,16 @@ CASES: list[Case] = [
         "corrupt",
     ),
 ]
+CASES += [
+    ("export-not-a-track", lambda w, o: ["export", str(w.depth), "-o", str(o)], 2, "'depth' artifact"),
+    ("export-unknown-format", lambda w, o: ["export", str(w.track), "--format", "obj", "-o", str(o)], 2, "--format"),
+    (
+        "export-frames-gone",
+        lambda w, o: ["export", str(w.track), "--frames", str(w.root / "gone"), "-o", str(o)],
+        2,
+        "not there",
+    ),
+]
 if not torch.cuda.is_available():
     CASES += [
         (

@@ -1,0 +1,175 @@
+"""``dpsr export``: a track's or a fit's poses in the formats other tools read (COLMAP, nerfstudio, TUM).
+
+The poses are the artifact's (a fit's refined ones); frames it did not register are left out. The COLMAP and
+nerfstudio exports carry the frames as the stages saw them, undistorted at the working resolution, in
+``OUT/images/``, so that their pinhole intrinsics hold exactly for the images beside them.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..common import progress
+from ..common.artifacts import open_artifact, read_array, read_header, reserved
+from ..common.atomic import write_text_atomic
+from ..common.datasets import write_transforms_json, write_tum_trajectory
+from ..common.errors import DpsrInputError
+from ..common.frames import FrameOptions, FrameSet
+from ..common.geometry import Calibration, Intrinsics, c2w_to_cam_from_world
+
+log = logging.getLogger("dpsr")
+
+FORMATS = ("colmap", "nerfstudio", "tum")
+
+
+@dataclass
+class ExportConfig:
+    """How ``dpsr export`` writes.
+
+    Attributes:
+        format: colmap (a sparse model and images/), nerfstudio (transforms.json and images/) or tum (a file).
+        text: colmap: write the model as text (``cameras.txt`` ...) rather than binary.
+    """
+
+    format: str = "colmap"
+    text: bool = False
+
+
+@dataclass
+class Posed:
+    """The frames an artifact posed: names, c2w, the held-out flags (a fit's), and the frames themselves."""
+
+    names: list[str]
+    c2w: np.ndarray
+    test: np.ndarray
+    frames: FrameSet
+    index: np.ndarray  # each exported frame's index in ``frames``
+
+
+def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | None = None) -> Path:
+    """Export ``artifact`` (a track or a fit) as ``config.format`` into ``out``; return it.
+
+    ``frames_path`` overrides where the artifact says its frames came from (needed for colmap and nerfstudio).
+    """
+    if config.format not in FORMATS:
+        raise DpsrInputError(f"--format must be one of {', '.join(FORMATS)}, got {config.format!r}")
+    out = Path(out)
+    if config.format == "tum":
+        if out.is_dir():
+            raise DpsrInputError(f"{out} is a folder; --format tum writes a file, such as {out / 'poses.txt'}")
+        with reserved(out, "poses.txt"):
+            posed = _read_posed(Path(artifact), frames_path, need_frames=False)
+            stamps = np.array([_timestamp(name, k) for k, name in enumerate(posed.names)])
+            write_tum_trajectory(out, stamps, posed.c2w)
+        log.info("wrote %d poses to %s", len(posed.names), out)
+        return out
+    if out.exists() and not out.is_dir():
+        raise DpsrInputError(f"-o {out} is a file; --format {config.format} writes a folder")
+    with reserved(out.with_name(out.name + ".export"), "export"):
+        posed = _read_posed(Path(artifact), frames_path, need_frames=True)
+        tmp = out.with_name(out.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            file_names = _write_images(tmp / "images", posed)
+            if config.format == "colmap":
+                _write_colmap(tmp / "sparse" / "0", posed, file_names, config.text)
+            else:
+                _write_nerfstudio(tmp, posed, file_names)
+            if out.exists():
+                shutil.rmtree(out)
+            os.replace(tmp, out)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+    log.info("wrote %d posed frames as %s to %s", len(posed.names), config.format, out)
+    return out
+
+
+def _timestamp(name: str, k: int) -> float:
+    """A frame's timestamp from its name (TUM names are timestamps), else its index."""
+    try:
+        return float(Path(name).stem)
+    except ValueError:
+        return float(k)
+
+
+def _read_posed(artifact: Path, frames_path: Path | None, need_frames: bool) -> Posed:
+    header = read_header(artifact)
+    if header.stage not in ("track", "fit"):
+        raise DpsrInputError(f"{artifact.name} is a '{header.stage}' artifact; dpsr export takes a track or a fit")
+    frames = None
+    if need_frames:
+        source = Path(frames_path or header.frames_source)
+        if not source.exists():
+            raise DpsrInputError(f"the frames of {artifact.name} ({source}) are not there; give them with --frames")
+        options = json.loads(json.dumps(header.config.get("frames", {})))
+        if options.get("size") is not None:
+            options["size"] = tuple(options["size"])
+        if options.get("intrinsics") is not None:
+            options["intrinsics"] = tuple(options["intrinsics"])
+        frames = FrameOptions(**options).load(source)
+    with open_artifact(artifact, header.stage, frames=frames) as (f, _):
+        c2w = read_array(f, "poses/c2w")
+        registered = read_array(f, "poses/registered").astype(bool) if "poses/registered" in f else None
+        test = read_array(f, "fit/test").astype(bool) if "fit/test" in f else np.zeros(len(c2w), bool)
+    if registered is None:
+        registered = np.ones(len(c2w), bool)
+    index = np.nonzero(registered)[0]
+    if not len(index):
+        raise DpsrInputError(f"{artifact.name} has no registered frame to export")
+    names = [header.frame_names[i] for i in index]
+    return Posed(names, c2w[index], test[index], frames, index)  # type: ignore[arg-type]
+
+
+def _write_images(folder: Path, posed: Posed) -> list[str]:
+    """The frames as the stages saw them (undistorted, working resolution) as PNGs; returns their file names."""
+    folder.mkdir(parents=True)
+    names = []
+    for k, i in enumerate(progress.track(posed.index, "export images", total=len(posed.index))):
+        name = f"{Path(posed.names[k]).stem}.png"
+        cv2.imwrite(str(folder / name), posed.frames.read(int(i))[..., ::-1])
+        names.append(name)
+    return names
+
+
+def _calibration(frames: FrameSet) -> Calibration:
+    return Calibration(frames.width, frames.height, frames.intrinsics, None)
+
+
+def _write_colmap(folder: Path, posed: Posed, file_names: list[str], text: bool) -> None:
+    """A COLMAP sparse model: one PINHOLE camera, an image per posed frame, no 3D points."""
+    import pycolmap
+
+    folder.mkdir(parents=True)
+    K: Intrinsics = posed.frames.intrinsics
+    rec = pycolmap.Reconstruction()
+    camera = pycolmap.Camera.create_from_model_name(1, "PINHOLE", K.fx, posed.frames.width, posed.frames.height)
+    camera.params = [K.fx, K.fy, K.cx, K.cy]
+    rec.add_camera_with_trivial_rig(camera)
+    for k, (name, c2w) in enumerate(zip(file_names, posed.c2w)):
+        image = pycolmap.Image(name=name, camera_id=1, image_id=k + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(c2w_to_cam_from_world(c2w)))
+    if text:
+        rec.write_text(str(folder))
+    else:
+        rec.write(str(folder))
+
+
+def _write_nerfstudio(folder: Path, posed: Posed, file_names: list[str]) -> None:
+    """``transforms.json`` (OpenGL axes), with nerfstudio's train / test split for a fit's held-out frames."""
+    paths = [f"images/{name}" for name in file_names]
+    write_transforms_json(folder / "transforms.json", paths, posed.c2w, _calibration(posed.frames))
+    if posed.test.any():
+        data = json.loads((folder / "transforms.json").read_text())
+        data["train_filenames"] = [p for p, held in zip(paths, posed.test) if not held]
+        data["test_filenames"] = [p for p, held in zip(paths, posed.test) if held]
+        data["val_filenames"] = data["test_filenames"]
+        write_text_atomic(folder / "transforms.json", json.dumps(data, indent=1) + "\n")

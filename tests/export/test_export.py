@@ -1,0 +1,97 @@
+"""dpsr export through the real CLI, read back by the real readers: pycolmap, dpsr's transforms.json reader, evo."""
+
+import cv2
+import h5py
+import numpy as np
+import pycolmap
+import pytest
+from typer.testing import CliRunner
+
+from dpsr_cli.main import app
+from stages.common.datasets import read_colmap_model, read_transforms_json, read_tum_trajectory
+
+runner = CliRunner()
+
+
+def _export(artifact, out, *args):
+    result = runner.invoke(app, ["-q", "export", str(artifact), "-o", str(out), *args])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def _poses(artifact):
+    with h5py.File(artifact) as f:
+        return f["poses/c2w"][()], f["frames/intrinsics"][()], f["fit/test"][()] if "fit/test" in f else None
+
+
+@pytest.fixture(scope="module")
+def track(fit_scene, tmp_path_factory):
+    folder, depth, _ = fit_scene
+    out = tmp_path_factory.mktemp("export") / "track.h5"
+    args = ["-q", "track", str(folder), "--depth", str(depth), "--features", "image", "--no-global-ba"]
+    assert runner.invoke(app, [*args, "-o", str(out)]).exit_code == 0
+    return out
+
+
+def test_colmap_export_reads_back_through_pycolmap(fixed_pose_fit, tmp_path):
+    out = _export(fixed_pose_fit, tmp_path / "colmap", "--format", "colmap")
+    c2w, K, _ = _poses(fixed_pose_fit)
+    model = read_colmap_model(out / "sparse" / "0")
+    assert np.allclose(model.c2w, c2w, atol=1e-9)
+    assert np.allclose(model.calibration.intrinsics.as_array(), K)
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert len(rec.images) == 8 and len(rec.cameras) == 1
+    image = cv2.imread(str(out / "images" / model.names[0]))
+    assert image.shape[:2] == (model.calibration.height, model.calibration.width)  # the intrinsics' own size
+    text = _export(fixed_pose_fit, tmp_path / "colmap_text", "--format", "colmap", "--text")
+    assert (text / "sparse" / "0" / "cameras.txt").is_file()
+    assert np.allclose(read_colmap_model(text / "sparse" / "0").c2w, c2w, atol=1e-6)
+
+
+def test_nerfstudio_export_agrees_with_the_colmap_one_and_splits_held_out_frames(fixed_pose_fit, tmp_path):
+    ns = _export(fixed_pose_fit, tmp_path / "ns", "--format", "nerfstudio")
+    colmap = _export(fixed_pose_fit, tmp_path / "colmap", "--format", "colmap")
+    from_ns, from_colmap = read_transforms_json(ns / "transforms.json"), read_colmap_model(colmap / "sparse" / "0")
+    assert from_ns.names == from_colmap.names
+    assert np.allclose(from_ns.c2w, from_colmap.c2w, atol=1e-6)
+    assert np.allclose(from_ns.calibration.intrinsics.as_array(), from_colmap.calibration.intrinsics.as_array())
+    import json
+
+    data = json.loads((ns / "transforms.json").read_text())
+    _, _, test = _poses(fixed_pose_fit)
+    paths = [frame["file_path"] for frame in data["frames"]]
+    assert data["test_filenames"] == [p for p, held in zip(paths, test) if held] and len(data["test_filenames"]) == 2
+    assert sorted(data["train_filenames"] + data["test_filenames"]) == sorted(paths)
+    assert all((ns / p).is_file() for p in paths)
+
+
+def test_tum_export_of_a_track_reads_in_evo(track, tmp_path):
+    from evo.tools import file_interface
+
+    out = _export(track, tmp_path / "poses.txt", "--format", "tum")
+    with h5py.File(track) as f:
+        c2w, registered = f["poses/c2w"][()], f["poses/registered"][()].astype(bool)
+    _, poses = read_tum_trajectory(out)
+    assert np.allclose(poses, c2w[registered], atol=1e-8)
+    trajectory = file_interface.read_tum_trajectory_file(str(out))
+    assert trajectory.num_poses == registered.sum()
+    assert np.allclose(trajectory.positions_xyz, c2w[registered][:, :3, 3], atol=1e-8)
+
+
+@pytest.mark.parametrize(
+    "case, fragment",
+    [("depth", "'depth' artifact"), ("format", "--format"), ("tum-into-folder", "is a folder"), ("gone", "not there")],
+)
+def test_bad_exports_are_refused_with_one_line(fit_scene, fixed_pose_fit, tmp_path, case, fragment):
+    _, depth, _ = fit_scene
+    argv = {
+        "depth": [str(depth), "-o", str(tmp_path / "x")],
+        "format": [str(fixed_pose_fit), "--format", "ply", "-o", str(tmp_path / "x")],
+        "tum-into-folder": [str(fixed_pose_fit), "--format", "tum", "-o", str(tmp_path)],
+        "gone": [str(fixed_pose_fit), "--frames", str(tmp_path / "nowhere"), "-o", str(tmp_path / "x")],
+    }[case]
+    result = runner.invoke(app, ["-q", "export", *argv])
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and fragment in lines[0] and "Traceback" not in result.output
+    assert not (tmp_path / "x").exists() and not (tmp_path / "x.tmp").exists()
