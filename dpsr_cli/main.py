@@ -564,7 +564,9 @@ def export(
     artifact: Path = typer.Argument(..., help="A track or fit artifact (a fit exports its refined poses)."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder to write (colmap, nerfstudio), or file (tum)."),
     format: str | None = typer.Option(
-        None, "--format", help="colmap (sparse/0 + images/) | nerfstudio (transforms.json + images/) | tum (a file)."
+        None,
+        "--format",
+        help="colmap (sparse/0 + images/) | nerfstudio (transforms.json + images/) | tum | ply (a fit's points).",
     ),
     text: bool | None = typer.Option(None, "--text/--binary", help="colmap: the model as text files."),
     frames: Path | None = typer.Option(

@@ -1,4 +1,5 @@
-"""``dpsr export``: a track's or a fit's poses in the formats other tools read (COLMAP, nerfstudio, TUM).
+"""``dpsr export``: a track's or a fit's poses in the formats other tools read (COLMAP, nerfstudio, TUM), and
+a fit's refined depth as a coloured point cloud (PLY).
 
 The poses are the artifact's (a fit's refined ones); frames it did not register are left out. The COLMAP and
 nerfstudio exports carry the frames as the stages saw them, undistorted at the working resolution, in
@@ -19,7 +20,8 @@ import numpy as np
 
 from ..common import progress
 from ..common.artifacts import open_artifact, read_array, read_header, reserved
-from ..common.atomic import write_text_atomic
+from ..common.atomic import commit_tmp, write_text_atomic
+from ..common.camera import backproject
 from ..common.datasets import write_transforms_json, write_tum_trajectory
 from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
@@ -27,7 +29,9 @@ from ..common.geometry import Calibration, Intrinsics, c2w_to_cam_from_world
 
 log = logging.getLogger("dpsr")
 
-FORMATS = ("colmap", "nerfstudio", "tum")
+FORMATS = ("colmap", "nerfstudio", "tum", "ply")
+PLY_STRIDE = 2  # every second pixel of each refined depth map, each way
+PLY_VOXEL = 0.005  # voxel of the point filter, as a share of the median refined depth
 
 
 @dataclass
@@ -35,7 +39,8 @@ class ExportConfig:
     """How ``dpsr export`` writes.
 
     Attributes:
-        format: colmap (a sparse model and images/), nerfstudio (transforms.json and images/) or tum (a file).
+        format: colmap (a sparse model and images/), nerfstudio (transforms.json and images/), tum (a file) or
+            ply (a fit's refined depth, back-projected, coloured and voxel-filtered; a file).
         text: colmap: write the model as text (``cameras.txt`` ...) rather than binary.
     """
 
@@ -70,6 +75,15 @@ def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | Non
             stamps = np.array([_timestamp(name, k) for k, name in enumerate(posed.names)])
             write_tum_trajectory(out, stamps, posed.c2w)
         log.info("wrote %d poses to %s", len(posed.names), out)
+        return out
+    if config.format == "ply":
+        if out.is_dir():
+            raise DpsrInputError(f"{out} is a folder; --format ply writes a file, such as {out / 'points.ply'}")
+        with reserved(out, "points.ply"):
+            posed = _read_posed(Path(artifact), frames_path, need_frames=True)
+            points, colours = _fused_points(Path(artifact), posed)
+            write_ply(out, points, colours)
+        log.info("wrote %d points to %s", len(points), out)
         return out
     if out.exists() and not out.is_dir():
         raise DpsrInputError(f"-o {out} is a file; --format {config.format} writes a folder")
@@ -173,3 +187,55 @@ def _write_nerfstudio(folder: Path, posed: Posed, file_names: list[str]) -> None
         data["test_filenames"] = [p for p, held in zip(paths, posed.test) if held]
         data["val_filenames"] = data["test_filenames"]
         write_text_atomic(folder / "transforms.json", json.dumps(data, indent=1) + "\n")
+
+
+def _fused_points(artifact: Path, posed: Posed) -> tuple[np.ndarray, np.ndarray]:
+    """World points and colours of every train frame's refined depth, averaged per voxel."""
+    with open_artifact(artifact, "fit") as (f, _):
+        if "fit/refined_depth" not in f:
+            raise DpsrInputError(f"{artifact.name} has no refined depth (a fit on fixed poses); --format ply needs one")
+        depth = read_array(f, "fit/refined_depth")
+    K = posed.frames.intrinsics
+    rows, cols = np.mgrid[0 : posed.frames.height : PLY_STRIDE, 0 : posed.frames.width : PLY_STRIDE]
+    uv = np.stack([cols.ravel() + 0.5, rows.ravel() + 0.5], -1)
+    points, colours = [], []
+    for k, i in enumerate(posed.index):
+        if posed.test[k]:
+            continue  # a held-out frame's depth is the field's guess at a view it was not trained on
+        z = depth[i][rows, cols].astype(np.float64).ravel()
+        keep = np.isfinite(z) & (z > 0)
+        if not keep.any():
+            continue
+        camera = backproject(uv[keep], z[keep], K)
+        points.append(camera @ posed.c2w[k][:3, :3].T + posed.c2w[k][:3, 3])
+        colours.append(posed.frames.read(int(i))[rows, cols].reshape(-1, 3)[keep])
+    if not points:
+        raise DpsrInputError(f"{artifact.name} holds no refined depth of a train frame")
+    xyz, rgb = np.concatenate(points), np.concatenate(colours).astype(np.float64)
+    voxel = PLY_VOXEL * float(np.median(depth[depth > 0]))
+    cells = np.floor(xyz / voxel).astype(np.int64)
+    _, cell, count = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    cell = cell.ravel()
+    fused = np.zeros((len(count), 3))
+    np.add.at(fused, cell, xyz)
+    colour = np.zeros((len(count), 3))
+    np.add.at(colour, cell, rgb)
+    return fused / count[:, None], np.round(colour / count[:, None]).astype(np.uint8)
+
+
+def write_ply(path: Path, points: np.ndarray, colours: np.ndarray) -> None:
+    """A binary little-endian PLY of ``x y z`` (float32) and ``red green blue`` (uint8), written whole."""
+    vertex = np.empty(
+        len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
+    )
+    vertex["x"], vertex["y"], vertex["z"] = points.T
+    vertex["r"], vertex["g"], vertex["b"] = colours.T
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment dpsr export: refined depth of a fit, world units\n"
+        f"element vertex {len(points)}\n"
+        "property float x\nproperty float y\nproperty float z\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    tmp = Path(path).with_name(Path(path).name + ".tmp")
+    tmp.write_bytes(header.encode() + vertex.tobytes())
+    commit_tmp(tmp, Path(path))

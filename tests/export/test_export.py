@@ -95,3 +95,45 @@ def test_bad_exports_are_refused_with_one_line(fit_scene, fixed_pose_fit, tmp_pa
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and fragment in lines[0] and "Traceback" not in result.output
     assert not (tmp_path / "x").exists() and not (tmp_path / "x.tmp").exists()
+
+
+TINY_INCREMENTAL = ["--init-iters", "4", "--iters-per-frame", "2", "--refine-iters", "2", "--rays", "128"]
+TINY_INCREMENTAL += [
+    "--samples",
+    "8",
+    "--surface-samples",
+    "2",
+    "--final-res",
+    "16",
+    "--holdout",
+    "4",
+    "--device",
+    "cpu",
+]
+
+
+def test_ply_of_a_fit_is_its_refined_depth_coloured_and_fused(fit_scene, track, tmp_path):
+    folder, depth, _ = fit_scene
+    fit = tmp_path / "fit.h5"
+    args = ["-q", "fit", str(folder), "--track", str(track), "--depth", str(depth), *TINY_INCREMENTAL, "-o", str(fit)]
+    assert runner.invoke(app, args).exit_code == 0
+    out = _export(fit, tmp_path / "points.ply", "--format", "ply")
+    data = out.read_bytes()
+    header, body = data.split(b"end_header\n", 1)
+    lines = header.decode().splitlines()
+    assert lines[:2] == ["ply", "format binary_little_endian 1.0"]
+    count = int(next(line for line in lines if line.startswith("element vertex")).split()[-1])
+    assert count > 100 and len(body) == count * 15  # 3 float32 + 3 uint8 each
+    vertex = np.frombuffer(
+        body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
+    )
+    xyz = np.stack([vertex["x"], vertex["y"], vertex["z"]], -1)
+    with h5py.File(fit) as f:
+        c2w, refined = f["poses/c2w"][()], f["fit/refined_depth"][()].astype(float)
+    assert np.isfinite(xyz).all()
+    # Points lie about as far from the cameras as the refined depth says.
+    distance = np.linalg.norm(xyz[:, None] - c2w[None, :, :3, 3], axis=-1).min(1)
+    assert 0.2 < np.median(distance) / np.median(refined[refined > 0]) < 2.0
+    assert vertex["r"].std() > 0  # coloured from the frames, not a constant
+    refused = runner.invoke(app, ["-q", "export", str(track), "--format", "ply", "-o", str(tmp_path / "t.ply")])
+    assert refused.exit_code == 2 and "'track' artifact" in refused.stderr
