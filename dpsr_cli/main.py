@@ -631,7 +631,9 @@ def evaluate(
     gt: Path | None = typer.Option(
         None, help="Ground truth: TUM RGB-D folder, dpsr scene, transforms.json, COLMAP model or TUM file."
     ),
-    poses: Path | None = typer.Option(None, help="Poses to evaluate: a track artifact or a TUM trajectory file."),
+    poses: list[Path] | None = typer.Option(
+        None, help="Poses to evaluate: a track or fit artifact or a TUM trajectory file; repeatable (one row each)."
+    ),
     depth: list[Path] | None = typer.Option(
         None,
         help=(
@@ -670,7 +672,9 @@ def evaluate(
     )
     config = override(EvaluateConfig(), EVALUATE_FIELDS, values)
     config.frames = _frame_options(config.frames, size, max_side, intrinsics, fov)
-    path = run(config, gt, out, poses=poses, depth=list(depth or []), colmap=colmap, frames=frames, render=render)
+    path = run(
+        config, gt, out, poses=list(poses or []), depth=list(depth or []), colmap=colmap, frames=frames, render=render
+    )
     if not _state["quiet"]:
         typer.echo((path / "report.md").read_text())
     typer.echo(str(path))

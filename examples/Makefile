@@ -67,8 +67,10 @@ $(OUT)/render/render.h5: $(OUT)/fit.h5
 $(OUT)/render_colmap/render.h5: $(OUT)/fit_colmap.h5
 	$(DPSR) render $< --frames test --device $(DEVICE) -o $(OUT)/render_colmap
 
-$(OUT)/report/metrics.json: $(OUT)/fit.h5 $(OUT)/render/render.h5 $(OUT)/colmap.h5 $(OUT)/depth.h5
-	$(DPSR) -q evaluate --gt $(GT) --frames $(SCENE) --poses $(OUT)/fit.h5 --against colmap --colmap $(OUT)/colmap.h5 \
+# The track beside the fit it started from: the report shows what the fit changed.
+$(OUT)/report/metrics.json: $(OUT)/fit.h5 $(OUT)/track.h5 $(OUT)/render/render.h5 $(OUT)/colmap.h5 $(OUT)/depth.h5
+	$(DPSR) -q evaluate --gt $(GT) --frames $(SCENE) --poses $(OUT)/fit.h5 --poses $(OUT)/track.h5 \
+	  --against colmap --colmap $(OUT)/colmap.h5 \
 	  --render $(OUT)/render/render.h5 $(DEPTH_EVAL) -o $(OUT)/report
 	@cat $(OUT)/report/report.md
 

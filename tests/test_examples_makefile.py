@@ -38,6 +38,8 @@ def test_example_makefile_runs_a_tiny_scene_and_reruns_only_what_changed(tmp_pat
     }
     fit = next(r for name, r in methods.items() if name.startswith("fit:incremental"))
     assert fit["ate"] is not None and "COLMAP baseline" in methods
+    track = next(r for name, r in methods.items() if name.startswith("track:fba"))  # beside the fit it seeded
+    assert track["ate"] is not None and track["n_frames"] == fit["n_frames"]
     assert methods["views (test)"]["psnr"] > 10
     assert {"depth: geometric", "depth: fit refined"} <= set(methods)
     assert (out / "path.mp4").stat().st_size > 0 and (out / "track.txt").exists()

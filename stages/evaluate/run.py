@@ -56,7 +56,7 @@ def run(
     gt: Path | None,
     out: Path,
     *,
-    poses: Path | None = None,
+    poses: Path | Sequence[Path] | None = None,
     depth: Path | Sequence[Path] | None = None,
     colmap: Path | None = None,
     frames: Path | None = None,
@@ -64,11 +64,15 @@ def run(
 ) -> Path:
     """Evaluate the given inputs and write a report folder; return its path.
 
+    ``poses`` is one or more track or fit artifacts or TUM files, each scored as its own row (a fit beside the
+    track it started from shows what the fit changed); ``--against colmap`` runs or finds COLMAP for the first.
+
     Views (``render``) are compared with the frames of the same names, read from ``frames`` or else ``gt``
     at the rendering's size. ``depth`` is one or more depth artifacts or incremental fit artifacts (their
     refined depth), each scored as its own row.
     """
-    depths = [] if depth is None else [Path(depth)] if isinstance(depth, (str, Path)) else [Path(d) for d in depth]
+    depths = _paths(depth)
+    poses_list = _paths(poses)
     if gt is None:
         raise DpsrInputError(
             "--gt is required: a TUM RGB-D folder, a dpsr synthetic scene, a transforms.json, a COLMAP model or a "
@@ -79,20 +83,20 @@ def run(
     unknown = [a for a in config.against if a not in AGAINST]
     if unknown:
         raise DpsrInputError(f"--against must be one of {', '.join(AGAINST)}, got {unknown[0]!r}")
-    if poses is None and not depths and render is None and not config.against:
+    if not poses_list and not depths and render is None and not config.against:
         raise DpsrInputError("nothing to evaluate: give --poses, --depth, --render or --against colmap")
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise DpsrInputError(f"-o {out} is a file; dpsr evaluate writes a report folder")
     with output_folder(out, "report folder"):
-        return _run(config, out, gt, poses, depths, colmap, frames, render)
+        return _run(config, out, gt, poses_list, depths, colmap, frames, render)
 
 
 def _run(
     config: EvaluateConfig,
     out: Path,
     gt: Path,
-    poses: Path | None,
+    poses: list[Path],
     depths: list[Path],
     colmap: Path | None,
     frames: Path | None,
@@ -100,12 +104,13 @@ def _run(
 ) -> Path:
     truth = load_ground_truth(gt)
     reports: list[MethodReport] = []
-    estimate = read_poses(poses) if poses is not None else None
-    if estimate is not None:
+    estimates = [read_poses(path) for path in poses]
+    for estimate in estimates:
         reports.append(_pose_report(estimate, truth, config))
+    estimate = estimates[0] if estimates else None
     if "colmap" in config.against:
-        colmap_path = _colmap_track(config, out, poses, colmap, frames, estimate)
-        if estimate is None or Path(colmap_path).resolve() != Path(estimate.source).resolve():
+        colmap_path = _colmap_track(config, out, poses[0] if poses else None, colmap, frames, estimate)
+        if all(Path(colmap_path).resolve() != Path(e.source).resolve() for e in estimates):
             baseline = read_poses(colmap_path)
             if estimate is not None and estimate.names and baseline.names != estimate.names:
                 raise ArtifactError(
@@ -118,6 +123,10 @@ def _run(
         reports.append(_views_report(render, Path(frames or gt), config))
     write_report(out, reports, str(gt))
     return out
+
+
+def _paths(value: Path | Sequence[Path] | None) -> list[Path]:
+    return [] if value is None else [Path(value)] if isinstance(value, (str, Path)) else [Path(v) for v in value]
 
 
 def _match(estimate: EstimatedPoses, truth: GroundTruth) -> tuple[list[str], np.ndarray]:
