@@ -24,7 +24,7 @@ import torch
 
 from ..common import progress
 from ..common.artifacts import InputRef, create_artifact, open_artifact, read_array, reserved
-from ..common.atomic import output_folder
+from ..common.atomic import commit_tmp, output_folder
 from ..common.datasets import load_ground_truth
 from ..common.device import resolve_device
 from ..common.errors import DpsrInputError
@@ -254,11 +254,31 @@ def _write_images(out: Path, names: list[str], rgb: np.ndarray, depth: np.ndarra
 
 
 def _write_video(path: Path, rgb: np.ndarray, fps: float) -> None:
+    """H.264 (yuv420p, which every player opens) through the ffmpeg that imageio-ffmpeg ships; written whole."""
+    import imageio_ffmpeg
+
     path.parent.mkdir(parents=True, exist_ok=True)
+    # yuv420p needs even sides: repeat the last row or column rather than resample the views.
     h, w = rgb.shape[1:3]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-    if not writer.isOpened():
-        raise DpsrInputError(f"OpenCV cannot write the video {path} (try a .mp4 or .avi name)")
-    for image in rgb:
-        writer.write(np.ascontiguousarray(image[..., ::-1]))
-    writer.release()
+    frames = np.pad(rgb, ((0, 0), (0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+    tmp = path.with_name(f"{path.stem}.tmp{path.suffix}")  # ffmpeg picks the container by the extension
+    try:
+        writer = imageio_ffmpeg.write_frames(
+            str(tmp),
+            (w + w % 2, h + h % 2),
+            fps=fps,
+            codec="libx264",
+            pix_fmt_out="yuv420p",
+            macro_block_size=1,
+            ffmpeg_log_level="error",
+        )
+        writer.send(None)
+        for image in frames:
+            writer.send(np.ascontiguousarray(image))
+        writer.close()
+    except (OSError, RuntimeError) as exc:
+        tmp.unlink(missing_ok=True)
+        raise DpsrInputError(
+            f"cannot write the video {path} (try a .mp4 name): {str(exc).strip().splitlines()[0]}"
+        ) from None
+    commit_tmp(tmp, path)

@@ -92,6 +92,18 @@ def test_smooth_path_video_has_a_view_per_camera(fixed_pose_fit, tmp_path):
     assert int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) == 8
 
 
+def test_video_is_h264_and_odd_sizes_are_padded(fixed_pose_fit, tmp_path):
+    import imageio_ffmpeg
+
+    video = tmp_path / "odd.mp4"
+    args = ["-q", "render", str(fixed_pose_fit), "-o", str(tmp_path / "r"), "--frames", "all", "--size", "25x19"]
+    assert runner.invoke(app, [*args, "--video", str(video), "--device", "cpu"]).exit_code == 0
+    frames = imageio_ffmpeg.read_frames(str(video))
+    meta = next(frames)
+    assert meta["codec"].startswith("h264") and tuple(meta["size"]) == (26, 20)
+    assert sum(1 for _ in frames) == 8 and not list(tmp_path.glob("*.tmp*"))
+
+
 def test_one_field_renders_alone():
     assert field_weights(np.zeros((1, 3)), np.array([5.0, 0.0, 0.0])) == [(0, 1.0)]
 
