@@ -23,12 +23,12 @@ def _focal_and_centre(K: Any) -> tuple[Any, Any, Any, Any]:
     return K[0], K[1], K[2], K[3]
 
 
-def _stack(parts: list, like: Any):
+def _stack(parts: list, like: Any, axis: int = -1):
     if isinstance(like, np.ndarray):
-        return np.stack(parts, -1)
+        return np.stack(parts, axis)
     import torch
 
-    return torch.stack(parts, -1)
+    return torch.stack(parts, axis)
 
 
 def _at_least(z: Any, floor: float):
@@ -64,8 +64,4 @@ def projection_jacobian(points: Any, K: Any) -> Any:
     x, y, z = points[..., 0], points[..., 1], _at_least(points[..., 2], MIN_DEPTH)
     zero = 0 * z  # z is positive and finite here
     rows = [_stack([fx / z, zero, -fx * x / z**2], points), _stack([zero, fy / z, -fy * y / z**2], points)]
-    if isinstance(points, np.ndarray):
-        return np.stack(rows, -2)
-    import torch
-
-    return torch.stack(rows, -2)
+    return _stack(rows, points, -2)

@@ -230,6 +230,14 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return arr[:, 0], pose_from_tum(arr[:, 1:4], arr[:, 4:8])
 
 
+def frame_timestamps(names: list[str]) -> np.ndarray:
+    """Frame names that are timestamps (TUM) keep them; others are numbered at 10 Hz."""
+    try:
+        return np.array([float(Path(n).stem) for n in names])
+    except ValueError:
+        return np.arange(len(names)) / 10.0
+
+
 def write_tum_trajectory(path: Path, timestamps: np.ndarray, c2w: np.ndarray) -> None:
     """Write c2w poses as a TUM trajectory, one ``timestamp tx ty tz qx qy qz qw`` line each."""
     rows = pose_to_tum(np.asarray(c2w))
@@ -330,8 +338,13 @@ def read_transforms_json(path: Path) -> GroundTruth:
     return GroundTruth(names=names, c2w=np.stack(poses), calibration=calib, source=str(path))
 
 
-def write_transforms_json(path: Path, file_paths: list[str], c2w: np.ndarray, calib: Calibration) -> None:
-    """Write a nerfstudio ``transforms.json`` (poses converted to OpenGL axes, as that format wants)."""
+def write_transforms_json(
+    path: Path, file_paths: list[str], c2w: np.ndarray, calib: Calibration, held_out: np.ndarray | None = None
+) -> None:
+    """Write a nerfstudio ``transforms.json`` (poses converted to OpenGL axes, as that format wants), whole.
+
+    ``held_out`` (per frame) adds nerfstudio's ``train_filenames`` / ``val_filenames`` / ``test_filenames`` split.
+    """
     K = calib.intrinsics
     data: dict = {"camera_model": "OPENCV", "w": calib.width, "h": calib.height}
     data.update(fl_x=K.fx, fl_y=K.fy, cx=K.cx, cy=K.cy)
@@ -339,7 +352,11 @@ def write_transforms_json(path: Path, file_paths: list[str], c2w: np.ndarray, ca
     data["frames"] = [
         {"file_path": fp, "transform_matrix": opencv_to_opengl(T).tolist()} for fp, T in zip(file_paths, c2w)
     ]
-    Path(path).write_text(json.dumps(data, indent=1) + "\n")
+    if held_out is not None:
+        data["train_filenames"] = [fp for fp, held in zip(file_paths, held_out) if not held]
+        data["test_filenames"] = [fp for fp, held in zip(file_paths, held_out) if held]
+        data["val_filenames"] = data["test_filenames"]
+    write_text_atomic(Path(path), json.dumps(data, indent=1) + "\n")
 
 
 # ---------------------------------------------------------------------------------------------------- COLMAP

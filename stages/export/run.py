@@ -8,7 +8,6 @@ nerfstudio exports carry the frames as the stages saw them, undistorted at the w
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import shutil
@@ -20,9 +19,9 @@ import numpy as np
 
 from ..common import progress
 from ..common.artifacts import open_artifact, read_array, read_header, reserved
-from ..common.atomic import commit_tmp, write_text_atomic
+from ..common.atomic import commit_tmp
 from ..common.camera import backproject
-from ..common.datasets import write_transforms_json, write_tum_trajectory
+from ..common.datasets import frame_timestamps, write_transforms_json, write_tum_trajectory
 from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
 from ..common.geometry import Calibration, Intrinsics, c2w_to_cam_from_world
@@ -57,6 +56,7 @@ class Posed:
     test: np.ndarray
     frames: FrameSet
     index: np.ndarray  # each exported frame's index in ``frames``
+    timestamps: np.ndarray  # seconds (TUM names are timestamps; others are numbered at 10 Hz)
 
 
 def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | None = None) -> Path:
@@ -72,8 +72,7 @@ def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | Non
             raise DpsrInputError(f"{out} is a folder; --format tum writes a file, such as {out / 'poses.txt'}")
         with reserved(out, "poses.txt"):
             posed = _read_posed(Path(artifact), frames_path, need_frames=False)
-            stamps = np.array([_timestamp(name, k) for k, name in enumerate(posed.names)])
-            write_tum_trajectory(out, stamps, posed.c2w)
+            write_tum_trajectory(out, posed.timestamps, posed.c2w)
         log.info("wrote %d poses to %s", len(posed.names), out)
         return out
     if config.format == "ply":
@@ -107,14 +106,6 @@ def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | Non
     return out
 
 
-def _timestamp(name: str, k: int) -> float:
-    """A frame's timestamp from its name (TUM names are timestamps), else its index."""
-    try:
-        return float(Path(name).stem)
-    except ValueError:
-        return float(k)
-
-
 def _read_posed(artifact: Path, frames_path: Path | None, need_frames: bool) -> Posed:
     header = read_header(artifact)
     if header.stage not in ("track", "fit"):
@@ -124,7 +115,7 @@ def _read_posed(artifact: Path, frames_path: Path | None, need_frames: bool) -> 
         source = Path(frames_path or header.frames_source)
         if not source.exists():
             raise DpsrInputError(f"the frames of {artifact.name} ({source}) are not there; give them with --frames")
-        options = json.loads(json.dumps(header.config.get("frames", {})))
+        options = dict(header.config.get("frames", {}))
         if options.get("size") is not None:
             options["size"] = tuple(options["size"])
         if options.get("intrinsics") is not None:
@@ -140,7 +131,8 @@ def _read_posed(artifact: Path, frames_path: Path | None, need_frames: bool) -> 
     if not len(index):
         raise DpsrInputError(f"{artifact.name} has no registered frame to export")
     names = [header.frame_names[i] for i in index]
-    return Posed(names, c2w[index], test[index], frames, index)  # type: ignore[arg-type]
+    stamps = frame_timestamps(header.frame_names)[index]
+    return Posed(names, c2w[index], test[index], frames, index, stamps)  # type: ignore[arg-type]
 
 
 def _write_images(folder: Path, posed: Posed) -> list[str]:
@@ -152,10 +144,6 @@ def _write_images(folder: Path, posed: Posed) -> list[str]:
         cv2.imwrite(str(folder / name), posed.frames.read(int(i))[..., ::-1])
         names.append(name)
     return names
-
-
-def _calibration(frames: FrameSet) -> Calibration:
-    return Calibration(frames.width, frames.height, frames.intrinsics, None)
 
 
 def _write_colmap(folder: Path, posed: Posed, file_names: list[str], text: bool) -> None:
@@ -180,13 +168,8 @@ def _write_colmap(folder: Path, posed: Posed, file_names: list[str], text: bool)
 def _write_nerfstudio(folder: Path, posed: Posed, file_names: list[str]) -> None:
     """``transforms.json`` (OpenGL axes), with nerfstudio's train / test split for a fit's held-out frames."""
     paths = [f"images/{name}" for name in file_names]
-    write_transforms_json(folder / "transforms.json", paths, posed.c2w, _calibration(posed.frames))
-    if posed.test.any():
-        data = json.loads((folder / "transforms.json").read_text())
-        data["train_filenames"] = [p for p, held in zip(paths, posed.test) if not held]
-        data["test_filenames"] = [p for p, held in zip(paths, posed.test) if held]
-        data["val_filenames"] = data["test_filenames"]
-        write_text_atomic(folder / "transforms.json", json.dumps(data, indent=1) + "\n")
+    calib = Calibration(posed.frames.width, posed.frames.height, posed.frames.intrinsics, None)
+    write_transforms_json(folder / "transforms.json", paths, posed.c2w, calib, posed.test if posed.test.any() else None)
 
 
 def _fused_points(artifact: Path, posed: Posed) -> tuple[np.ndarray, np.ndarray]:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..common.artifacts import InputRef, create_artifact, file_sha256, open_artifact, read_array, reserved
-from ..common.datasets import write_tum_trajectory
+from ..common.datasets import frame_timestamps, write_tum_trajectory
 from ..common.device import seed_everything
 from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
@@ -100,16 +100,8 @@ def _run(config: TrackConfig, frames_path: Path, out: Path, depth: Path | None, 
     if export_tum is not None:
         with open_artifact(out, STAGE) as (f, _):
             c2w, registered = f["poses/c2w"][()], f["poses/registered"][()]
-        write_tum_trajectory(Path(export_tum), _timestamps(frames.names)[registered], c2w[registered])
+        write_tum_trajectory(Path(export_tum), frame_timestamps(frames.names)[registered], c2w[registered])
     return out
-
-
-def _timestamps(names: list[str]) -> np.ndarray:
-    """Frame names that are timestamps (TUM) keep them; others are numbered at 10 Hz."""
-    try:
-        return np.array([float(Path(n).stem) for n in names])
-    except ValueError:
-        return np.arange(len(names)) / 10.0
 
 
 def _run_colmap(config: TrackConfig, frames: FrameSet, out: Path) -> None:
