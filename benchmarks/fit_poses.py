@@ -1,10 +1,11 @@
-"""Does ``dpsr fit`` improve the poses it refines? The track's ATE and RPE_r beside the fit's, per pose learning rate.
+"""Does ``dpsr fit`` improve the poses it refines? The track's ATE and RPE_r beside the fit's, per loop variant.
 
 A synthetic corridor (``--frames``, 320x240, 0.2 m a frame, seed ``--seed``), the geometric depth prior and the
-default track, then the incremental fit (``--preset``, at 96x72 as in ``make demo``) once per ``--rates`` entry
-(rotation/translation Adam learning rates). Ground truth is used only to score. Columns: ATE after Sim(3)
-alignment (m), RMS of the frame-to-frame rotation error (deg), mean held-out PSNR, the fit's wall time.
-Run: ``.venv/bin/python benchmarks/fit_poses.py [--frames 40] [--rates 5e-3/5e-4,5e-4/5e-5]``.
+default track, then the incremental fit (``--preset``, at 96x72 as in ``make demo``) once per ``--variants``
+entry: ``preset`` or comma-separated ``IncrementalConfig`` overrides such as ``lr_rotation=5e-4,lr_translation=5e-5``.
+Ground truth is used only to score. Columns: ATE after Sim(3) alignment (m), RMS of the frame-to-frame rotation
+error (deg), mean held-out PSNR, the fit's wall time.
+Run: ``.venv/bin/python benchmarks/fit_poses.py [--frames 40] [--variants "preset;fba_weight=10"]``.
 """
 
 from __future__ import annotations
@@ -49,7 +50,11 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--preset", default="fast")
-    parser.add_argument("--rates", default="5e-3/5e-4,5e-4/5e-5", help="rotation/translation pairs, comma-separated")
+    parser.add_argument(
+        "--variants",
+        default="preset;lr_rotation=5e-4,lr_translation=5e-5",
+        help="';'-separated; each 'preset' or comma-separated IncrementalConfig overrides (name=value)",
+    )
     parser.add_argument("--work", type=Path, default=None, help="keep the artifacts here")
     args = parser.parse_args()
     progress.set_enabled(False)
@@ -66,19 +71,22 @@ def main() -> None:
         )
         print("| poses | ATE (m) | RPE_r (deg/frame) | held-out PSNR (dB) | fit wall (s) |\n|---|---|---|---|---|")
         print(f"| the track (input) | {ate:.4f} | {rpe_r:.3f} | - | - |", flush=True)
-        for pair in args.rates.split(","):
-            lr_rotation, lr_translation = (float(v) for v in pair.split("/"))
+        for variant in args.variants.split(";"):
+            overrides = {} if variant == "preset" else dict(item.split("=") for item in variant.split(","))
             config = fit_preset(args.preset)
             config.frames = replace(config.frames, size=(96, 72))
             config.device = "cpu"
-            config.incremental = replace(config.incremental, lr_rotation=lr_rotation, lr_translation=lr_translation)
+            config.incremental = replace(
+                config.incremental,
+                **{k: type(getattr(config.incremental, k))(float(v)) for k, v in overrides.items()},
+            )
             start = time.perf_counter()
-            out = fit(config, scene, work / f"fit_{pair.replace('/', '_')}.h5", depth=prior, track=tracked)
+            out = fit(config, scene, work / f"fit_{len(list(work.glob('fit_*.h5')))}.h5", depth=prior, track=tracked)
             wall = time.perf_counter() - start
             with h5py.File(out) as f:
                 ate, rpe_r = scores(f["poses/c2w"][()], truth)
                 psnr = float(np.mean(f["fit/test_psnr"][()]))
-            print(f"| fit, pose rates {pair} | {ate:.4f} | {rpe_r:.3f} | {psnr:.2f} | {wall:.0f} |", flush=True)
+            print(f"| fit, {variant} | {ate:.4f} | {rpe_r:.3f} | {psnr:.2f} | {wall:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

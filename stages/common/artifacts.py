@@ -43,6 +43,9 @@ from .errors import ArtifactError, DpsrInputError
 from .frames import FrameSet
 
 DEFAULT_SCHEMA_VERSION = 1
+# A track's per-frame state (/track/state): what its pose rests on. Fit reads it to weigh the track's motions.
+TRACKED, ROTATION_ONLY, LOST = 0, 1, 2
+FRAME_STATES = ("tracked", "rotation-only", "lost")
 _STR = h5py.string_dtype()
 _LOCKS: dict[Path, int] = {}  # outputs this process holds: resolved path -> open lock file
 _hdf5_state = {"broken": False}  # a file could not be closed after a failed write (see hdf5_broken)

@@ -28,10 +28,12 @@ import numpy as np
 import torch
 
 from ..common import progress
+from ..common.artifacts import ROTATION_ONLY
 from ..common.camera import backproject
 from ..common.device import trim_memory
 from ..common.flow import DenseFlow, forward_backward_error
 from ..common.geometry import Intrinsics, invert_pose, pixel_centres
+from ..common.radiance.appearance import FrameAppearance
 from ..common.radiance.field import VMField
 from ..common.radiance.volume import render_image
 from .losses import fba_consistency_loss, induced_flow_loss, photometric_loss
@@ -61,7 +63,9 @@ class IncrementalConfig:
         max_window: ... or when the window holds this many frames.
         overlap: frames a new field keeps from the previous one.
         radius_scale: a field's radius is this times the scene's median depth (world units per field unit).
-        lr_rotation, lr_translation: Adam learning rates of the pose twists (the paper's 5e-3, 5e-4).
+        lr_rotation, lr_translation: Adam learning rates of the pose twists (a tenth of the paper's 5e-3, 5e-4:
+            Adam moves a twist by about its rate a step, and the paper's rotation rate is 0.29 degrees, more than
+            a good track's error; docs/fit.md).
         pose_lr_decay: pose learning rates fall to this fraction over a field's expected life.
         fba_weight, flow_weight: lambda_3 and lambda_4 = lambda_5.
         flow_pixels: rays per step that enter the flow losses (a subset of the batch).
@@ -70,6 +74,10 @@ class IncrementalConfig:
         refine_poses: refine the train poses jointly with the fields; off keeps the track's poses (held-out
             poses are still fitted to their frozen field).
         test_pose_iters: steps optimising each held-out pose against its frozen field.
+        appearance: learn a colour transform per frame (exposure, white balance): a train frame's with the
+            field, a held-out frame's with its pose; off renders every frame with the field's colours.
+        lr_appearance: Adam learning rate of the transforms.
+        appearance_weight: weight of their squared distance from the identity.
     """
 
     init_frames: int = 5
@@ -80,8 +88,8 @@ class IncrementalConfig:
     max_window: int = 30
     overlap: int = 5
     radius_scale: float = 1.0
-    lr_rotation: float = 5e-3
-    lr_translation: float = 5e-4
+    lr_rotation: float = 5e-4
+    lr_translation: float = 5e-5
     pose_lr_decay: float = 0.1
     fba_weight: float = 1.0
     flow_weight: float = 1.0
@@ -90,6 +98,9 @@ class IncrementalConfig:
     single_field: bool = False
     refine_poses: bool = True
     test_pose_iters: int = 40
+    appearance: bool = True
+    lr_appearance: float = 1e-3
+    appearance_weight: float = 0.01
 
 
 @dataclass
@@ -112,6 +123,8 @@ class LoopInputs:
         read_frame: ``index -> uint8 RGB [H, W, 3]``; frames are read when they enter a window.
         prior, confidence: ``index -> [H, W]`` arrays, or None without a depth prior.
         track_relative: the tracker's relative motions ``T_{k-1 -> k}`` (camera k-1 to camera k, world units).
+        track_state: per frame, what the track's motion into it rests on (``TRACKED`` or ``ROTATION_ONLY``; the
+            fit refuses a track with lost frames).
         alignment: per-frame prior alignment, seeded from the track's depth scale.
         test: held-out frames.
         scene_depth: the scene's median depth (track units), which sizes each field.
@@ -125,6 +138,7 @@ class LoopInputs:
     prior: Callable[[int], np.ndarray] | None
     confidence: Callable[[int], np.ndarray] | None
     track_relative: np.ndarray
+    track_state: np.ndarray
     alignment: DepthAlignment
     test: np.ndarray
     scene_depth: float
@@ -140,7 +154,7 @@ class IncrementalFit:
         n_frames, width, height, K = inputs.n_frames, inputs.width, inputs.height, inputs.K
         self.n, self.width, self.height, self.K = n_frames, width, height, K
         self.read_frame, self.prior, self.confidence = inputs.read_frame, inputs.prior, inputs.confidence
-        self.relative = inputs.track_relative
+        self.relative, self.track_state = inputs.track_relative, inputs.track_state
         self.alignment, self.test, self.scene_depth = inputs.alignment, inputs.test, inputs.scene_depth
         self.spec, self.train, self.sampling, self.field_spec = (
             config.incremental,
@@ -150,6 +164,7 @@ class IncrementalFit:
         )
         self.device, self.seed = device, config.seed
         self.poses = PoseSet(np.repeat(np.eye(4)[None], n_frames, 0)).to(device)
+        self.appearance = FrameAppearance(n_frames).to(device) if self.spec.appearance else None
         self.frozen = np.zeros(n_frames, bool)
         self.posed = np.zeros(n_frames, bool)
         self.store = FrameStore(width, height, device)
@@ -209,13 +224,18 @@ class IncrementalFit:
         self.posed[k] = True
 
     def _pose_optimizer(self) -> torch.optim.Optimizer:
-        return torch.optim.Adam(
-            [
-                {"params": [self.poses.rho], "lr": self.spec.lr_translation},
-                {"params": [self.poses.omega], "lr": self.spec.lr_rotation},
-            ],
-            betas=(0.9, 0.999),
-        )
+        """Adam over the pose twists and, when learned, the frames' appearance (the last group)."""
+        groups = [
+            {"params": [self.poses.rho], "lr": self.spec.lr_translation},
+            {"params": [self.poses.omega], "lr": self.spec.lr_rotation},
+        ]
+        if self.appearance is not None:
+            groups.append({"params": [self.appearance.delta], "lr": self.spec.lr_appearance})
+        return torch.optim.Adam(groups, betas=(0.9, 0.999))
+
+    def _frame_parameters(self) -> list[torch.nn.Parameter]:
+        """What is optimised per frame: the pose twists and the appearance."""
+        return [self.poses.rho, self.poses.omega] + ([] if self.appearance is None else [self.appearance.delta])
 
     # ------------------------------------------------------------------------------------------- losses
     def _joint_loss(
@@ -247,13 +267,15 @@ class IncrementalFit:
                 )
                 total = total + spec.flow_weight * term
                 losses[name] = float(term.detach())
+        if self.appearance is not None and spec.appearance_weight > 0:
+            total = total + spec.appearance_weight * self.appearance.regulariser(batch["index"])
         if spec.fba_weight > 0 and self.prior is not None:
             pairs = [k for k in window if k - 1 in window and not self.frozen[k]]
             if pairs:
-                total = total + spec.fba_weight * self._fba_term(pairs, losses, scale)
+                total = total + spec.fba_weight * self._fba_term(pairs, losses)
         return total
 
-    def _fba_term(self, pairs: list[int], losses: dict[str, float], scale: float) -> torch.Tensor:
+    def _fba_term(self, pairs: list[int], losses: dict[str, float]) -> torch.Tensor:
         """Reprojection consistency of each open pair ``(k-1, k)`` with the tracker's relative pose."""
         gen = torch.Generator().manual_seed(len(pairs))
         pix = torch.randint(0, self.width * self.height, (self.spec.fba_points,), generator=gen).to(self.device)
@@ -270,7 +292,8 @@ class IncrementalFit:
         index = torch.tensor(pairs, device=self.device)
         refined = torch.linalg.inv(self.poses(index)) @ self.poses(index - 1)
         tracked = torch.as_tensor(self.relative[pairs], dtype=torch.float32, device=self.device)
-        term = fba_consistency_loss(self.Kt, torch.stack(points), refined, tracked, scale)
+        rotation_only = torch.from_numpy(self.track_state[pairs] == ROTATION_ONLY).to(self.device)
+        term = fba_consistency_loss(self.Kt, torch.stack(points), refined, tracked, rotation_only)
         losses["fba"] = float(term.detach())
         return term
 
@@ -286,7 +309,17 @@ class IncrementalFit:
         )
         life = self.spec.init_iters + self.spec.iters_per_frame * self.spec.max_window + self.spec.refine_iters
         train = FieldTrainingConfig(**{**self.train.__dict__, "iters": life})
-        return FieldTrainer(field, self.poses, self.K.as_array(), self.store, self.alignment, train, self.sampling, rng)
+        return FieldTrainer(
+            field,
+            self.poses,
+            self.K.as_array(),
+            self.store,
+            self.alignment,
+            train,
+            self.sampling,
+            rng,
+            appearance=self.appearance,
+        )
 
     def _steps(self, trainer: FieldTrainer, window: list[int], count: int, recent: list[int]) -> None:
         """``count`` joint steps: the field, and the open poses of the window (not frozen, not held out)."""
@@ -296,6 +329,8 @@ class IncrementalFit:
         # Without pose refinement the rays need no gradient at all, which spares the step its pose backward.
         for p in (self.poses.rho, self.poses.omega):
             p.requires_grad_(self.spec.refine_poses)
+        if self.appearance is not None:
+            self.appearance.delta.requires_grad_(True)
         fixed = torch.from_numpy(self.frozen | self.test).to(self.device)
         pose_opt = self._pose_opt
         for _ in range(count):
@@ -308,7 +343,7 @@ class IncrementalFit:
                 extra_loss=lambda batch, outputs, loss: self._joint_loss(batch, outputs, loss, window),
                 recent=[k for k in recent if not self.test[k]],
             )
-            for p in (self.poses.rho, self.poses.omega):
+            for p in self._frame_parameters():
                 if p.grad is not None:
                     p.grad[fixed] = 0
             pose_opt.step()
@@ -323,14 +358,14 @@ class IncrementalFit:
         return drift > self.spec.max_drift or len(window) >= self.spec.max_window
 
     def _optimise_test_poses(self, trainer: FieldTrainer, frames: list[int]) -> None:
-        """Held-out poses against the frozen field, photometric loss only (field untouched)."""
+        """Held-out poses (and appearance) against the frozen field, photometric loss only (field untouched)."""
         tests = [k for k in frames if self.test[k] and not self.frozen[k]]
         if not tests or self.spec.test_pose_iters <= 0:
             return
         optimizer = self._pose_optimizer()
         for p in trainer.field.parameters():
             p.requires_grad_(False)
-        for p in (self.poses.rho, self.poses.omega):
+        for p in self._frame_parameters():
             p.requires_grad_(True)
         others = torch.ones(self.n, dtype=torch.bool, device=self.device)
         others[tests] = False
@@ -338,8 +373,11 @@ class IncrementalFit:
             optimizer.zero_grad(set_to_none=True)
             batch = trainer.sample_batch(tests, tests)
             out = trainer.render_batch(batch)
-            photometric_loss(out["rgb"], batch["rgb"]).backward()
-            for p in (self.poses.rho, self.poses.omega):
+            loss = photometric_loss(trainer.seen_colours(out, batch), batch["rgb"])
+            if self.appearance is not None:
+                loss = loss + self.spec.appearance_weight * self.appearance.regulariser(batch["index"])
+            loss.backward()
+            for p in self._frame_parameters():
                 p.grad[others] = 0
             optimizer.step()
         trim_memory()

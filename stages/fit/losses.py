@@ -80,22 +80,34 @@ def fba_consistency_loss(
     points: torch.Tensor,
     refined: torch.Tensor,
     tracked: torch.Tensor,
-    scale: float,
-    delta: float = 0.01,
+    rotation_only: torch.Tensor | None = None,
+    delta_px: float = 1.0,
 ) -> torch.Tensor:
-    """``L_FBA``: Huber distance between the reprojections of a frame's points under two relative poses.
+    """``L_FBA``: the paper's sum over a frame's points of the Huber distance, in pixels, between their
+    reprojections under the refined and the tracked relative pose; the mean over frame pairs.
 
     Args:
+        K: intrinsics of the working resolution (the distances are in its pixels).
         points: ``[F, P, 3]`` points of frame k-1 (its back-projected aligned prior), per pair.
         refined: ``[F, 4, 4]`` the relative poses being optimised (camera k-1 to camera k).
-        tracked: ``[F, 4, 4]`` the FBA tracker's estimates of the same relative poses.
-        scale: pixels per unit (the image's longer side); delta: Huber threshold in those units.
+        tracked: ``[F, 4, 4]`` the tracker's estimates of the same relative poses.
+        rotation_only: ``[F]`` pairs whose tracked translation is a guess (the tracker measured the rotation
+            alone): their points are taken at infinity, so only the rotations are compared.
+        delta_px: Huber threshold, pixels.
     """
-    a = torch.einsum("fij,fpj->fpi", refined[:, :3, :3], points) + refined[:, None, :3, 3]
-    b = torch.einsum("fij,fpj->fpi", tracked[:, :3, :3], points) + tracked[:, None, :3, 3]
-    front = in_front(a[..., 2]) & in_front(b[..., 2])
-    pa, pb = project(a.reshape(-1, 3), K)[0], project(b.reshape(-1, 3), K)[0]
-    distance = (pa - pb).norm(dim=-1) / scale
-    huber = torch.where(distance < delta, 0.5 * distance.square() / delta, distance - 0.5 * delta)
-    mask = front.reshape(-1)
-    return huber[mask].mean() if mask.any() else distance.sum() * 0.0
+    if rotation_only is not None and rotation_only.any():
+        keep_t = (~rotation_only).to(points.dtype)[:, None]
+        direction = torch.nn.functional.normalize(points, dim=-1)
+        points = torch.where(rotation_only[:, None, None], direction, points)
+        refined_t, tracked_t = refined[:, :3, 3] * keep_t, tracked[:, :3, 3] * keep_t
+    else:
+        refined_t, tracked_t = refined[:, :3, 3], tracked[:, :3, 3]
+    a = torch.einsum("fij,fpj->fpi", refined[:, :3, :3], points) + refined_t[:, None]
+    b = torch.einsum("fij,fpj->fpi", tracked[:, :3, :3], points) + tracked_t[:, None]
+    front = (in_front(a[..., 2]) & in_front(b[..., 2]))[..., None]
+    # Points behind either camera are left out; they are moved in front first, so no gradient meets a 1/z blow-up.
+    ahead = torch.tensor([0.0, 0.0, 1.0], dtype=a.dtype, device=a.device)
+    a, b = torch.where(front, a, ahead), torch.where(front, b, ahead)
+    distance = (project(a, K)[0] - project(b, K)[0]).norm(dim=-1)
+    huber = torch.where(distance < delta_px, 0.5 * distance.square() / delta_px, distance - 0.5 * delta_px)
+    return (huber * front[..., 0]).sum(-1).mean()

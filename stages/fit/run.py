@@ -23,12 +23,21 @@ import numpy as np
 import torch
 
 from ..common import progress
-from ..common.artifacts import InputRef, create_artifact, open_artifact, read_array, reserved, resumable_artifact
+from ..common.artifacts import (
+    TRACKED,
+    InputRef,
+    create_artifact,
+    open_artifact,
+    read_array,
+    reserved,
+    resumable_artifact,
+)
 from ..common.datasets import load_ground_truth
 from ..common.device import resolve_device, seed_everything, trim_memory
 from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
 from ..common.geometry import Intrinsics, invert_pose
+from ..common.radiance.appearance import apply_affine
 from ..common.radiance.field import FieldConfig, VMField
 from ..common.radiance.volume import SamplingConfig, render_image
 from .incremental import ClosedField, IncrementalConfig, IncrementalFit, LoopInputs
@@ -326,15 +335,23 @@ def _test_psnr(
     return psnrs
 
 
-def _read_track(frames: FrameSet, track: Path, c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, str]:
-    """Relative motions ``T_{k-1 -> k}`` (from the poses where the track has none), FBA's depth scale, method."""
+def _read_track(
+    frames: FrameSet, track: Path, c2w: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, str]:
+    """Relative motions ``T_{k-1 -> k}`` (from the poses where the track has none), the frames' states (every
+    frame tracked in a track without them, COLMAP's), FBA's depth scale, the method."""
     with open_artifact(track, "track", frames=frames) as (f, _):
         relative = read_array(f, "poses/relative") if "poses/relative" in f else None
+        state = (
+            read_array(f, "track/state").astype(np.uint8)
+            if "track/state" in f
+            else np.full(len(frames), TRACKED, np.uint8)
+        )
         scale = read_array(f, "track/depth_scale") if "track/depth_scale" in f else None
         method = str(f["track"].attrs.get("method", "?"))
     if relative is None:
         relative = np.stack([np.eye(4)] + [invert_pose(c2w[k]) @ c2w[k - 1] for k in range(1, len(c2w))])
-    return relative, scale, method
+    return relative, state, scale, method
 
 
 def _prepare(
@@ -361,7 +378,7 @@ def _run_incremental(
     config: FitConfig, frames_path: Path, out: Path, track: Path, depth: Path | None, resume: bool
 ) -> Path:
     device, frames, inputs, test, _ = _prepare(config, frames_path, track, depth)
-    relative, depth_scale, method = _read_track(frames, track, inputs.c2w)
+    relative, state, depth_scale, method = _read_track(frames, track, inputs.c2w)
     track_c2w, K = inputs.c2w, inputs.intrinsics
     n = len(frames)
     alignment = _alignment(inputs)
@@ -369,17 +386,18 @@ def _run_incremental(
     log.info("incremental fit of %d frames from the %s track; scene depth %.3g (track units)", n, method, scene_depth)
     prior, conf = inputs.prior, inputs.confidence
     loop_inputs = LoopInputs(
-        n,
-        frames.width,
-        frames.height,
-        K,
-        frames.read,
-        None if prior is None else prior.__getitem__,
-        None if conf is None else conf.__getitem__,
-        relative,
-        alignment,
-        test,
-        scene_depth,
+        n_frames=n,
+        width=frames.width,
+        height=frames.height,
+        K=K,
+        read_frame=frames.read,
+        prior=None if prior is None else prior.__getitem__,
+        confidence=None if conf is None else conf.__getitem__,
+        track_relative=relative,
+        track_state=state,
+        alignment=alignment,
+        test=test,
+        scene_depth=scene_depth,
     )
     loop = IncrementalFit(loop_inputs, config, device)
     tmp = out.with_name(out.name + ".tmp")
@@ -409,6 +427,8 @@ def _run_incremental(
             f["poses/c2w"][...] = np.where(loop.posed[:, None, None], loop.poses.matrices(), np.eye(4))
             f["fit/posed"][...] = loop.posed
             f["fit/depth_alignment"][...] = np.nan_to_num(alignment.scale_shift, nan=0.0)
+            if loop.appearance is not None:
+                f["fit/appearance"][...] = loop.appearance.affine()
             # A frame in an overlap keeps the depth of its first field, the one its pose was refined with.
             fresh = [k for k in closed.frames if not f["fit/refined_depth"][k].any()]
             for k, d in loop.refined_depth(trainer, fresh).items():
@@ -487,6 +507,11 @@ def _create_incremental_layout(f, n: int, frames: FrameSet, K: Intrinsics, test:
     g.create_dataset("depth_alignment", data=np.zeros((n, 2))).attrs["meaning"] = (
         "a, b: inverse depth in world units = a * prior + b"
     )
+    eye = np.concatenate([np.eye(3), np.zeros((3, 1))], 1)
+    g.create_dataset("appearance", data=np.repeat(eye[None], n, 0)).attrs["meaning"] = (
+        "[A | b] per frame: the frame saw colour A c + b where the field renders c (colours in [0, 1]); "
+        "identity where appearance was not learned (--no-appearance, frame 0)"
+    )
     rd = g.create_dataset(
         "refined_depth",
         shape=(n, frames.height, frames.width),
@@ -508,6 +533,8 @@ def _restore(f, loop: IncrementalFit) -> tuple[int, list[int]]:
     loop.frozen[:] = posed
     saved = f["fit/depth_alignment"][()]
     loop.alignment.scale_shift[:] = np.where(saved[:, :1] == 0, np.nan, saved)  # a = 0 marks "never fitted"
+    if loop.appearance is not None:
+        loop.appearance.load(f["fit/appearance"][()])
     return int(last) + 1, [int(k) for k in f["fields"][last].attrs["next_window"]]
 
 
@@ -525,6 +552,9 @@ def _incremental_test_psnr(
         vm = VMField.read(g, loop.device)
         for k in covered:
             c2w = loop.poses(torch.tensor([k], device=loop.device))[0]
-            rgb = render_image(vm, loop.Kt, c2w, frames.width, frames.height, sampling)["rgb"].clamp(0, 1).cpu().numpy()
+            rgb = render_image(vm, loop.Kt, c2w, frames.width, frames.height, sampling)["rgb"].cpu().numpy()
+            if loop.appearance is not None:
+                rgb = apply_affine(rgb, loop.appearance.affine()[k])
+            rgb = np.clip(rgb, 0, 1)
             psnrs[k] = psnr_from_mse(float(((rgb - frames.read_float(k)) ** 2).mean()))
     return [psnrs[k] for k in sorted(psnrs)]

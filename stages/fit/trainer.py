@@ -15,6 +15,7 @@ import torch
 
 from ..common.geometry import orthonormalize
 from ..common.lie_torch import se3_exp
+from ..common.radiance.appearance import FrameAppearance
 from ..common.radiance.field import VMField, resolution_schedule
 from ..common.radiance.rays import camera_rays
 from ..common.radiance.volume import SamplingConfig, render_rays
@@ -214,6 +215,8 @@ class FieldTrainer:
         alignment: per-frame prior alignment (shared across fields: it is a property of the frames).
         spec: schedule; sampling: ray sampling.
         generator: numpy generator for ray selection.
+        appearance: per-frame colour transforms applied to the rendered colours before the photometric loss
+            (the caller optimises them); None renders the field's colours as they are.
     """
 
     def __init__(
@@ -227,8 +230,10 @@ class FieldTrainer:
         sampling: SamplingConfig,
         generator: np.random.Generator,
         use_depth_guide: bool = True,
+        appearance: FrameAppearance | None = None,
     ) -> None:
         self.field, self.poses, self.store, self.alignment = field, poses, store, alignment
+        self.appearance = appearance
         self.spec, self.sampling = spec, sampling
         self.K = torch.as_tensor(np.asarray(intrinsics, np.float32), device=store.device)
         self.rng = generator
@@ -310,6 +315,10 @@ class FieldTrainer:
         origins, dirs = camera_rays(self.K, c2w, batch["uv"])
         return render_rays(self.field, origins, dirs, self.sampling, guide=self._guide(batch), training=True)
 
+    def seen_colours(self, out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The rendered colours as each ray's frame saw them (through its appearance, when there is one)."""
+        return out["rgb"] if self.appearance is None else self.appearance(out["rgb"], batch["index"])
+
     def step(self, frames: list[int], extra_loss=None, recent: list[int] = ()) -> dict[str, float]:
         """One optimiser step on rays from ``frames``, always including the frames in ``recent``.
 
@@ -324,7 +333,7 @@ class FieldTrainer:
             group["lr"] = group["base"] * scale
         batch = self.sample_batch(frames, list(recent))
         out = self.render_batch(batch)
-        photo = photometric_loss(out["rgb"], batch["rgb"])
+        photo = photometric_loss(self.seen_colours(out, batch), batch["rgb"])
         loss = spec.photometric_weight * photo
         losses = {"photometric": float(photo.detach()), "psnr": psnr_from_mse(float(photo.detach()))}
         rendered_inv = 1 / out["depth"].clamp_min(1e-6)

@@ -1,12 +1,14 @@
 """``dpsr render``: images, depth and video from a fit artifact.
 
 Views are the fit's own frames (``--frames train|test|all``) or arbitrary poses from a file (``--poses``,
-TUM or transforms.json, in the fit's world frame). Each view is rendered by the field whose centre is
-nearest its camera; where two fields are nearly as close, their colours and depths are blended with a
-weight that ramps from 0 (the nearer field alone) to 1/2 (equidistant), so a video crossing the switch
-does not jump. A fit frame chooses only among the fields that were trained with it (a held-out frame: the
-field its pose was optimised against, the first that covers it), as LocalRF evaluates: another field has
-seen that stretch of the scene from farther away, if at all.
+TUM or transforms.json, in the fit's world frame). A fit frame is drawn through its learned colour transform
+(its exposure and white balance); other views keep the field's colours.
+
+Each view is rendered by the field whose centre is nearest its camera; where two fields are nearly as close,
+their colours and depths are blended with a weight that ramps from 0 (the nearer field alone) to 1/2
+(equidistant), so a video crossing the switch does not jump. A fit frame chooses only among the fields that
+were trained with it (a held-out frame: the field its pose was optimised against, the first that covers it),
+as LocalRF evaluates: another field has seen that stretch of the scene from farther away, if at all.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from ..common.datasets import load_ground_truth
 from ..common.device import resolve_device
 from ..common.errors import DpsrInputError
 from ..common.geometry import Intrinsics, orthonormalize
+from ..common.radiance.appearance import apply_affine
 from ..common.radiance.field import VMField
 from ..common.radiance.volume import SamplingConfig, render_image
 
@@ -85,6 +88,7 @@ class Scene:
     test: np.ndarray
     sha1: list[str]
     ranges: np.ndarray  # [F, 2] half-open frame range of each field
+    appearance: np.ndarray | None  # [N, 3, 4] each fit frame's colour transform [A | b]; None: the field's colours
 
     def candidates(self, frame: int | None) -> list[int]:
         """Fields that may render fit frame ``frame`` (every field for an arbitrary pose)."""
@@ -111,7 +115,8 @@ def read_scene(path: Path, device: str = "cpu") -> Scene:
         c2w = read_array(f, "poses/c2w")
         test = read_array(f, "fit/test").astype(bool)
         sha1 = [h.decode() if isinstance(h, bytes) else str(h) for h in f["frames/sha1"][()]]
-    return Scene(fields, sampling, K, width, height, header.frame_names, c2w, test, sha1, ranges)
+        appearance = read_array(f, "fit/appearance") if "fit/appearance" in f else None
+    return Scene(fields, sampling, K, width, height, header.frame_names, c2w, test, sha1, ranges, appearance)
 
 
 def field_weights(centres: np.ndarray, position: np.ndarray) -> list[tuple[int, float]]:
@@ -168,10 +173,12 @@ def _run(config: RenderConfig, fit: Path, out: Path, poses: Path | None, video: 
         for j, w in field_weights(centres[candidates], views.c2w[i][:3, 3]):
             k = candidates[j]
             out_k = render_image(scene.fields[k], intr, c2w, width, height, scene.sampling, config.chunk)
-            colour += w * out_k["rgb"].clamp(0, 1).cpu().numpy()
+            colour += w * out_k["rgb"].cpu().numpy()
             depth[i] += w * out_k["depth"].cpu().numpy()
             acc[i] += w * out_k["acc"].cpu().numpy()
-        rgb[i] = np.round(colour * 255).astype(np.uint8)
+        if views.frames is not None and scene.appearance is not None:  # a fit frame, as that frame saw it
+            colour = apply_affine(colour, scene.appearance[views.frames[i]])
+        rgb[i] = np.round(np.clip(colour, 0, 1) * 255).astype(np.uint8)
     wall = time.perf_counter() - start
     log.info("rendered %d views at %dx%d in %.1f s", n, width, height, wall)
 

@@ -15,14 +15,23 @@ from pathlib import Path
 
 import numpy as np
 
-from ..common.artifacts import InputRef, create_artifact, file_sha256, open_artifact, read_array, reserved
+from ..common.artifacts import (
+    FRAME_STATES,
+    LOST,
+    InputRef,
+    create_artifact,
+    file_sha256,
+    open_artifact,
+    read_array,
+    reserved,
+)
 from ..common.datasets import frame_timestamps, write_tum_trajectory
 from ..common.device import seed_everything
 from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
 from ..common.geometry import invert_pose, motion
 from .global_ba import GlobalBAConfig, GlobalBAResult, refine_track
-from .tracker import FRAME_STATES, LOST, FBAConfig
+from .tracker import FBAConfig
 
 log = logging.getLogger("dpsr")
 

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from ..common import progress
+from ..common.artifacts import LOST, ROTATION_ONLY, TRACKED
 from ..common.camera import backproject, project
 from ..common.frames import FrameSet
 from ..common.geometry import (
@@ -48,8 +49,6 @@ from .window import WindowConfig, WindowFrame, bundle_adjust
 log = logging.getLogger("dpsr")
 
 SAME_START_PX = 0.5  # starts closer than this (pixels) end in the same minimum at the finest level
-TRACKED, ROTATION_ONLY, LOST = 0, 1, 2  # a frame's state (/track/state)
-FRAME_STATES = ("tracked", "rotation-only", "lost")
 TRANSLATION_DECAY = 0.9  # per frame posed without depth, the motion model's translation shrinks by this
 RELOCALISE_KEYFRAMES = 3  # keyframes a lost frame is tried against, newest first
 

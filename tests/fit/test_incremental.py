@@ -71,17 +71,18 @@ def test_bound_test_opens_fields_with_overlapping_windows_and_releases_frames():
         flow_pixels=32,
     )
     inputs = LoopInputs(
-        n,
-        w,
-        h,
-        Intrinsics(20, 20, 12, 9),
-        images.__getitem__,
-        None,
-        None,
-        _walk(n, 0.1),
-        DepthAlignment(n, shift=False),
-        np.zeros(n, bool),
-        1.0,
+        n_frames=n,
+        width=w,
+        height=h,
+        K=Intrinsics(20, 20, 12, 9),
+        read_frame=images.__getitem__,
+        prior=None,
+        confidence=None,
+        track_relative=_walk(n, 0.1),
+        track_state=np.zeros(n, np.uint8),
+        alignment=DepthAlignment(n, shift=False),
+        test=np.zeros(n, bool),
+        scene_depth=1.0,
     )
     config = FitConfig(
         incremental=spec,
@@ -130,20 +131,30 @@ def test_fba_consistency_is_zero_for_agreeing_poses_and_grows_apart():
     K = torch.tensor([60.0, 60.0, 32.0, 24.0])
     points = torch.rand(2, 50, 3) + torch.tensor([0.0, 0.0, 2.0])
     tracked = torch.from_numpy(np.stack([se3_exp(np.array([0.1, 0, 0, 0, 0.01, 0]))] * 2)).float()
-    assert float(fba_consistency_loss(K, points, tracked, tracked, 64.0)) < 1e-8
-    apart = [
-        float(
-            fba_consistency_loss(
-                K,
-                points,
-                torch.from_numpy(se3_exp(np.array([e, 0, 0, 0, 0, 0]))).float().expand(2, 4, 4) @ tracked,
-                tracked,
-                64.0,
-            )
-        )
-        for e in (0.01, 0.05)
-    ]
+    assert float(fba_consistency_loss(K, points, tracked, tracked)) < 1e-8
+
+    def moved(twist):
+        return torch.from_numpy(se3_exp(np.array(twist))).float().expand(2, 4, 4) @ tracked
+
+    apart = [float(fba_consistency_loss(K, points, moved([0, 0, 0, 0, e, 0]), tracked)) for e in (0.01, 0.05)]
     assert 0 < apart[0] < apart[1]
+    # The paper's form: pixels, summed over a pair's points. 0.01 rad about y shifts every point by about
+    # fx * 0.01 = 0.6 px (quadratic part of the Huber), 0.05 rad by about 3 px (linear part).
+    assert 50 * 0.5 * 0.5**2 < apart[0] < 50 * 0.5 * 0.7**2
+    assert 50 * 2.4 < apart[1] < 50 * 3.0
+
+
+def test_fba_consistency_compares_only_rotations_of_rotation_only_pairs():
+    K = torch.tensor([60.0, 60.0, 32.0, 24.0])
+    points = torch.rand(2, 50, 3) + torch.tensor([0.0, 0.0, 2.0])
+    tracked = torch.from_numpy(np.stack([se3_exp(np.array([0.1, 0, 0, 0, 0.01, 0]))] * 2)).float()
+    shifted = tracked.clone()
+    shifted[:, :3, 3] += torch.tensor([0.3, 0.0, 0.0])  # another translation, the same rotation
+    rotation_only = torch.tensor([True, True])
+    assert float(fba_consistency_loss(K, points, tracked, shifted)) > 100
+    assert float(fba_consistency_loss(K, points, shifted, tracked, rotation_only)) < 1e-8
+    turned = torch.from_numpy(se3_exp(np.array([0, 0, 0, 0, 0.02, 0]))).float().expand(2, 4, 4) @ tracked
+    assert float(fba_consistency_loss(K, points, turned, tracked, rotation_only)) > 10
 
 
 @pytest.fixture(scope="module")
@@ -327,6 +338,7 @@ def test_a_fit_frame_is_rendered_only_by_the_fields_trained_with_it():
         test=test,
         sha1=[],
         ranges=np.array([[0, 10], [6, 15], [11, 20]]),
+        appearance=None,
     )
     assert scene.candidates(3) == [0]
     assert scene.candidates(7) == [0, 1]  # a train frame in the overlap: either field, by distance

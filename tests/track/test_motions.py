@@ -8,7 +8,7 @@ import pytest
 from typer.testing import CliRunner
 
 from dpsr_cli.main import app
-from stages.common.artifacts import open_artifact
+from stages.common.artifacts import LOST, ROTATION_ONLY, TRACKED, open_artifact
 from stages.common.datasets import load_ground_truth
 from stages.common.frames import load_frames
 from stages.common.geometry import Intrinsics, invert_pose, motion
@@ -18,7 +18,7 @@ from stages.synth.run import run as synth
 from stages.synth.scenes import build_scene, with_object
 from stages.synth.trajectory import _look_at, angular_rates_deg, orbit
 from stages.track.features import load_unet
-from stages.track.tracker import LOST, ROTATION_ONLY, TRACKED, FBAConfig, Tracker
+from stages.track.tracker import FBAConfig, Tracker
 from stages.track.window import WindowConfig
 
 runner = CliRunner()
