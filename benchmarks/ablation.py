@@ -7,7 +7,7 @@ COLMAP, then one fit per row, each run as its own process (wall time and peak RS
 - w/o Dep.: `--no-depth-loss`;
 - w/o ISR: `--single-field` (one field, no new field at the bound);
 - w/o FBA: the track from `--features image` (classical direct alignment) and `--no-fba-loss`;
-- w/o appearance: `--no-appearance` (no per-frame colour transform);
+- w appearance: `--appearance` (a per-frame colour transform; off in Full, see docs/fit.md);
 - w COLMAP: `--track colmap.h5 --freeze-poses` (local fields on COLMAP's fixed poses);
 - and, poses only, the FBA track, the image track and COLMAP alone.
 
@@ -37,7 +37,7 @@ import h5py
 
 ROOT = Path(__file__).resolve().parents[1]
 DPSR = [sys.executable, "-m", "dpsr_cli.main", "-q"]
-ROWS = ("Full", "w/o Dep.", "w/o ISR", "w/o FBA", "w/o appearance", "w COLMAP")
+ROWS = ("Full", "w/o Dep.", "w/o ISR", "w/o FBA", "w appearance", "w COLMAP")
 
 
 def run(args: list[str]) -> tuple[float, float]:
@@ -113,7 +113,7 @@ class Dataset:
             "w/o Dep.": ["--no-depth-loss"],
             "w/o ISR": ["--single-field"],
             "w/o FBA": ["--no-fba-loss"],
-            "w/o appearance": ["--no-appearance"],
+            "w appearance": ["--appearance"],
         }[row]
         return base + ["--track", track, *extra]
 

@@ -469,8 +469,10 @@ def fit(
     no_depth_loss: bool | None = typer.Option(None, "--no-depth-loss", help="Drop L_d (lambda_2 = 0)."),
     no_flow: bool | None = typer.Option(None, "--no-flow", help="Incremental: drop L_fa and L_fb."),
     no_fba_loss: bool | None = typer.Option(None, "--no-fba-loss", help="Incremental: drop L_FBA."),
-    no_appearance: bool | None = typer.Option(
-        None, "--no-appearance", help="Incremental: no per-frame colour transform (exposure, white balance)."
+    appearance: bool | None = typer.Option(
+        None,
+        "--appearance/--no-appearance",
+        help="Incremental: learn a per-frame colour transform (exposure, white balance) [default: off].",
     ),
     flow_weight: float | None = typer.Option(None, help="Incremental: lambda_4 = lambda_5 (flow losses)."),
     fba_weight: float | None = typer.Option(None, help="Incremental: lambda_3 (FBA consistency)."),
@@ -518,8 +520,8 @@ def fit(
     config = override(fit_preset(preset or FitConfig().preset), FIT_FIELDS, values)
     if freeze_poses:
         config.incremental = replace(config.incremental, refine_poses=False)
-    if no_appearance:
-        config.incremental = replace(config.incremental, appearance=False)
+    if appearance is not None:
+        config.incremental = replace(config.incremental, appearance=appearance)
     config.frames = _frame_options(config.frames, size, max_side, intrinsics, fov)
     typer.echo(str(run(config, frames, out, poses=poses, depth=depth, track=track, resume=bool(resume))))
 

@@ -75,7 +75,8 @@ class IncrementalConfig:
             poses are still fitted to their frozen field).
         test_pose_iters: steps optimising each held-out pose against its frozen field.
         appearance: learn a colour transform per frame (exposure, white balance): a train frame's with the
-            field, a held-out frame's with its pose; off renders every frame with the field's colours.
+            field, a held-out frame's with its pose; off renders every frame with the field's colours. Off by
+            default: on a corridor without exposure changes it cost 0.8 dB held out (docs/fit.md).
         lr_appearance: Adam learning rate of the transforms.
         appearance_weight: weight of their squared distance from the identity.
     """
@@ -98,7 +99,7 @@ class IncrementalConfig:
     single_field: bool = False
     refine_poses: bool = True
     test_pose_iters: int = 40
-    appearance: bool = True
+    appearance: bool = False
     lr_appearance: float = 1e-3
     appearance_weight: float = 0.01
 

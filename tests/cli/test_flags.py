@@ -104,7 +104,7 @@ COMMANDS = {
             ("--overlap", "3", "incremental.overlap", 3),
             ("--single-field", None, "incremental.single_field", True),
             ("--freeze-poses", None, "incremental.refine_poses", False),
-            ("--no-appearance", None, "incremental.appearance", False),
+            ("--appearance", None, "incremental.appearance", True),
             ("--no-depth-loss", None, "train.depth_weight", 0.0),
             ("--no-flow", None, "incremental.flow_weight", 0.0),
             ("--no-fba-loss", None, "incremental.fba_weight", 0.0),

@@ -102,7 +102,14 @@ def test_held_out_appearance_is_fitted_against_the_frozen_field_alone():
     )
     config = FitConfig(
         incremental=IncrementalConfig(
-            init_frames=3, init_iters=2, iters_per_frame=2, refine_iters=2, max_window=5, overlap=2, test_pose_iters=5
+            init_frames=3,
+            init_iters=2,
+            iters_per_frame=2,
+            refine_iters=2,
+            max_window=5,
+            overlap=2,
+            test_pose_iters=5,
+            appearance=True,
         ),
         train=FieldTrainingConfig(rays=64, frames_per_batch=2, final_res=8, upsample_at=(), occupancy_at=()),
         sampling=SamplingConfig(strat=8, surface=0, bf16=False),
