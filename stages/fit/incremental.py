@@ -330,8 +330,6 @@ class IncrementalFit:
         # Without pose refinement the rays need no gradient at all, which spares the step its pose backward.
         for p in (self.poses.rho, self.poses.omega):
             p.requires_grad_(self.spec.refine_poses)
-        if self.appearance is not None:
-            self.appearance.delta.requires_grad_(True)
         fixed = torch.from_numpy(self.frozen | self.test).to(self.device)
         pose_opt = self._pose_opt
         for _ in range(count):

@@ -95,13 +95,11 @@ def fba_consistency_loss(
             alone): their points are taken at infinity, so only the rotations are compared.
         delta_px: Huber threshold, pixels.
     """
-    if rotation_only is not None and rotation_only.any():
+    refined_t, tracked_t = refined[:, :3, 3], tracked[:, :3, 3]
+    if rotation_only is not None:
+        points = torch.where(rotation_only[:, None, None], torch.nn.functional.normalize(points, dim=-1), points)
         keep_t = (~rotation_only).to(points.dtype)[:, None]
-        direction = torch.nn.functional.normalize(points, dim=-1)
-        points = torch.where(rotation_only[:, None, None], direction, points)
-        refined_t, tracked_t = refined[:, :3, 3] * keep_t, tracked[:, :3, 3] * keep_t
-    else:
-        refined_t, tracked_t = refined[:, :3, 3], tracked[:, :3, 3]
+        refined_t, tracked_t = refined_t * keep_t, tracked_t * keep_t
     a = torch.einsum("fij,fpj->fpi", refined[:, :3, :3], points) + refined_t[:, None]
     b = torch.einsum("fij,fpj->fpi", tracked[:, :3, :3], points) + tracked_t[:, None]
     front = (in_front(a[..., 2]) & in_front(b[..., 2]))[..., None]

@@ -37,7 +37,7 @@ from ..common.device import resolve_device, seed_everything, trim_memory
 from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
 from ..common.geometry import Intrinsics, invert_pose
-from ..common.radiance.appearance import apply_affine
+from ..common.radiance.appearance import IDENTITY, apply_affine
 from ..common.radiance.field import FieldConfig, VMField
 from ..common.radiance.volume import SamplingConfig, render_image
 from .incremental import ClosedField, IncrementalConfig, IncrementalFit, LoopInputs
@@ -507,8 +507,7 @@ def _create_incremental_layout(f, n: int, frames: FrameSet, K: Intrinsics, test:
     g.create_dataset("depth_alignment", data=np.zeros((n, 2))).attrs["meaning"] = (
         "a, b: inverse depth in world units = a * prior + b"
     )
-    eye = np.concatenate([np.eye(3), np.zeros((3, 1))], 1)
-    g.create_dataset("appearance", data=np.repeat(eye[None], n, 0)).attrs["meaning"] = (
+    g.create_dataset("appearance", data=np.repeat(IDENTITY[None], n, 0)).attrs["meaning"] = (
         "[A | b] per frame: the frame saw colour A c + b where the field renders c (colours in [0, 1]); "
         "identity where appearance was not learned (--no-appearance, frame 0)"
     )
@@ -544,6 +543,7 @@ def _incremental_test_psnr(
     """PSNR of each held-out frame (in frame order) rendered by the first field that covers it: the one its
     pose was fitted to, as ``dpsr render`` picks it."""
     psnrs: dict[int, float] = {}
+    affine = None if loop.appearance is None else loop.appearance.affine()
     for key in sorted(f["fields"]):
         g = f["fields"][key]
         covered = [int(k) for k in g.attrs["frames"] if test[int(k)] and int(k) not in psnrs]
@@ -553,8 +553,8 @@ def _incremental_test_psnr(
         for k in covered:
             c2w = loop.poses(torch.tensor([k], device=loop.device))[0]
             rgb = render_image(vm, loop.Kt, c2w, frames.width, frames.height, sampling)["rgb"].cpu().numpy()
-            if loop.appearance is not None:
-                rgb = apply_affine(rgb, loop.appearance.affine()[k])
+            if affine is not None:
+                rgb = apply_affine(rgb, affine[k])
             rgb = np.clip(rgb, 0, 1)
             psnrs[k] = psnr_from_mse(float(((rgb - frames.read_float(k)) ** 2).mean()))
     return [psnrs[k] for k in sorted(psnrs)]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from stages.common.radiance.appearance import FrameAppearance, apply_affine
+from stages.common.radiance.appearance import IDENTITY, FrameAppearance, apply_affine
 from stages.common.radiance.field import FieldConfig, VMField
 from stages.common.radiance.volume import SamplingConfig
 from stages.fit.trainer import DepthAlignment, FieldTrainer, FieldTrainingConfig, FrameStore, PoseSet
@@ -58,7 +58,7 @@ def test_a_known_gain_and_bias_are_recovered():
         appearance.delta.grad[0] = 0  # frame 0 keeps the identity: the field holds its colours
         optimizer.step()
     affine = appearance.affine()
-    assert np.array_equal(affine[0], np.concatenate([np.eye(3), np.zeros((3, 1))], 1))
+    assert np.array_equal(affine[0], IDENTITY)
     assert np.abs(np.diag(affine[1, :, :3]) - GAIN).max() < 0.05, affine[1]
     assert np.abs(affine[1, :, 3] - BIAS).max() < 0.03, affine[1]
     assert np.abs(affine[1, :, :3] - np.diag(np.diag(affine[1, :, :3]))).max() < 0.05  # no invented colour mixing
@@ -67,7 +67,7 @@ def test_a_known_gain_and_bias_are_recovered():
 def test_apply_affine_is_the_transform_the_fit_learns():
     appearance = FrameAppearance(3)
     affine = np.concatenate([np.diag(GAIN), BIAS[:, None]], 1)
-    appearance.load(np.stack([np.concatenate([np.eye(3), np.zeros((3, 1))], 1), affine, affine]))
+    appearance.load(np.stack([IDENTITY, affine, affine]))
     rgb = torch.rand(5, 3)
     fitted = appearance(rgb, torch.tensor([1, 1, 2, 2, 1])).detach().numpy()
     assert np.allclose(fitted, apply_affine(rgb.numpy(), affine), atol=1e-6)
@@ -138,4 +138,4 @@ def test_held_out_appearance_is_fitted_against_the_frozen_field_alone():
     # Train frames learned theirs with the field; frame 0 keeps the identity (the gauge).
     affine = loop.appearance.affine()
     assert np.abs(affine[[1, 2, 4]] - affine[0]).max() > 0
-    assert np.array_equal(affine[0], np.concatenate([np.eye(3), np.zeros((3, 1))], 1))
+    assert np.array_equal(affine[0], IDENTITY)

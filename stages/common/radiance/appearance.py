@@ -14,6 +14,8 @@ import numpy as np
 import torch
 from torch import nn
 
+IDENTITY = np.concatenate([np.eye(3), np.zeros((3, 1))], 1)  # [A | b] of a frame that saw the field's colours
+
 
 class FrameAppearance(nn.Module):
     """Affine colour transforms of ``n_frames`` frames, identity at the start."""
