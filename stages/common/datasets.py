@@ -339,11 +339,17 @@ def read_transforms_json(path: Path) -> GroundTruth:
 
 
 def write_transforms_json(
-    path: Path, file_paths: list[str], c2w: np.ndarray, calib: Calibration, held_out: np.ndarray | None = None
+    path: Path,
+    file_paths: list[str],
+    c2w: np.ndarray,
+    calib: Calibration,
+    held_out: np.ndarray | None = None,
+    ply_file: str | None = None,
 ) -> None:
     """Write a nerfstudio ``transforms.json`` (poses converted to OpenGL axes, as that format wants), whole.
 
-    ``held_out`` (per frame) adds nerfstudio's ``train_filenames`` / ``val_filenames`` / ``test_filenames`` split.
+    ``held_out`` (per frame) adds nerfstudio's ``train_filenames`` / ``val_filenames`` / ``test_filenames`` split;
+    ``ply_file`` (relative to the file) is its ``ply_file_path``, the points splatfacto starts from.
     """
     K = calib.intrinsics
     data: dict = {"camera_model": "OPENCV", "w": calib.width, "h": calib.height}
@@ -356,6 +362,8 @@ def write_transforms_json(
         data["train_filenames"] = [fp for fp, held in zip(file_paths, held_out) if not held]
         data["test_filenames"] = [fp for fp, held in zip(file_paths, held_out) if held]
         data["val_filenames"] = data["test_filenames"]
+    if ply_file is not None:
+        data["ply_file_path"] = ply_file
     write_text_atomic(Path(path), json.dumps(data, indent=1) + "\n")
 
 

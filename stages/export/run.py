@@ -31,6 +31,8 @@ log = logging.getLogger("dpsr")
 FORMATS = ("colmap", "nerfstudio", "tum", "ply")
 PLY_STRIDE = 2  # every second pixel of each refined depth map, each way
 PLY_VOXEL = 0.005  # voxel of the point filter, as a share of the median refined depth
+COLMAP_VOXEL_PX = 2.0 * PLY_STRIDE  # a COLMAP point's voxel, in pixels' footprints at the median depth
+COLMAP_MAX_OBSERVATIONS = 2000  # points2D per image of a COLMAP export (a SIFT model has a few thousand)
 
 
 @dataclass
@@ -80,9 +82,9 @@ def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | Non
             raise DpsrInputError(f"{out} is a folder; --format ply writes a file, such as {out / 'points.ply'}")
         with reserved(out, "points.ply"):
             posed = _read_posed(Path(artifact), frames_path, need_frames=True)
-            points, colours = _fused_points(Path(artifact), posed)
-            write_ply(out, points, colours)
-        log.info("wrote %d points to %s", len(points), out)
+            points = _fused_points(Path(artifact), posed)
+            write_ply(out, points.xyz, points.rgb)
+        log.info("wrote %d points to %s", len(points.xyz), out)
         return out
     if out.exists() and not out.is_dir():
         raise DpsrInputError(f"-o {out} is a file; --format {config.format} writes a folder")
@@ -92,10 +94,15 @@ def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | Non
         shutil.rmtree(tmp, ignore_errors=True)
         try:
             file_names = _write_images(tmp / "images", posed)
-            if config.format == "colmap":
-                _write_colmap(tmp / "sparse" / "0", posed, file_names, config.text)
+            points = None
+            if _has_refined_depth(Path(artifact)):
+                points = _fused_points(Path(artifact), posed, COLMAP_VOXEL_PX if config.format == "colmap" else None)
             else:
-                _write_nerfstudio(tmp, posed, file_names)
+                log.info("%s has no refined depth (a track, or a fit on fixed poses): no 3D points", artifact)
+            if config.format == "colmap":
+                _write_colmap(tmp / "sparse" / "0", posed, file_names, points, config.text)
+            else:
+                _write_nerfstudio(tmp, posed, file_names, points)
             if out.exists():
                 shutil.rmtree(out)
             os.replace(tmp, out)
@@ -146,8 +153,9 @@ def _write_images(folder: Path, posed: Posed) -> list[str]:
     return names
 
 
-def _write_colmap(folder: Path, posed: Posed, file_names: list[str], text: bool) -> None:
-    """A COLMAP sparse model: one PINHOLE camera, an image per posed frame, no 3D points."""
+def _write_colmap(folder: Path, posed: Posed, file_names: list[str], points: FusedPoints | None, text: bool) -> None:
+    """A COLMAP sparse model: one PINHOLE camera, an image per posed frame, and the fused points (if any), each
+    observed where the frames' samples of its voxel lie; its statistics go to the log, as model_analyzer's."""
     import pycolmap
 
     folder.mkdir(parents=True)
@@ -156,24 +164,102 @@ def _write_colmap(folder: Path, posed: Posed, file_names: list[str], text: bool)
     camera = pycolmap.Camera.create_from_model_name(1, "PINHOLE", K.fx, posed.frames.width, posed.frames.height)
     camera.params = [K.fx, K.fy, K.cx, K.cy]
     rec.add_camera_with_trivial_rig(camera)
+    observations = _observations(points, len(file_names)) if points is not None else None
     for k, (name, c2w) in enumerate(zip(file_names, posed.c2w)):
-        image = pycolmap.Image(name=name, camera_id=1, image_id=k + 1)
+        keypoints = pycolmap.Point2DList(
+            [pycolmap.Point2D(xy) for xy in observations[k][0]] if observations is not None else []
+        )
+        image = pycolmap.Image(name=name, points2D=keypoints, camera_id=1, image_id=k + 1)
         rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(c2w_to_cam_from_world(c2w)))
+    if points is not None and observations is not None:
+        tracks: dict[int, list] = {}
+        for k, (_, point_ids) in enumerate(observations):
+            for idx, point in enumerate(point_ids.tolist()):
+                tracks.setdefault(point, []).append(pycolmap.TrackElement(k + 1, idx))
+        for point, elements in tracks.items():
+            rec.add_point3D(points.xyz[point], pycolmap.Track(elements), points.rgb[point])
+        rec.update_point_3d_errors()
+    log.info(
+        "COLMAP model: %d cameras, %d images (%d registered), %d points, %d observations, mean track length %.2f, "
+        "mean observations per image %.1f, mean reprojection error %.3f px",
+        rec.num_cameras(),
+        rec.num_images(),
+        rec.num_reg_images(),
+        rec.num_points3D(),
+        rec.compute_num_observations(),
+        rec.compute_mean_track_length(),
+        rec.compute_mean_observations_per_reg_image(),
+        rec.compute_mean_reprojection_error(),
+    )
     if text:
         rec.write_text(str(folder))
     else:
         rec.write(str(folder))
 
 
-def _write_nerfstudio(folder: Path, posed: Posed, file_names: list[str]) -> None:
-    """``transforms.json`` (OpenGL axes), with nerfstudio's train / test split for a fit's held-out frames."""
+def _observations(points: FusedPoints, n_images: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per exported frame, its pixels ``[m, 2]`` and the points they observe ``[m]``: one sample per point and
+    frame, at most :data:`COLMAP_MAX_OBSERVATIONS` per frame, spread evenly over its samples."""
+    pair = points.sample_frame.astype(np.int64) * len(points.xyz) + points.sample_point
+    _, first = np.unique(pair, return_index=True)
+    first = np.sort(first)
+    out = []
+    for k in range(n_images):
+        mine = first[points.sample_frame[first] == k]
+        if len(mine) > COLMAP_MAX_OBSERVATIONS:
+            mine = mine[np.linspace(0, len(mine) - 1, COLMAP_MAX_OBSERVATIONS).astype(np.int64)]
+        out.append((points.sample_uv[mine].astype(np.float64), points.sample_point[mine]))
+    return out
+
+
+def _write_nerfstudio(folder: Path, posed: Posed, file_names: list[str], points: FusedPoints | None) -> None:
+    """``transforms.json`` (OpenGL axes), with nerfstudio's train / test split for a fit's held-out frames, and
+    the fused points as ``points.ply`` (its ``ply_file_path``)."""
     paths = [f"images/{name}" for name in file_names]
     calib = Calibration(posed.frames.width, posed.frames.height, posed.frames.intrinsics, None)
-    write_transforms_json(folder / "transforms.json", paths, posed.c2w, calib, posed.test if posed.test.any() else None)
+    if points is not None:
+        write_ply(folder / "points.ply", points.xyz, points.rgb)
+    write_transforms_json(
+        folder / "transforms.json",
+        paths,
+        posed.c2w,
+        calib,
+        posed.test if posed.test.any() else None,
+        ply_file="points.ply" if points is not None else None,
+    )
 
 
-def _fused_points(artifact: Path, posed: Posed) -> tuple[np.ndarray, np.ndarray]:
-    """World points and colours of every train frame's refined depth, averaged per voxel."""
+def _has_refined_depth(artifact: Path) -> bool:
+    with open_artifact(artifact, read_header(artifact).stage) as (f, _):
+        return "fit/refined_depth" in f
+
+
+@dataclass
+class FusedPoints:
+    """A fit's refined depth of its train frames, back-projected and averaged per voxel.
+
+    Attributes:
+        xyz: ``[P, 3]`` world points (voxel means), world units.
+        rgb: ``[P, 3]`` uint8 colours (voxel means of the frames' pixels).
+        sample_point: ``[M]`` the point each back-projected sample fell into.
+        sample_frame: ``[M]`` the exported frame (index into ``Posed``) each sample came from.
+        sample_uv: ``[M, 2]`` its pixel, centres at +0.5.
+    """
+
+    xyz: np.ndarray
+    rgb: np.ndarray
+    sample_point: np.ndarray
+    sample_frame: np.ndarray
+    sample_uv: np.ndarray
+
+
+def _fused_points(artifact: Path, posed: Posed, voxel_px: float | None = None) -> FusedPoints:
+    """World points and colours of every train frame's refined depth, averaged per voxel.
+
+    Args:
+        voxel_px: the voxel's side as the footprint of this many pixels at the median depth (so that the frames
+            that see a surface meet in its voxels); default :data:`PLY_VOXEL` of the median depth.
+    """
     with open_artifact(artifact, "fit") as (f, _):
         if "fit/refined_depth" not in f:
             raise DpsrInputError(f"{artifact.name} has no refined depth (a fit on fixed poses); --format ply needs one")
@@ -181,7 +267,7 @@ def _fused_points(artifact: Path, posed: Posed) -> tuple[np.ndarray, np.ndarray]
     K = posed.frames.intrinsics
     rows, cols = np.mgrid[0 : posed.frames.height : PLY_STRIDE, 0 : posed.frames.width : PLY_STRIDE]
     uv = np.stack([cols.ravel() + 0.5, rows.ravel() + 0.5], -1)
-    points, colours = [], []
+    points, colours, frames, pixels = [], [], [], []
     for k, i in enumerate(posed.index):
         if posed.test[k]:
             continue  # a held-out frame's depth is the field's guess at a view it was not trained on
@@ -192,10 +278,13 @@ def _fused_points(artifact: Path, posed: Posed) -> tuple[np.ndarray, np.ndarray]
         camera = backproject(uv[keep], z[keep], K)
         points.append(camera @ posed.c2w[k][:3, :3].T + posed.c2w[k][:3, 3])
         colours.append(posed.frames.read(int(i))[rows, cols].reshape(-1, 3)[keep])
+        frames.append(np.full(int(keep.sum()), k))
+        pixels.append(uv[keep])
     if not points:
         raise DpsrInputError(f"{artifact.name} holds no refined depth of a train frame")
     xyz, rgb = np.concatenate(points), np.concatenate(colours).astype(np.float64)
-    voxel = PLY_VOXEL * float(np.median(depth[depth > 0]))
+    median = float(np.median(depth[depth > 0]))
+    voxel = PLY_VOXEL * median if voxel_px is None else voxel_px * median / K.fx
     cells = np.floor(xyz / voxel).astype(np.int64)
     _, cell, count = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
     cell = cell.ravel()
@@ -203,7 +292,13 @@ def _fused_points(artifact: Path, posed: Posed) -> tuple[np.ndarray, np.ndarray]
     np.add.at(fused, cell, xyz)
     colour = np.zeros((len(count), 3))
     np.add.at(colour, cell, rgb)
-    return fused / count[:, None], np.round(colour / count[:, None]).astype(np.uint8)
+    return FusedPoints(
+        xyz=fused / count[:, None],
+        rgb=np.round(colour / count[:, None]).astype(np.uint8),
+        sample_point=cell,
+        sample_frame=np.concatenate(frames),
+        sample_uv=np.concatenate(pixels),
+    )
 
 
 def write_ply(path: Path, points: np.ndarray, colours: np.ndarray) -> None:

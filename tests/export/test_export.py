@@ -1,5 +1,7 @@
 """dpsr export through the real CLI, read back by the real readers: pycolmap, dpsr's transforms.json reader, evo."""
 
+import json
+
 import cv2
 import h5py
 import numpy as np
@@ -9,6 +11,7 @@ from typer.testing import CliRunner
 
 from dpsr_cli.main import app
 from stages.common.datasets import read_colmap_model, read_transforms_json, read_tum_trajectory
+from stages.export.run import COLMAP_VOXEL_PX
 
 runner = CliRunner()
 
@@ -55,14 +58,13 @@ def test_nerfstudio_export_agrees_with_the_colmap_one_and_splits_held_out_frames
     assert from_ns.names == from_colmap.names
     assert np.allclose(from_ns.c2w, from_colmap.c2w, atol=1e-6)
     assert np.allclose(from_ns.calibration.intrinsics.as_array(), from_colmap.calibration.intrinsics.as_array())
-    import json
-
     data = json.loads((ns / "transforms.json").read_text())
     _, _, test = _poses(fixed_pose_fit)
     paths = [frame["file_path"] for frame in data["frames"]]
     assert data["test_filenames"] == [p for p, held in zip(paths, test) if held] and len(data["test_filenames"]) == 2
     assert sorted(data["train_filenames"] + data["test_filenames"]) == sorted(paths)
     assert all((ns / p).is_file() for p in paths)
+    assert "ply_file_path" not in data  # a fit on fixed poses has no refined depth
 
 
 def test_tum_export_of_a_track_reads_in_evo(track, tmp_path):
@@ -112,21 +114,57 @@ TINY_INCREMENTAL += [
 ]
 
 
-def test_ply_of_a_fit_is_its_refined_depth_coloured_and_fused(fit_scene, track, tmp_path):
+@pytest.fixture(scope="module")
+def fit(fit_scene, track, tmp_path_factory):
+    """An incremental fit: refined poses and refined depth."""
     folder, depth, _ = fit_scene
-    fit = tmp_path / "fit.h5"
-    args = ["-q", "fit", str(folder), "--track", str(track), "--depth", str(depth), *TINY_INCREMENTAL, "-o", str(fit)]
+    out = tmp_path_factory.mktemp("export_fit") / "fit.h5"
+    args = ["-q", "fit", str(folder), "--track", str(track), "--depth", str(depth), *TINY_INCREMENTAL, "-o", str(out)]
     assert runner.invoke(app, args).exit_code == 0
-    out = _export(fit, tmp_path / "points.ply", "--format", "ply")
-    data = out.read_bytes()
-    header, body = data.split(b"end_header\n", 1)
+    return out
+
+
+def _read_ply(path):
+    header, body = path.read_bytes().split(b"end_header\n", 1)
     lines = header.decode().splitlines()
     assert lines[:2] == ["ply", "format binary_little_endian 1.0"]
     count = int(next(line for line in lines if line.startswith("element vertex")).split()[-1])
-    assert count > 100 and len(body) == count * 15  # 3 float32 + 3 uint8 each
-    vertex = np.frombuffer(
-        body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
-    )
+    assert len(body) == count * 15  # 3 float32 + 3 uint8 each
+    return np.frombuffer(body, dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")])
+
+
+def test_colmap_export_of_a_fit_carries_its_points_observed_by_the_images(fit, tmp_path):
+    out = _export(fit, tmp_path / "colmap", "--format", "colmap")
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    c2w, _, test = _poses(fit)
+    assert len(rec.images) == len(c2w) and rec.num_points3D() > 100
+    assert rec.compute_mean_track_length() > 1.0  # a voxel seen by several frames is one point of several
+    seen = set()
+    for point_id, point in rec.points3D.items():
+        for element in point.track.elements:
+            image = rec.images[element.image_id]
+            assert image.points2D[element.point2D_idx].point3D_id == point_id
+            seen.add(element.image_id)
+    # Only train frames observe points (a held-out frame's depth is the field's guess), and every one does.
+    assert seen == {image.image_id for image in rec.images.values() if not test[image.image_id - 1]}
+    # Each observation lies within its voxel of where its point projects: the points are the frames' own depth.
+    errors = [point.error for point in rec.points3D.values()]
+    assert np.median(errors) < COLMAP_VOXEL_PX / 2
+    ply = _read_ply(_export(fit, tmp_path / "points.ply", "--format", "ply"))
+    assert rec.num_points3D() <= len(ply)
+
+
+def test_nerfstudio_export_of_a_fit_points_to_its_ply(fit, tmp_path):
+    out = _export(fit, tmp_path / "ns", "--format", "nerfstudio")
+    data = json.loads((out / "transforms.json").read_text())
+    assert data["ply_file_path"] == "points.ply"
+    assert len(_read_ply(out / data["ply_file_path"])) > 100
+
+
+def test_ply_of_a_fit_is_its_refined_depth_coloured_and_fused(fit, track, tmp_path):
+    out = _export(fit, tmp_path / "points.ply", "--format", "ply")
+    vertex = _read_ply(out)
+    assert len(vertex) > 100
     xyz = np.stack([vertex["x"], vertex["y"], vertex["z"]], -1)
     with h5py.File(fit) as f:
         c2w, refined = f["poses/c2w"][()], f["fit/refined_depth"][()].astype(float)
