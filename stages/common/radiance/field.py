@@ -176,7 +176,10 @@ class VMField(nn.Module):
         self.app_planes, self.app_lines = _init_factors(spec.app_rank, resolution, 0.1, generator)
         self.basis = nn.Linear(3 * spec.app_rank, spec.app_dim, bias=False)
         self.shader = Shader(spec)
-        self.occupancy: torch.Tensor | None = None  # [m, m, m] bool over the contracted cube (z, y, x)
+        # [m, m, m] bool over the contracted cube (z, y, x); a buffer, so it moves with the field between devices,
+        # but not in the state dict (write() stores it on its own, compressed).
+        self.occupancy: torch.Tensor | None
+        self.register_buffer("occupancy", None, persistent=False)
 
     # -------------------------------------------------------------------------------------------- queries
     def to_field(self, x_world: torch.Tensor) -> torch.Tensor:
