@@ -27,9 +27,14 @@ def commit_tmp(tmp: Path, path: Path) -> None:
 
 def write_text_atomic(path: Path, text: str) -> None:
     """Write a text file (a trajectory, a report) as the artifacts are: whole under ``.tmp``, fsynced, renamed."""
+    write_bytes_atomic(path, text.encode())
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    """Write a file (a plot, a page) whole under ``.tmp``, fsynced, then renamed."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
+    tmp.write_bytes(data)
     commit_tmp(tmp, path)
 
 

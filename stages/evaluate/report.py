@@ -12,8 +12,9 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..common.atomic import write_text_atomic
+from ..common.atomic import write_bytes_atomic, write_text_atomic
 from .depth import DepthEvaluation
+from .html import Gallery, psnr_png, trajectory_png, write_html
 from .poses import PoseEvaluation
 
 CONVENTIONS = {
@@ -36,6 +37,8 @@ class MethodReport:
     poses: PoseEvaluation | None = None
     depth: list[DepthEvaluation] = field(default_factory=list)
     views: dict[str, list[float]] | None = None  # metric -> per frame, plus "names"
+    depth_maps: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # a few frames: (pred, gt)
+    view_pairs: list[tuple[str, np.ndarray, np.ndarray]] = field(default_factory=list)  # a few: (name, render, real)
     extra: dict[str, Any] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
 
@@ -98,7 +101,8 @@ def _results(rep: MethodReport) -> tuple[dict[str, Any], dict[str, Any]]:
 
 
 def write_report(out: Path, reports: list[MethodReport], ground_truth: str) -> Path:
-    """Write ``metrics.json``, ``report.md``, ``trajectory.png`` and (with views) ``per_frame.png`` into ``out``."""
+    """Write ``metrics.json``, ``report.md``, ``report.html``, ``trajectory.png`` and (with views) ``per_frame.png``
+    into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
     methods = []
     for rep in reports:
@@ -121,11 +125,19 @@ def write_report(out: Path, reports: list[MethodReport], ground_truth: str) -> P
     }
     # Whole files or none: a Makefile reading metrics.json never sees half a report.
     write_text_atomic(out / "metrics.json", json.dumps(_clean(doc), indent=1) + "\n")
-    write_text_atomic(out / "report.md", _markdown(methods, ground_truth))
-    if any(r.poses is not None for r in reports):
-        _plot_trajectories(out / "trajectory.png", reports)
-    if any(r.views is not None for r in reports):
-        _plot_per_frame(out / "per_frame.png", reports)
+    markdown = _markdown(methods, ground_truth)
+    write_text_atomic(out / "report.md", markdown)
+    poses = [r.poses for r in reports if r.poses is not None]
+    psnr = {r.method: r.views["psnr"] for r in reports if r.views is not None}
+    if poses:
+        write_bytes_atomic(out / "trajectory.png", trajectory_png(poses))
+    if psnr:
+        write_bytes_atomic(out / "per_frame.png", psnr_png(psnr))
+    gallery = Gallery(
+        depth={r.method: r.depth_maps for r in reports if r.depth_maps},
+        views=[pair for r in reports for pair in r.view_pairs],
+    )
+    write_html(out / "report.html", markdown, poses, psnr, gallery)
     return out
 
 
@@ -190,47 +202,3 @@ def _markdown(methods: list[dict], ground_truth: str) -> str:
     if notes:
         lines += ["## Notes\n", *notes, ""]
     return "\n".join(lines)
-
-
-def _plot_trajectories(path: Path, reports: list[MethodReport]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    with_poses = [r for r in reports if r.poses is not None]
-    gt = with_poses[0].poses.gt_xyz
-    # Top-down view: the ground truth's two directions of largest spread.
-    centre = gt.mean(0)
-    _, _, vt = np.linalg.svd(gt - centre, full_matrices=False)
-    axes = vt[:2].T
-    fig, ax = plt.subplots(figsize=(7, 6))
-    g2 = (gt - centre) @ axes
-    ax.plot(g2[:, 0], g2[:, 1], "k-", lw=2, label="ground truth")
-    for r in with_poses:
-        e2 = (r.poses.aligned_xyz - centre) @ axes
-        ax.plot(e2[:, 0], e2[:, 1], "-", lw=1.2, label=f"{r.method} (ATE {r.poses.ate_rmse:.3g})")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title(f"trajectories after {with_poses[0].poses.align} alignment (top-down)")
-    ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def _plot_per_frame(path: Path, reports: list[MethodReport]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(8, 3.5))
-    for r in reports:
-        if r.views is not None:
-            ax.plot(r.views["psnr"], ".-", label=r.method)
-    ax.set_xlabel("held-out frame")
-    ax.set_ylabel("PSNR (dB)")
-    ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)

@@ -20,6 +20,7 @@ from ..common.datasets import GroundTruth, associate_timestamps, load_ground_tru
 from ..common.errors import ArtifactError, DpsrInputError
 from ..common.frames import FrameOptions
 from .depth import evaluate_depth, inverse_to_depth
+from .html import pick
 from .poses import ALIGNMENTS, evaluate_poses
 from .readers import EstimatedPoses, read_depth, read_poses, read_render
 from .report import MethodReport, write_report
@@ -207,6 +208,10 @@ def _depth_report(path: Path, truth: GroundTruth, config: EvaluateConfig) -> Met
         raise DpsrInputError(f"ground truth {truth.source} has no depth for any frame of {Path(path).name}")
     evaluations = [evaluate_depth(pred.method, names, preds, gts, s, config.depth_max_m) for s in DEPTH_SCALINGS]
     report = MethodReport(f"depth: {pred.method}", {"depth": str(path)}, depth=evaluations)
+    median = evaluations[DEPTH_SCALINGS.index("median")]  # its names: the frames with valid pixels
+    for name in pick(median.names):
+        k = names.index(name)
+        report.depth_maps[name] = (preds[k] * median.scales[median.names.index(name)], gts[k])
     if len(names) < len(pred.names):
         report.notes.append(f"{len(pred.names) - len(names)} of {len(pred.names)} frames have no ground-truth depth")
     return report
@@ -234,6 +239,7 @@ def _views_report(path: Path, frames_path: Path, config: EvaluateConfig) -> Meth
     targets = [frames.read_float(lookup[n]) for n in views.names]
     result, notes = evaluate_views(views.names, preds, targets, config.lpips_weights)
     report = MethodReport(f"views ({views.selection})", {"render": str(path)}, views=result, notes=notes)
+    report.view_pairs = [(n, preds[views.names.index(n)], targets[views.names.index(n)]) for n in pick(views.names)]
     log.info(
         "views of %s: PSNR %.2f dB, SSIM %.3f over %d frames",
         Path(path).name,

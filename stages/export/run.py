@@ -19,7 +19,7 @@ import numpy as np
 
 from ..common import progress
 from ..common.artifacts import open_artifact, read_array, read_header, reserved
-from ..common.atomic import commit_tmp
+from ..common.atomic import write_bytes_atomic
 from ..common.camera import backproject
 from ..common.datasets import frame_timestamps, write_transforms_json, write_tum_trajectory
 from ..common.errors import DpsrInputError
@@ -314,6 +314,4 @@ def write_ply(path: Path, points: np.ndarray, colours: np.ndarray) -> None:
         "property float x\nproperty float y\nproperty float z\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     )
-    tmp = Path(path).with_name(Path(path).name + ".tmp")
-    tmp.write_bytes(header.encode() + vertex.tobytes())
-    commit_tmp(tmp, Path(path))
+    write_bytes_atomic(Path(path), header.encode() + vertex.tobytes())
