@@ -39,8 +39,9 @@ demo: install $(DEMO)/corridor
 	@echo "scene:    $(DEMO)/corridor (images/, depth/, groundtruth.txt, intrinsics.json)"
 	@echo "stages:   $(DEMO)/out/depth.h5, track.h5 (+ track.txt, TUM), colmap.h5, fit.h5 (dpsr info FILE)"
 	@echo "renders:  $(DEMO)/out/render/rgb/*.png, depth/*.png (held-out views); video $(DEMO)/out/path.mp4 (smoothed path)"
-	@echo "report:   $(DEMO)/out/report/report.md, metrics.json, trajectory.png"
+	@echo "report:   $(DEMO)/out/report/report.html (open in a browser), report.md, metrics.json, trajectory.png"
 	@echo "export:   $(DEMO)/out/export/nerfstudio (ns-train splatfacto --data ...), $(DEMO)/out/export/colmap"
+	@echo "view:     $(BIN)/dpsr view $(DEMO)/out/fit.h5 --gt $(DEMO)/corridor   (then open http://127.0.0.1:8080)"
 
 bench: install
 	$(BIN)/python benchmarks/synth_speed.py

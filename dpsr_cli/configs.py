@@ -86,6 +86,13 @@ SYNTH_FIELDS: FieldMap = {
     "workers": "workers",
 }
 EXPORT_FIELDS: FieldMap = {"format": "format", "text": "text"}
+VIEW_FIELDS: FieldMap = {
+    "host": "host",
+    "port": "port",
+    "live_size": "live_size",
+    "max_points": "max_points",
+    "device": "device",
+}
 TRAIN_FBA_FIELDS: FieldMap = {
     "steps": "steps",
     "frames": "frames",

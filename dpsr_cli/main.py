@@ -35,6 +35,7 @@ from .configs import (
     SYNTH_FIELDS,
     TRACK_FIELDS,
     TRAIN_FBA_FIELDS,
+    VIEW_FIELDS,
     config_command,
     override,
 )
@@ -585,6 +586,36 @@ def export(
 
     config = override(ExportConfig(), EXPORT_FIELDS, dict(format=format, text=text))
     typer.echo(str(run(config, artifact, out, frames_path=frames)))
+
+
+def _view_defaults():
+    from stages.render.view import ViewConfig
+
+    return ViewConfig(), VIEW_FIELDS
+
+
+@app.command(cls=config_command(_view_defaults))
+@handle_errors
+def view(
+    artifact: Path = typer.Argument(..., help="A track or fit artifact."),
+    gt: Path | None = typer.Option(None, help="Ground truth to draw, aligned by Sim(3) (any form evaluate takes)."),
+    frames: Path | None = typer.Option(
+        None, help="The frames, where they are no longer where the artifact says (default: its frames_source)."
+    ),
+    host: str | None = typer.Option(None, help="Address to listen on (0.0.0.0: reachable from other machines)."),
+    port: int | None = typer.Option(None, help="Port to listen on."),
+    live_size: str | None = typer.Option(None, help="WxH of the field renders from the browser's camera (a fit)."),
+    max_points: int | None = typer.Option(None, help="Most points of a fit's refined depth shown."),
+    device: str | None = typer.Option(None, help="auto | cpu | cuda (the live renders)."),
+    serve_for: float | None = typer.Option(None, help="Stop after this many seconds (default: at Ctrl-C)."),
+) -> None:
+    """Show a track or fit in the browser: cameras with their frames, the path, ground truth, points, live renders."""
+    from stages.common.frames import parse_size
+    from stages.render.view import ViewConfig, run
+
+    values = dict(host=host, port=port, live_size=parse_size(live_size), max_points=max_points, device=device)
+    config = override(ViewConfig(), VIEW_FIELDS, values)
+    typer.echo(str(run(config, artifact, gt=gt, frames=frames, serve_s=serve_for)))
 
 
 def _train_fba_defaults():

@@ -18,20 +18,17 @@ import cv2
 import numpy as np
 
 from ..common import progress
-from ..common.artifacts import open_artifact, read_array, read_header, reserved
+from ..common.artifacts import reserved
 from ..common.atomic import write_bytes_atomic
-from ..common.camera import backproject
-from ..common.datasets import frame_timestamps, write_transforms_json, write_tum_trajectory
+from ..common.datasets import write_transforms_json, write_tum_trajectory
 from ..common.errors import DpsrInputError
-from ..common.frames import FrameOptions, FrameSet
 from ..common.geometry import Calibration, Intrinsics, c2w_to_cam_from_world
+from ..common.posed import POINT_STRIDE, FusedPoints, Posed, fused_points, has_refined_depth, read_posed
 
 log = logging.getLogger("dpsr")
 
 FORMATS = ("colmap", "nerfstudio", "tum", "ply")
-PLY_STRIDE = 2  # every second pixel of each refined depth map, each way
-PLY_VOXEL = 0.005  # voxel of the point filter, as a share of the median refined depth
-COLMAP_VOXEL_PX = 2.0 * PLY_STRIDE  # a COLMAP point's voxel, in pixels' footprints at the median depth
+COLMAP_VOXEL_PX = 2.0 * POINT_STRIDE  # a COLMAP point's voxel, in pixels' footprints at the median depth
 COLMAP_MAX_OBSERVATIONS = 2000  # points2D per image of a COLMAP export (a SIFT model has a few thousand)
 
 
@@ -49,18 +46,6 @@ class ExportConfig:
     text: bool = False
 
 
-@dataclass
-class Posed:
-    """The frames an artifact posed: names, c2w, the held-out flags (a fit's), and the frames themselves."""
-
-    names: list[str]
-    c2w: np.ndarray
-    test: np.ndarray
-    frames: FrameSet
-    index: np.ndarray  # each exported frame's index in ``frames``
-    timestamps: np.ndarray  # seconds (TUM names are timestamps; others are numbered at 10 Hz)
-
-
 def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | None = None) -> Path:
     """Export ``artifact`` (a track or a fit) as ``config.format`` into ``out``; return it.
 
@@ -73,7 +58,7 @@ def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | Non
         if out.is_dir():
             raise DpsrInputError(f"{out} is a folder; --format tum writes a file, such as {out / 'poses.txt'}")
         with reserved(out, "poses.txt"):
-            posed = _read_posed(Path(artifact), frames_path, need_frames=False)
+            posed = read_posed(Path(artifact), frames_path, need_frames=False)
             write_tum_trajectory(out, posed.timestamps, posed.c2w)
         log.info("wrote %d poses to %s", len(posed.names), out)
         return out
@@ -81,22 +66,22 @@ def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | Non
         if out.is_dir():
             raise DpsrInputError(f"{out} is a folder; --format ply writes a file, such as {out / 'points.ply'}")
         with reserved(out, "points.ply"):
-            posed = _read_posed(Path(artifact), frames_path, need_frames=True)
-            points = _fused_points(Path(artifact), posed)
+            posed = read_posed(Path(artifact), frames_path, need_frames=True)
+            points = fused_points(Path(artifact), posed)
             write_ply(out, points.xyz, points.rgb)
         log.info("wrote %d points to %s", len(points.xyz), out)
         return out
     if out.exists() and not out.is_dir():
         raise DpsrInputError(f"-o {out} is a file; --format {config.format} writes a folder")
     with reserved(out.with_name(out.name + ".export"), "export"):
-        posed = _read_posed(Path(artifact), frames_path, need_frames=True)
+        posed = read_posed(Path(artifact), frames_path, need_frames=True)
         tmp = out.with_name(out.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
         try:
             file_names = _write_images(tmp / "images", posed)
             points = None
-            if _has_refined_depth(Path(artifact)):
-                points = _fused_points(Path(artifact), posed, COLMAP_VOXEL_PX if config.format == "colmap" else None)
+            if has_refined_depth(Path(artifact)):
+                points = fused_points(Path(artifact), posed, COLMAP_VOXEL_PX if config.format == "colmap" else None)
             else:
                 log.info("%s has no refined depth (a track, or a fit on fixed poses): no 3D points", artifact)
             if config.format == "colmap":
@@ -111,35 +96,6 @@ def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | Non
             raise
     log.info("wrote %d posed frames as %s to %s", len(posed.names), config.format, out)
     return out
-
-
-def _read_posed(artifact: Path, frames_path: Path | None, need_frames: bool) -> Posed:
-    header = read_header(artifact)
-    if header.stage not in ("track", "fit"):
-        raise DpsrInputError(f"{artifact.name} is a '{header.stage}' artifact; dpsr export takes a track or a fit")
-    frames = None
-    if need_frames:
-        source = Path(frames_path or header.frames_source)
-        if not source.exists():
-            raise DpsrInputError(f"the frames of {artifact.name} ({source}) are not there; give them with --frames")
-        options = dict(header.config.get("frames", {}))
-        if options.get("size") is not None:
-            options["size"] = tuple(options["size"])
-        if options.get("intrinsics") is not None:
-            options["intrinsics"] = tuple(options["intrinsics"])
-        frames = FrameOptions(**options).load(source)
-    with open_artifact(artifact, header.stage, frames=frames) as (f, _):
-        c2w = read_array(f, "poses/c2w")
-        registered = read_array(f, "poses/registered").astype(bool) if "poses/registered" in f else None
-        test = read_array(f, "fit/test").astype(bool) if "fit/test" in f else np.zeros(len(c2w), bool)
-    if registered is None:
-        registered = np.ones(len(c2w), bool)
-    index = np.nonzero(registered)[0]
-    if not len(index):
-        raise DpsrInputError(f"{artifact.name} has no registered frame to export")
-    names = [header.frame_names[i] for i in index]
-    stamps = frame_timestamps(header.frame_names)[index]
-    return Posed(names, c2w[index], test[index], frames, index, stamps)  # type: ignore[arg-type]
 
 
 def _write_images(folder: Path, posed: Posed) -> list[str]:
@@ -226,78 +182,6 @@ def _write_nerfstudio(folder: Path, posed: Posed, file_names: list[str], points:
         calib,
         posed.test if posed.test.any() else None,
         ply_file="points.ply" if points is not None else None,
-    )
-
-
-def _has_refined_depth(artifact: Path) -> bool:
-    with open_artifact(artifact, read_header(artifact).stage) as (f, _):
-        return "fit/refined_depth" in f
-
-
-@dataclass
-class FusedPoints:
-    """A fit's refined depth of its train frames, back-projected and averaged per voxel.
-
-    Attributes:
-        xyz: ``[P, 3]`` world points (voxel means), world units.
-        rgb: ``[P, 3]`` uint8 colours (voxel means of the frames' pixels).
-        sample_point: ``[M]`` the point each back-projected sample fell into.
-        sample_frame: ``[M]`` the exported frame (index into ``Posed``) each sample came from.
-        sample_uv: ``[M, 2]`` its pixel, centres at +0.5.
-    """
-
-    xyz: np.ndarray
-    rgb: np.ndarray
-    sample_point: np.ndarray
-    sample_frame: np.ndarray
-    sample_uv: np.ndarray
-
-
-def _fused_points(artifact: Path, posed: Posed, voxel_px: float | None = None) -> FusedPoints:
-    """World points and colours of every train frame's refined depth, averaged per voxel.
-
-    Args:
-        voxel_px: the voxel's side as the footprint of this many pixels at the median depth (so that the frames
-            that see a surface meet in its voxels); default :data:`PLY_VOXEL` of the median depth.
-    """
-    with open_artifact(artifact, "fit") as (f, _):
-        if "fit/refined_depth" not in f:
-            raise DpsrInputError(f"{artifact.name} has no refined depth (a fit on fixed poses); --format ply needs one")
-        depth = read_array(f, "fit/refined_depth")
-    K = posed.frames.intrinsics
-    rows, cols = np.mgrid[0 : posed.frames.height : PLY_STRIDE, 0 : posed.frames.width : PLY_STRIDE]
-    uv = np.stack([cols.ravel() + 0.5, rows.ravel() + 0.5], -1)
-    points, colours, frames, pixels = [], [], [], []
-    for k, i in enumerate(posed.index):
-        if posed.test[k]:
-            continue  # a held-out frame's depth is the field's guess at a view it was not trained on
-        z = depth[i][rows, cols].astype(np.float64).ravel()
-        keep = np.isfinite(z) & (z > 0)
-        if not keep.any():
-            continue
-        camera = backproject(uv[keep], z[keep], K)
-        points.append(camera @ posed.c2w[k][:3, :3].T + posed.c2w[k][:3, 3])
-        colours.append(posed.frames.read(int(i))[rows, cols].reshape(-1, 3)[keep])
-        frames.append(np.full(int(keep.sum()), k))
-        pixels.append(uv[keep])
-    if not points:
-        raise DpsrInputError(f"{artifact.name} holds no refined depth of a train frame")
-    xyz, rgb = np.concatenate(points), np.concatenate(colours).astype(np.float64)
-    median = float(np.median(depth[depth > 0]))
-    voxel = PLY_VOXEL * median if voxel_px is None else voxel_px * median / K.fx
-    cells = np.floor(xyz / voxel).astype(np.int64)
-    _, cell, count = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-    cell = cell.ravel()
-    fused = np.zeros((len(count), 3))
-    np.add.at(fused, cell, xyz)
-    colour = np.zeros((len(count), 3))
-    np.add.at(colour, cell, rgb)
-    return FusedPoints(
-        xyz=fused / count[:, None],
-        rgb=np.round(colour / count[:, None]).astype(np.uint8),
-        sample_point=cell,
-        sample_frame=np.concatenate(frames),
-        sample_uv=np.concatenate(pixels),
     )
 
 

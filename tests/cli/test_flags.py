@@ -15,6 +15,7 @@ import stages.evaluate.run
 import stages.export.run
 import stages.fit.run
 import stages.render.run
+import stages.render.view
 import stages.synth.run
 import stages.track.run
 import stages.track.train
@@ -26,6 +27,7 @@ from stages.export.run import ExportConfig
 from stages.fit.presets import fit_preset
 from stages.fit.run import FitConfig
 from stages.render.run import RenderConfig
+from stages.render.view import ViewConfig
 from stages.synth.run import SynthConfig
 from stages.track.run import TrackConfig
 from stages.track.train import TrainConfig
@@ -152,6 +154,18 @@ COMMANDS = {
         ExportConfig(),
         ["export", "fit.h5", "-o", "OUT"],
         [("--format", "nerfstudio", "format", "nerfstudio"), ("--text", None, "text", True)],
+    ),
+    "view": (
+        (stages.render.view, "run"),
+        ViewConfig(),
+        ["view", "fit.h5"],
+        [
+            ("--host", "0.0.0.0", "host", "0.0.0.0"),
+            ("--port", "9000", "port", 9000),
+            ("--live-size", "64x48", "live_size", (64, 48)),
+            ("--max-points", "500", "max_points", 500),
+            ("--device", "cpu", "device", "cpu"),
+        ],
     ),
     "train-fba": (
         (stages.track.train, "train"),
