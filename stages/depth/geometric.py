@@ -59,6 +59,9 @@ class GeometricConfig:
         search_parallax_px: median rotation-free flow a searched neighbour needs, pixels (a far neighbour has
             turned farther, and its two-view rotation, with it the parallax it leaves, is less certain).
         min_parallax_px: median rotation-free flow a neighbour needs, pixels.
+        noise_parallax_ratio: where no searched neighbour reaches ``search_parallax_px`` (a narrow lens moving
+            forward sees little parallax near the focus of expansion), views whose parallax is at least this many
+            times their flow noise (median forward-backward error) are used instead of no depth.
         fb_threshold_px: forward-backward flow disagreement above which a pixel is dropped, pixels.
         epipolar_threshold_px: distance from the epipolar line above which a pixel is dropped, pixels.
         pose_threshold_px: inlier threshold of the essential-matrix fit (OpenCV's USAC_ACCURATE), pixels.
@@ -75,6 +78,7 @@ class GeometricConfig:
     min_views: int = 2
     search_parallax_px: float = 6.0
     min_parallax_px: float = 1.0
+    noise_parallax_ratio: float = 20.0
     fb_threshold_px: float = 1.0
     epipolar_threshold_px: float = 1.5
     pose_threshold_px: float = 0.5
@@ -91,6 +95,7 @@ class TwoView:
     depth: np.ndarray  # [H, W] z-depth, 0 where invalid
     confidence: np.ndarray  # [H, W] in [0, 1]
     parallax_px: float
+    flow_noise_px: float  # median forward-backward error of the pair's flow
     R: np.ndarray  # [3, 3] with t [3] (unit length) maps frame i points to the neighbour's camera
     t: np.ndarray
     target: np.ndarray  # [H, W, 2] flow targets in the neighbour
@@ -268,7 +273,13 @@ class GeometricDepth:
         valid = consistent & (z > 0) & (reproj < cfg.epipolar_threshold_px) & np.isfinite(z)
         confidence = np.where(valid, np.exp(-((fb_err / cfg.fb_threshold_px) ** 2)) * textured, 0.0)
         return TwoView(
-            np.where(valid, z, 0.0).astype(np.float32), confidence.astype(np.float32), parallax, R, t, target
+            depth=np.where(valid, z, 0.0).astype(np.float32),
+            confidence=confidence.astype(np.float32),
+            parallax_px=parallax,
+            flow_noise_px=float(np.median(fb_err[inside])),
+            R=R,
+            t=t,
+            target=target,
         )
 
     def _repose(
@@ -335,11 +346,17 @@ class GeometricDepth:
         # A camera turning in place: most near pairs are rotations, and what remains is flow error, not parallax.
         # Farther frames may have the baseline the near ones lack.
         if not found or rotations > len(near) / 2:
-            found = []
+            tried, found = list(found), []
             for o in cfg.search_offsets:
                 if len(found) >= cfg.min_views:
                     break
-                found += [(j, v) for j, v in self._views(i, [-o, o])[0] if v.parallax_px >= cfg.search_parallax_px]
+                views = self._views(i, [-o, o])[0]
+                tried += views
+                found += [(j, v) for j, v in views if v.parallax_px >= cfg.search_parallax_px]
+            # Forward motion past distant surfaces: parallax grows slowly with the baseline, but a pair whose
+            # parallax stands well above its own flow noise still triangulates.
+            if not found:
+                found = [(j, v) for j, v in tried if v.parallax_px >= cfg.noise_parallax_ratio * v.flow_noise_px]
         if not found:
             return np.ones(shape, np.float32), np.zeros(shape, np.float32), True, 0
         views = [v for _, v in found]

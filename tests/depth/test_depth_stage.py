@@ -56,6 +56,31 @@ def test_multi_view_pose_refinement_sharpens_the_prior(tiny_scene):
     assert scores[5] < scores[0], scores
 
 
+def test_forward_walk_with_a_narrow_lens_gets_depth_from_low_parallax_views(tmp_path):
+    """A 35 degree lens walking down a street: near pairs look like rotations and no searched pair reaches
+    search_parallax_px, but pairs whose parallax stands well above their flow noise still triangulate."""
+    from stages.synth.run import SynthConfig
+    from stages.synth.run import run as synth
+
+    scene = synth(
+        SynthConfig(scene="outdoor", frames=40, width=96, height=72, distance=4.0, fov=35, workers=1, seed=0),
+        tmp_path / "street",
+    )
+    frames, truth = load_frames(scene), load_ground_truth(scene)
+    gt = truth.depth_m(int(truth.match(frames.names)[20]))
+    results = {}
+    for ratio in (GeometricConfig().noise_parallax_ratio, float("inf")):  # inf: the search's fixed threshold only
+        results[ratio] = GeometricDepth(frames, GeometricConfig(noise_parallax_ratio=ratio)).predict(20)
+    inv, conf, low, offset = results[GeometricConfig().noise_parallax_ratio]
+    assert results[float("inf")][2] and not low and offset > GeometricConfig().max_offset
+    good = (conf > 0.1) & (gt > 0)
+    assert good.mean() > 0.3
+    z, d = 1.0 / inv[good], gt[good]
+    ours = np.mean(np.abs(z * np.median(d / z) - d) / d)
+    constant = np.mean(np.abs(np.median(d) - d) / d)
+    assert ours < 0.3 * constant, (ours, constant)
+
+
 def _corridor_views(folder, moves):
     """Frames (96x72, 70 degree field of view) rendered from a point 3 m into the test corridor, one per move
     (sideways offset in m, yaw in degrees); returns the frames, their camera-to-world poses and depths."""
