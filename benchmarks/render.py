@@ -4,9 +4,10 @@
 
 Each tree renders the same views (the fit's held-out frames first, then train frames) through its own
 ``stages.render.run.read_scene`` and ``render_image``, in its own subprocess, one after the other on the same
-machine; the first view is a warm-up and is not timed. The images of the baseline are the reference: the table
-gives each tree's seconds per view, its speed-up, and the PSNR of its images against the baseline's (identical
-images score inf).
+machine, alternating between the trees ``--repeats`` times (timings on a shared machine drift); the first view
+of each run is a warm-up and is not timed. The images of the baseline are the reference: the table gives each
+tree's median seconds per view over its runs (and the fastest run's), its speed-up, and the PSNR of its images
+against the baseline's (identical images score inf).
 """
 
 from __future__ import annotations
@@ -72,23 +73,30 @@ def main() -> None:
     parser.add_argument("--baseline", type=Path, required=True, help="another dpsr checkout (the reference)")
     parser.add_argument("--views", type=int, default=10, help="views timed")
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch intra-op threads")
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each tree, alternating")
     args = parser.parse_args()
     here = Path(__file__).resolve().parents[1]
     views = _views(args.fit.resolve(), args.views)
+    trees = {"baseline": args.baseline.resolve(), "this tree": here}
+    timings: dict[str, list[float]] = {name: [] for name in trees}
+    images: dict[str, np.ndarray] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        results = {}
-        for name, tree in (("baseline", args.baseline.resolve()), ("this tree", here)):
-            out = Path(tmp) / f"{name.replace(' ', '_')}.npy"
-            results[name] = (tree, _render(tree, args.fit.resolve(), views, out, args.threads), np.load(out))
-    _, base, reference = results["baseline"]
-    print(f"fit: {args.fit}; {len(views)} views at {base['size'][0]}x{base['size'][1]}; {args.threads} threads\n")
-    print("| code | commit | s / view | speed-up | PSNR against the baseline's images (dB) |")
-    print("|---|---|---|---|---|")
-    for name, (tree, timing, images) in results.items():
-        mse = float(np.mean((images - reference) ** 2))
+        for _ in range(args.repeats):
+            for name, tree in trees.items():
+                out = Path(tmp) / f"{name.replace(' ', '_')}.npy"
+                result = _render(tree, args.fit.resolve(), views, out, args.threads)
+                timings[name].append(result["s_per_view"])
+                images[name] = np.load(out)
+                size = result["size"]
+    print(f"fit: {args.fit}; {len(views)} views at {size[0]}x{size[1]}; {args.threads} threads; {args.repeats} runs\n")
+    print("| code | commit | s / view (median of runs) | fastest run | speed-up | PSNR against the baseline (dB) |")
+    print("|---|---|---|---|---|---|")
+    base = float(np.median(timings["baseline"]))
+    for name, tree in trees.items():
+        mse = float(np.mean((images[name] - images["baseline"]) ** 2))
         psnr = "inf" if mse == 0 else f"{10 * np.log10(1.0 / mse):.1f}"
-        speedup = base["s_per_view"] / timing["s_per_view"]
-        print(f"| {name} | {_commit(tree)} | {timing['s_per_view']:.3f} | {speedup:.2f}x | {psnr} |")
+        median = float(np.median(timings[name]))
+        print(f"| {name} | {_commit(tree)} | {median:.3f} | {min(timings[name]):.3f} | {base / median:.2f}x | {psnr} |")
 
 
 if __name__ == "__main__":

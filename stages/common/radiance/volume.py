@@ -90,34 +90,26 @@ def render_rays(
     mid = torch.maximum(unit_box_exit(o_f, d_f), near * 2)
     t = stratified_samples(near, mid, far, spec.strat, training)
     step_scale = d_f.norm(dim=-1)
-    sigma = None
     if spec.surface > 0:
         centre = guide if guide is not None else torch.full_like(near, float("nan"))
         missing = torch.isnan(centre)
-        # Without gradients the stratified samples' density serves both the guide and the shading.
-        strat_sigma = None if torch.is_grad_enabled() else _density(field, _coords(field, o_f, d_f, t), t.shape)
         if missing.any():
             centre = centre.clone()
-            if strat_sigma is not None:
-                guide_sigma = strat_sigma[missing]
-            else:
-                with torch.no_grad():  # the guide steers sampling; no gradient flows through it
-                    guide_sigma = _density(
-                        field, _coords(field, o_f[missing], d_f[missing], t[missing]), t[missing].shape
-                    )
-            centre[missing] = _expected_depth(guide_sigma, t[missing], step_scale[missing])
-        extra = surface_samples(centre, spec.surface_sigma, spec.surface, near, far, training)
-        t, order = torch.sort(torch.cat([t, extra], -1), -1)
-        if strat_sigma is not None:
-            extra_sigma = _density(field, _coords(field, o_f, d_f, extra), extra.shape)
-            sigma = torch.gather(torch.cat([strat_sigma, extra_sigma], -1), 1, order)
-    out = _shade(field, o_f, d_f, t, step_scale, spec, sigma)
+            centre[missing] = _field_depth(field, o_f[missing], d_f[missing], t[missing], step_scale[missing])
+        t = torch.sort(
+            torch.cat([t, surface_samples(centre, spec.surface_sigma, spec.surface, near, far, training)], -1), -1
+        ).values
+    out = _shade(field, o_f, d_f, t, step_scale, spec)
     out["t"] = t
     return out
 
 
-def _expected_depth(sigma: torch.Tensor, t: torch.Tensor, step_scale: torch.Tensor) -> torch.Tensor:
+@torch.no_grad()
+def _field_depth(
+    field: VMField, o_f: torch.Tensor, d_f: torch.Tensor, t: torch.Tensor, step_scale: torch.Tensor
+) -> torch.Tensor:
     """Expected depth from density alone (no shading); the weights' normalised mean, or mid-ray if empty."""
+    sigma = _density(field, _coords(field, o_f, d_f, t), t.shape)
     weights = composite(sigma, torch.zeros(*t.shape, 3, device=t.device), t, step_scale)["weights"][:, :-1]
     acc = weights.sum(-1)
     depth = (weights * t[:, :-1]).sum(-1) / acc.clamp_min(1e-6)
@@ -145,13 +137,10 @@ def _shade(
     t: torch.Tensor,
     step_scale: torch.Tensor,
     spec: SamplingConfig,
-    sigma: torch.Tensor | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Composite the samples at ``t``, shading those that can show; ``sigma`` is their density if known."""
     batch, samples = t.shape
     coords = _coords(field, o_f, d_f, t)
-    if sigma is None:
-        sigma = _density(field, coords, t.shape)
+    sigma = _density(field, coords, t.shape)
     # Shade only samples whose weight can show; the weights come from density alone.
     with torch.no_grad():
         w = composite(sigma, torch.zeros(batch, samples, 3, device=t.device), t, step_scale)["weights"]
