@@ -85,7 +85,7 @@ SYNTH_FIELDS: FieldMap = {
     "supersample": "supersample",
     "workers": "workers",
 }
-EXPORT_FIELDS: FieldMap = {"format": "format", "text": "text"}
+EXPORT_FIELDS: FieldMap = {"format": "format", "text": "text", "source": "source", "min_alpha": "min_alpha"}
 VIEW_FIELDS: FieldMap = {
     "host": "host",
     "port": "port",

@@ -577,6 +577,12 @@ def export(
         help="colmap (sparse/0 + images/) | nerfstudio (transforms.json + images/) | tum | ply (a fit's points).",
     ),
     text: bool | None = typer.Option(None, "--text/--binary", help="colmap: the model as text files."),
+    source: str | None = typer.Option(
+        None, help="ply: depth (the fit's refined depth) | field (its fields where they are dense)."
+    ),
+    min_alpha: float | None = typer.Option(
+        None, help="ply from the field: opacity across a grid cell that makes it a point."
+    ),
     frames: Path | None = typer.Option(
         None, help="The frames, where they are no longer where the artifact says (default: its frames_source)."
     ),
@@ -584,7 +590,7 @@ def export(
     """Write an artifact's poses (and the frames as the stages saw them) for COLMAP, nerfstudio, gsplat or evo."""
     from stages.export.run import ExportConfig, run
 
-    config = override(ExportConfig(), EXPORT_FIELDS, dict(format=format, text=text))
+    config = override(ExportConfig(), EXPORT_FIELDS, dict(format=format, text=text, source=source, min_alpha=min_alpha))
     typer.echo(str(run(config, artifact, out, frames_path=frames)))
 
 

@@ -1,4 +1,5 @@
-"""The frames a track or fit artifact posed, with the frames themselves, and a fit's refined depth as world points.
+"""The frames a track or fit artifact posed, with the frames themselves, and a fit's scene as world points (its
+refined depth, or its fields where they are dense).
 
 Shared by the commands that hand a result on (``dpsr export``) or show it (``dpsr view``).
 """
@@ -7,6 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -16,8 +18,13 @@ from .datasets import frame_timestamps
 from .errors import DpsrInputError
 from .frames import FrameOptions, FrameSet
 
+if TYPE_CHECKING:
+    from .radiance.field import VMField
+
 POINT_STRIDE = 2  # every second pixel of each refined depth map, each way
 POINT_VOXEL = 0.005  # default voxel of the point filter, as a share of the median refined depth
+FIELD_CELLS = 128  # cells per axis of the grid a field is sampled on, over its uncontracted cube
+FIELD_MIN_ALPHA = 0.2  # default opacity across one cell above which a cell is a point of the surface
 
 
 @dataclass
@@ -134,3 +141,73 @@ def has_refined_depth(artifact: Path) -> bool:
     """Whether ``artifact`` is a fit that holds refined depth (an incremental fit, not one on fixed poses)."""
     with open_artifact(artifact, read_header(artifact).stage) as (f, _):
         return "fit/refined_depth" in f
+
+
+def field_points(
+    artifact: Path, posed: Posed, cells: int = FIELD_CELLS, min_alpha: float = FIELD_MIN_ALPHA
+) -> tuple[np.ndarray, np.ndarray]:
+    """World points ``[P, 3]`` and uint8 colours where a fit's fields are dense.
+
+    Each field is sampled at the centres of a ``cells``-cubed grid over its uncontracted cube (``|x|_inf <= 1``
+    in field units, where it resolves surfaces; a contracted cell grows without bound and is always opaque); a
+    cell whose opacity across its own side exceeds ``min_alpha`` is a point, coloured by the field as seen from
+    the mean centre of the cameras it was trained with. Where fields overlap, points are averaged per cell.
+    """
+    from .radiance.field import VMField
+
+    with open_artifact(artifact, "fit") as (f, _):
+        if "fields" not in f or not len(f["fields"]):
+            raise DpsrInputError(f"{artifact.name} holds no field")
+        keys = sorted(f["fields"])
+        fields = [VMField.read(f["fields"][key]) for key in keys]
+        ranges = [np.asarray(f["fields"][key].attrs["frame_range"], np.int64) for key in keys]
+    points, colours = [], []
+    for field, (lo, hi) in zip(fields, ranges):
+        seen = (posed.index >= lo) & (posed.index < hi) & ~posed.test
+        if not seen.any():
+            continue
+        eye = (posed.c2w[seen, :3, 3].mean(0) - field.centre.numpy()) / field.radius
+        x, rgb = dense_cells(field, eye, cells, min_alpha)
+        points.append(field.centre.numpy() + field.radius * x)
+        colours.append(rgb)
+    if not points:
+        raise DpsrInputError(f"no field of {artifact.name} was trained with a posed train frame")
+    xyz, rgb = np.concatenate(points), np.concatenate(colours).astype(np.float64)
+    if not len(xyz):
+        raise DpsrInputError(
+            f"no field of {artifact.name} has a cell with opacity above {min_alpha} (empty or undertrained fields; "
+            "a lower --min-alpha keeps fainter cells)"
+        )
+    voxel = 2.0 * min(field.radius for field in fields) / cells
+    _, cell, count = np.unique(np.floor(xyz / voxel).astype(np.int64), axis=0, return_inverse=True, return_counts=True)
+    cell = cell.ravel()
+    fused, colour = np.zeros((len(count), 3)), np.zeros((len(count), 3))
+    np.add.at(fused, cell, xyz)
+    np.add.at(colour, cell, rgb)
+    return fused / count[:, None], np.round(np.clip(colour / count[:, None], 0, 1) * 255).astype(np.uint8)
+
+
+def dense_cells(field: VMField, eye: np.ndarray, cells: int, min_alpha: float) -> tuple[np.ndarray, np.ndarray]:
+    """Centres ``[P, 3]`` (field units) of the cells of ``field``'s uncontracted cube whose opacity across their
+    own side exceeds ``min_alpha``, and their colours ``[P, 3]`` in [0, 1] seen from ``eye`` (field units)."""
+    import torch
+
+    axis = (np.arange(cells) + 0.5) / cells * 2 - 1
+    grid = torch.as_tensor(
+        np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3), dtype=torch.float32
+    )
+    eye_t = torch.as_tensor(np.asarray(eye), dtype=torch.float32)
+    centres, colours = [np.zeros((0, 3))], [np.zeros((0, 3))]
+    with torch.no_grad():
+        for x in torch.split(grid, 1 << 18):
+            coords = field.grid_coords(x)
+            sigma = torch.zeros(len(x))
+            occupied = field.occupied(coords)
+            if occupied.any():
+                sigma[occupied] = field.density(coords[occupied])
+            dense = (1 - torch.exp(-sigma * (2.0 / cells))) > min_alpha
+            if dense.any():
+                viewdirs = torch.nn.functional.normalize(x[dense] - eye_t, dim=-1)
+                colours.append(field.radiance(coords[dense], viewdirs).numpy().astype(np.float64))
+                centres.append(x[dense].numpy().astype(np.float64))
+    return np.concatenate(centres), np.concatenate(colours)

@@ -23,11 +23,21 @@ from ..common.atomic import write_bytes_atomic
 from ..common.datasets import write_transforms_json, write_tum_trajectory
 from ..common.errors import DpsrInputError
 from ..common.geometry import Calibration, Intrinsics, c2w_to_cam_from_world
-from ..common.posed import POINT_STRIDE, FusedPoints, Posed, fused_points, has_refined_depth, read_posed
+from ..common.posed import (
+    FIELD_MIN_ALPHA,
+    POINT_STRIDE,
+    FusedPoints,
+    Posed,
+    field_points,
+    fused_points,
+    has_refined_depth,
+    read_posed,
+)
 
 log = logging.getLogger("dpsr")
 
 FORMATS = ("colmap", "nerfstudio", "tum", "ply")
+PLY_SOURCES = ("depth", "field")
 COLMAP_VOXEL_PX = 2.0 * POINT_STRIDE  # a COLMAP point's voxel, in pixels' footprints at the median depth
 COLMAP_MAX_OBSERVATIONS = 2000  # points2D per image of a COLMAP export (a SIFT model has a few thousand)
 
@@ -38,12 +48,17 @@ class ExportConfig:
 
     Attributes:
         format: colmap (a sparse model and images/), nerfstudio (transforms.json and images/), tum (a file) or
-            ply (a fit's refined depth, back-projected, coloured and voxel-filtered; a file).
+            ply (a fit's points, coloured and voxel-filtered; a file).
         text: colmap: write the model as text (``cameras.txt`` ...) rather than binary.
+        source: ply: ``depth`` (the fit's refined depth, back-projected) or ``field`` (its fields where dense).
+        min_alpha: ply from the field: a grid cell (1/128 of a field's cube) is a point when its opacity across
+            its own side exceeds this.
     """
 
     format: str = "colmap"
     text: bool = False
+    source: str = "depth"
+    min_alpha: float = FIELD_MIN_ALPHA
 
 
 def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | None = None) -> Path:
@@ -62,14 +77,24 @@ def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | Non
             write_tum_trajectory(out, posed.timestamps, posed.c2w)
         log.info("wrote %d poses to %s", len(posed.names), out)
         return out
+    if config.source not in PLY_SOURCES:
+        raise DpsrInputError(f"--source must be one of {', '.join(PLY_SOURCES)}, got {config.source!r}")
+    if not 0 < config.min_alpha < 1:
+        raise DpsrInputError(f"--min-alpha must be within (0, 1), got {config.min_alpha}")
     if config.format == "ply":
         if out.is_dir():
             raise DpsrInputError(f"{out} is a folder; --format ply writes a file, such as {out / 'points.ply'}")
         with reserved(out, "points.ply"):
             posed = read_posed(Path(artifact), frames_path, need_frames=True)
-            points = fused_points(Path(artifact), posed)
-            write_ply(out, points.xyz, points.rgb)
-        log.info("wrote %d points to %s", len(points.xyz), out)
+            if config.source == "field":
+                xyz, rgb = field_points(Path(artifact), posed, min_alpha=config.min_alpha)
+            else:
+                points = fused_points(Path(artifact), posed)
+                xyz, rgb = points.xyz, points.rgb
+            write_ply(
+                out, xyz, rgb, "refined depth of a fit" if config.source == "depth" else "dense cells of a fit's fields"
+            )
+        log.info("wrote %d points to %s", len(xyz), out)
         return out
     if out.exists() and not out.is_dir():
         raise DpsrInputError(f"-o {out} is a file; --format {config.format} writes a folder")
@@ -185,15 +210,16 @@ def _write_nerfstudio(folder: Path, posed: Posed, file_names: list[str], points:
     )
 
 
-def write_ply(path: Path, points: np.ndarray, colours: np.ndarray) -> None:
-    """A binary little-endian PLY of ``x y z`` (float32) and ``red green blue`` (uint8), written whole."""
+def write_ply(path: Path, points: np.ndarray, colours: np.ndarray, what: str = "depth of a fit") -> None:
+    """A binary little-endian PLY of ``x y z`` (float32) and ``red green blue`` (uint8), written whole; ``what``
+    goes into its comment line."""
     vertex = np.empty(
         len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"), ("b", "u1")]
     )
     vertex["x"], vertex["y"], vertex["z"] = points.T
     vertex["r"], vertex["g"], vertex["b"] = colours.T
     header = (
-        "ply\nformat binary_little_endian 1.0\ncomment dpsr export: refined depth of a fit, world units\n"
+        f"ply\nformat binary_little_endian 1.0\ncomment dpsr export: {what}, world units\n"
         f"element vertex {len(points)}\n"
         "property float x\nproperty float y\nproperty float z\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"

@@ -153,7 +153,12 @@ COMMANDS = {
         (stages.export.run, "run"),
         ExportConfig(),
         ["export", "fit.h5", "-o", "OUT"],
-        [("--format", "nerfstudio", "format", "nerfstudio"), ("--text", None, "text", True)],
+        [
+            ("--format", "nerfstudio", "format", "nerfstudio"),
+            ("--text", None, "text", True),
+            ("--source", "field", "source", "field"),
+            ("--min-alpha", "0.4", "min_alpha", 0.4),
+        ],
     ),
     "view": (
         (stages.render.view, "run"),

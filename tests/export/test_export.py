@@ -175,3 +175,33 @@ def test_ply_of_a_fit_is_its_refined_depth_coloured_and_fused(fit, track, tmp_pa
     assert vertex["r"].std() > 0  # coloured from the frames, not a constant
     refused = runner.invoke(app, ["-q", "export", str(track), "--format", "ply", "-o", str(tmp_path / "t.ply")])
     assert refused.exit_code == 2 and "'track' artifact" in refused.stderr
+
+
+def test_dense_cells_of_a_field_are_its_opaque_slab():
+    import torch
+
+    from stages.common.posed import dense_cells
+    from stages.common.radiance.field import FieldConfig, VMField
+
+    field = VMField(FieldConfig(), 32, np.zeros(3), 1.0, torch.Generator().manual_seed(0))
+    with torch.no_grad():  # density: one rank, the (x, y) plane constant, its line along z peaked at z = 0.25
+        field.density_planes.zero_()
+        field.density_lines.zero_()
+        field.density_planes[0, 0] = 1.0
+        z_index = round((field.grid_coords(torch.tensor([[0.0, 0.0, 0.25]]))[0, 2].item() + 1) / 2 * 31)
+        field.density_lines[0, 0, z_index, 0] = 20.0
+    x, rgb = dense_cells(field, np.array([0.0, 0.0, -1.0]), cells=64, min_alpha=0.2)
+    assert len(x) > 0.5 * 64 * 64 and np.isfinite(rgb).all() and ((rgb >= 0) & (rgb <= 1)).all()
+    slab = (field.grid_coords(torch.tensor([[0.0, 0.0, 0.25]]))[0, 2].item(), 2.0 / 31)  # its centre and width
+    z = field.grid_coords(torch.as_tensor(x, dtype=torch.float32))[:, 2].numpy()
+    assert np.abs(z - slab[0]).max() < slab[1]  # every dense cell lies in the slab, and nothing else is dense
+    assert np.ptp(x[:, 0]) > 1.8 and np.ptp(x[:, 1]) > 1.8  # the slab spans the cube
+
+
+def test_ply_from_a_faint_field_is_refused_with_one_line(fixed_pose_fit, tmp_path):
+    out = tmp_path / "field.ply"
+    result = runner.invoke(
+        app, ["-q", "export", str(fixed_pose_fit), "--format", "ply", "--source", "field", "-o", str(out)]
+    )
+    assert result.exit_code == 2 and "--min-alpha" in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert not out.exists()
