@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from ..common import progress
-from ..common.artifacts import ROTATION_ONLY
+from ..common.artifacts import LOST, ROTATION_ONLY
 from ..common.camera import backproject
 from ..common.device import trim_memory
 from ..common.flow import DenseFlow, forward_backward_error
@@ -124,8 +124,8 @@ class LoopInputs:
         read_frame: ``index -> uint8 RGB [H, W, 3]``; frames are read when they enter a window.
         prior, confidence: ``index -> [H, W]`` arrays, or None without a depth prior.
         track_relative: the tracker's relative motions ``T_{k-1 -> k}`` (camera k-1 to camera k, world units).
-        track_state: per frame, what the track's motion into it rests on (``TRACKED`` or ``ROTATION_ONLY``; the
-            fit refuses a track with lost frames).
+        track_state: per frame, what the track's motion into it rests on (``TRACKED``, ``ROTATION_ONLY``, or
+            ``LOST``: the track's pose is a motion-model guess, which L_FBA leaves out).
         alignment: per-frame prior alignment, seeded from the track's depth scale.
         test: held-out frames.
         scene_depth: the scene's median depth (track units), which sizes each field.
@@ -277,7 +277,11 @@ class IncrementalFit:
         return total
 
     def _fba_term(self, pairs: list[int], losses: dict[str, float]) -> torch.Tensor:
-        """Reprojection consistency of each open pair ``(k-1, k)`` with the tracker's relative pose."""
+        """Reprojection consistency of each open pair ``(k-1, k)`` with the tracker's relative pose; a pair with a
+        frame the track lost has no measured motion (the track's pose there is a motion-model guess)."""
+        pairs = [k for k in pairs if self.track_state[k] != LOST and self.track_state[k - 1] != LOST]
+        if not pairs:
+            return torch.zeros((), device=self.device)
         gen = torch.Generator().manual_seed(len(pairs))
         pix = torch.randint(0, self.width * self.height, (self.spec.fba_points,), generator=gen).to(self.device)
         uv = torch.stack([pix % self.width, pix // self.width], -1).float() + 0.5

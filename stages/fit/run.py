@@ -24,6 +24,7 @@ import torch
 
 from ..common import progress
 from ..common.artifacts import (
+    LOST,
     TRACKED,
     InputRef,
     create_artifact,
@@ -233,7 +234,12 @@ def _check(config: FitConfig) -> None:
         raise DpsrInputError(f"--surface-samples must be 0 or more, got {s.surface}")
 
 
-def _read_inputs(frames: FrameSet, frames_path: Path, poses: Path | str, depth: Path | None) -> Inputs:
+def _read_inputs(
+    frames: FrameSet, frames_path: Path, poses: Path | str, depth: Path | None, refine: bool = False
+) -> Inputs:
+    """The poses (and intrinsics) the fit starts from, and the depth prior. With ``refine`` (the incremental
+    fit, which refines poses), frames an FBA track lost start from the track's motion-model guess; fixed poses
+    must all be measured."""
     refs: list[InputRef] = []
     K = frames.intrinsics
     if str(poses) == "gt":
@@ -253,6 +259,8 @@ def _read_inputs(frames: FrameSet, frames_path: Path, poses: Path | str, depth: 
                 sy = frames.height / int(f["frames/intrinsics"].attrs["height"])
                 K = Intrinsics(*read_array(f, "track/intrinsics").tolist()).scaled(sx, sy)
             source = f"track:{f['track'].attrs.get('method', '?')}"
+            if refine and "track/state" in f:
+                registered |= read_array(f, "track/state") == LOST
         refs.append(InputRef.of(poses))
         if not registered.all():
             missing = [frames.names[i] for i in np.nonzero(~registered)[0][:3]]
@@ -355,14 +363,14 @@ def _read_track(
 
 
 def _prepare(
-    config: FitConfig, frames_path: Path, poses: Path | str, depth: Path | None
+    config: FitConfig, frames_path: Path, poses: Path | str, depth: Path | None, refine: bool = False
 ) -> tuple[str, FrameSet, Inputs, np.ndarray, np.random.Generator]:
     """What both fits start with: the checked config, the device, frames and inputs, the held-out split, a seeded
-    generator (``poses`` is the fixed poses, or the track whose poses start the incremental fit)."""
+    generator (``poses`` is the fixed poses, or the track whose poses start the incremental fit, ``refine``)."""
     _check(config)
     device = resolve_device(config.device)
     frames = config.frames.load(frames_path)
-    inputs = _read_inputs(frames, frames_path, poses, depth)
+    inputs = _read_inputs(frames, frames_path, poses, depth, refine)
     test = test_split(len(frames), config.holdout)
     if test.all():
         raise DpsrInputError(f"--holdout {config.holdout} leaves no training frame among {len(frames)}")
@@ -377,13 +385,16 @@ def _alignment(inputs: Inputs) -> DepthAlignment:
 def _run_incremental(
     config: FitConfig, frames_path: Path, out: Path, track: Path, depth: Path | None, resume: bool
 ) -> Path:
-    device, frames, inputs, test, _ = _prepare(config, frames_path, track, depth)
+    device, frames, inputs, test, _ = _prepare(config, frames_path, track, depth, config.incremental.refine_poses)
     relative, state, depth_scale, method = _read_track(frames, track, inputs.c2w)
     track_c2w, K = inputs.c2w, inputs.intrinsics
     n = len(frames)
     alignment = _alignment(inputs)
     scene_depth = _seed_alignment(inputs, track_c2w, depth_scale, alignment)
     log.info("incremental fit of %d frames from the %s track; scene depth %.3g (track units)", n, method, scene_depth)
+    if (state == LOST).any():
+        lost = int((state == LOST).sum())
+        log.info("%d frames the track lost start from its motion-model guess; the fit poses them", lost)
     prior, conf = inputs.prior, inputs.confidence
     loop_inputs = LoopInputs(
         n_frames=n,

@@ -229,6 +229,29 @@ def test_end_to_end_depth_track_fit_render_evaluate(pipeline, tmp_path):
     assert refined["method_name"] == "depth: fit refined" and prior["inputs"]["depth"] != refined["inputs"]["depth"]
 
 
+def test_a_frame_the_track_lost_is_posed_by_the_fit_but_refused_as_a_fixed_pose(pipeline, tmp_path):
+    import shutil
+
+    from stages.common.artifacts import LOST
+
+    scene, root = pipeline
+    track = tmp_path / "track.h5"
+    shutil.copy(root / "track.h5", track)
+    with h5py.File(track, "r+") as f:  # frame 7 lost: unregistered, its pose the motion model's guess
+        f["track/state"][7] = LOST
+        f["poses/registered"][7] = False
+        guess = f["poses/c2w"][6] @ np.linalg.inv(f["poses/c2w"][5]) @ f["poses/c2w"][6]
+        f["poses/c2w"][7] = guess
+    out = tmp_path / "fit.h5"
+    args = ["-q", "fit", str(scene), "--track", str(track), "--depth", str(root / "depth.h5"), *TINY_FIT]
+    result = runner.invoke(app, [*args, "-o", str(out)])
+    assert result.exit_code == 0, result.output
+    with h5py.File(out) as f:
+        assert f["poses/registered"][()].all() and np.isfinite(f["poses/c2w"][()]).all()
+    frozen = runner.invoke(app, [*args, "--freeze-poses", "-o", str(tmp_path / "frozen.h5")])
+    assert frozen.exit_code == 2 and "no pose for 1 of 16 frames" in frozen.stderr
+
+
 def test_resume_continues_from_the_last_closed_field_and_matches(pipeline, tmp_path, monkeypatch):
     scene, root = pipeline
     args = ["-q", "fit", str(scene), "--track", str(root / "track.h5"), "--depth", str(root / "depth.h5"), *TINY_FIT]
