@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 
 from dpsr_cli.main import app
 from stages.common.camera import backproject, project
+from stages.common.datasets import load_ground_truth
 from stages.common.geometry import Intrinsics, se3_exp
 from stages.common.radiance.field import FieldConfig
 from stages.common.radiance.volume import SamplingConfig
@@ -227,6 +228,48 @@ def test_end_to_end_depth_track_fit_render_evaluate(pipeline, tmp_path):
     assert methods[0]["results"]["ate"] is not None and methods[-1]["results"]["psnr"] > 10
     prior, refined = (m for m in methods if m["method_name"].startswith("depth:"))
     assert refined["method_name"] == "depth: fit refined" and prior["inputs"]["depth"] != refined["inputs"]["depth"]
+
+
+def _track_with_poses(pipeline, tmp_path, c2w):
+    """A copy of the pipeline's track whose poses (and relative motions) are ``c2w``."""
+    import shutil
+
+    _, root = pipeline
+    track = tmp_path / "track.h5"
+    shutil.copy(root / "track.h5", track)
+    with h5py.File(track, "r+") as f:
+        f["poses/c2w"][...] = c2w
+        f["poses/relative"][...] = np.stack([np.eye(4)] + [np.linalg.inv(c2w[k]) @ c2w[k - 1] for k in range(1, 16)])
+    return track
+
+
+def test_a_fit_from_exact_poses_keeps_them(pipeline, tmp_path):
+    """Started from the true poses (brought into the track's units and gauge), the fit moves them by less than
+    5 mm and 0.5 degree on average (measured: 2.3 mm and 0.29 degree of a 3 m walk; without L_FBA the poses drift
+    by about 1.5 cm and 0.8 degree)."""
+    from evo.core.geometry import umeyama_alignment
+
+    scene, root = pipeline
+    with h5py.File(root / "track.h5") as f:
+        tracked = f["poses/c2w"][()]
+        names = [n.decode() if isinstance(n, bytes) else str(n) for n in f["frames/names"][()]]
+    truth = load_ground_truth(scene)
+    gt = truth.c2w[truth.match(names)]
+    R, t, s = umeyama_alignment(gt[:, :3, 3].T, tracked[:, :3, 3].T, True)
+    exact = gt.copy()
+    exact[:, :3, :3] = R @ gt[:, :3, :3]
+    exact[:, :3, 3] = s * gt[:, :3, 3] @ R.T + t
+    exact = np.linalg.inv(exact[0]) @ exact  # the track's gauge: frame 0 at the origin
+    out = tmp_path / "fit.h5"
+    track = _track_with_poses(pipeline, tmp_path, exact)
+    args = ["-q", "fit", str(scene), "--track", str(track), "--depth", str(root / "depth.h5"), *TINY_FIT]
+    assert runner.invoke(app, [*args, "-o", str(out)]).exit_code == 0
+    with h5py.File(out) as f:
+        fitted = f["poses/c2w"][()]
+    moved_m = np.linalg.norm(fitted[:, :3, 3] - exact[:, :3, 3], axis=1).mean() / s
+    cos = (np.einsum("nij,nij->n", fitted[:, :3, :3], exact[:, :3, :3]) - 1) / 2
+    moved_deg = np.degrees(np.arccos(np.clip(cos, -1, 1))).mean()
+    assert moved_m < 0.005 and moved_deg < 0.5, (moved_m, moved_deg)
 
 
 def test_a_frame_the_track_lost_is_posed_by_the_fit_but_refused_as_a_fixed_pose(pipeline, tmp_path):
