@@ -120,17 +120,10 @@ def fused_points(artifact: Path, posed: Posed, voxel_px: float | None = None) ->
         raise DpsrInputError(f"{artifact.name} holds no refined depth of a train frame")
     xyz, rgb = np.concatenate(points), np.concatenate(colours).astype(np.float64)
     median = float(np.median(depth[depth > 0]))
-    voxel = POINT_VOXEL * median if voxel_px is None else voxel_px * median / K.fx
-    cells = np.floor(xyz / voxel).astype(np.int64)
-    _, cell, count = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-    cell = cell.ravel()
-    fused = np.zeros((len(count), 3))
-    np.add.at(fused, cell, xyz)
-    colour = np.zeros((len(count), 3))
-    np.add.at(colour, cell, rgb)
+    fused, colour, cell = _voxel_means(xyz, rgb, POINT_VOXEL * median if voxel_px is None else voxel_px * median / K.fx)
     return FusedPoints(
-        xyz=fused / count[:, None],
-        rgb=np.round(colour / count[:, None]).astype(np.uint8),
+        xyz=fused,
+        rgb=np.round(colour).astype(np.uint8),
         sample_point=cell,
         sample_frame=np.concatenate(frames),
         sample_uv=np.concatenate(pixels),
@@ -178,13 +171,19 @@ def field_points(
             f"no field of {artifact.name} has a cell with opacity above {min_alpha} (empty or undertrained fields; "
             "a lower --min-alpha keeps fainter cells)"
         )
-    voxel = 2.0 * min(field.radius for field in fields) / cells
+    fused, colour, _ = _voxel_means(xyz, rgb, 2.0 * min(field.radius for field in fields) / cells)
+    return fused, np.round(np.clip(colour, 0, 1) * 255).astype(np.uint8)
+
+
+def _voxel_means(xyz: np.ndarray, rgb: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Points ``[M, 3]`` and their colours averaged per voxel of side ``voxel``: the means ``[P, 3]`` of both,
+    and the voxel ``[M]`` each point fell into."""
     _, cell, count = np.unique(np.floor(xyz / voxel).astype(np.int64), axis=0, return_inverse=True, return_counts=True)
     cell = cell.ravel()
     fused, colour = np.zeros((len(count), 3)), np.zeros((len(count), 3))
     np.add.at(fused, cell, xyz)
     np.add.at(colour, cell, rgb)
-    return fused / count[:, None], np.round(np.clip(colour / count[:, None], 0, 1) * 255).astype(np.uint8)
+    return fused / count[:, None], colour / count[:, None], cell
 
 
 def dense_cells(field: VMField, eye: np.ndarray, cells: int, min_alpha: float) -> tuple[np.ndarray, np.ndarray]:

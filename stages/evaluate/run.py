@@ -239,7 +239,8 @@ def _views_report(path: Path, frames_path: Path, config: EvaluateConfig) -> Meth
     targets = [frames.read_float(lookup[n]) for n in views.names]
     result, notes = evaluate_views(views.names, preds, targets, config.lpips_weights)
     report = MethodReport(f"views ({views.selection})", {"render": str(path)}, views=result, notes=notes)
-    report.view_pairs = [(n, preds[views.names.index(n)], targets[views.names.index(n)]) for n in pick(views.names)]
+    shown = [views.names.index(n) for n in pick(views.names)]
+    report.view_pairs = [(views.names[k], preds[k], targets[k]) for k in shown]
     log.info(
         "views of %s: PSNR %.2f dB, SSIM %.3f over %d frames",
         Path(path).name,

@@ -392,8 +392,8 @@ def _run_incremental(
     alignment = _alignment(inputs)
     scene_depth = _seed_alignment(inputs, track_c2w, depth_scale, alignment)
     log.info("incremental fit of %d frames from the %s track; scene depth %.3g (track units)", n, method, scene_depth)
-    if (state == LOST).any():
-        lost = int((state == LOST).sum())
+    lost = int((state == LOST).sum())
+    if lost:
         log.info("%d frames the track lost start from its motion-model guess; the fit poses them", lost)
     prior, conf = inputs.prior, inputs.confidence
     loop_inputs = LoopInputs(

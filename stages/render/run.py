@@ -131,6 +131,35 @@ def field_weights(centres: np.ndarray, position: np.ndarray) -> list[tuple[int, 
     return [(int(order[0]), 1 - w)] + ([(int(order[1]), w)] if w > 0 else [])
 
 
+def render_view(
+    scene: Scene,
+    c2w: np.ndarray,
+    K: Intrinsics,
+    width: int,
+    height: int,
+    frame: int | None = None,
+    chunk: int = 4096,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera ``c2w`` (fit frame ``frame``, or any pose) seen through its nearest fields, blended: colour
+    ``[H, W, 3]`` in [0, 1] (a fit frame through its colour transform), depth and opacity ``[H, W]``."""
+    device = scene.fields[0].centre.device
+    candidates = scene.candidates(frame)
+    centres = np.stack([scene.fields[k].centre.cpu().numpy() for k in candidates]).astype(np.float64)
+    intr = torch.as_tensor(K.as_array(), dtype=torch.float32, device=device)
+    pose = torch.as_tensor(c2w, dtype=torch.float32, device=device)
+    colour = np.zeros((height, width, 3), np.float32)
+    depth = np.zeros((height, width), np.float32)
+    acc = np.zeros((height, width), np.float32)
+    for j, w in field_weights(centres, c2w[:3, 3]):
+        out = render_image(scene.fields[candidates[j]], intr, pose, width, height, scene.sampling, chunk)
+        colour += w * out["rgb"].cpu().numpy()
+        depth += w * out["depth"].cpu().numpy()
+        acc += w * out["acc"].cpu().numpy()
+    if frame is not None and scene.appearance is not None:  # a fit frame, as that frame saw it
+        colour = apply_affine(colour, scene.appearance[frame])
+    return np.clip(colour, 0, 1), depth, acc
+
+
 def run(config: RenderConfig, fit: Path, out: Path, poses: Path | None = None, video: Path | None = None) -> Path:
     """Render views of ``fit`` into the folder ``out`` (``render.h5``, PNGs); return the render.h5 path."""
     if config.frames not in SELECTIONS:
@@ -159,26 +188,15 @@ def _run(config: RenderConfig, fit: Path, out: Path, poses: Path | None, video: 
         )
     width, height = config.size or (scene.width, scene.height)
     K = scene.intrinsics.scaled(width / scene.width, height / scene.height)
-    intr = torch.as_tensor(K.as_array(), dtype=torch.float32, device=device)
-    centres = np.stack([f.centre.cpu().numpy() for f in scene.fields]).astype(np.float64)
     n = len(views.names)
     rgb = np.zeros((n, height, width, 3), np.uint8)
     depth = np.zeros((n, height, width), np.float32)
     acc = np.zeros((n, height, width), np.float32)
     start = time.perf_counter()
     for i in progress.track(range(n), "render"):
-        c2w = torch.as_tensor(views.c2w[i], dtype=torch.float32, device=device)
-        colour = np.zeros((height, width, 3), np.float32)
-        candidates = scene.candidates(None if views.frames is None else views.frames[i])
-        for j, w in field_weights(centres[candidates], views.c2w[i][:3, 3]):
-            k = candidates[j]
-            out_k = render_image(scene.fields[k], intr, c2w, width, height, scene.sampling, config.chunk)
-            colour += w * out_k["rgb"].cpu().numpy()
-            depth[i] += w * out_k["depth"].cpu().numpy()
-            acc[i] += w * out_k["acc"].cpu().numpy()
-        if views.frames is not None and scene.appearance is not None:  # a fit frame, as that frame saw it
-            colour = apply_affine(colour, scene.appearance[views.frames[i]])
-        rgb[i] = np.round(np.clip(colour, 0, 1) * 255).astype(np.uint8)
+        frame = None if views.frames is None else views.frames[i]
+        colour, depth[i], acc[i] = render_view(scene, views.c2w[i], K, width, height, frame, config.chunk)
+        rgb[i] = np.round(colour * 255).astype(np.uint8)
     wall = time.perf_counter() - start
     log.info("rendered %d views at %dx%d in %.1f s", n, width, height, wall)
 

@@ -18,7 +18,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 from ..common.artifacts import read_header
 from ..common.datasets import load_ground_truth
@@ -26,9 +25,7 @@ from ..common.device import resolve_device
 from ..common.errors import DpsrInputError
 from ..common.geometry import Intrinsics, quat_to_rotmat, rotmat_to_quat
 from ..common.posed import Posed, fused_points, has_refined_depth, read_posed
-from ..common.radiance.appearance import apply_affine
-from ..common.radiance.volume import render_image
-from .run import Scene, field_weights, read_scene
+from .run import Scene, read_scene, render_view
 
 log = logging.getLogger("dpsr")
 
@@ -171,23 +168,6 @@ def aligned_ground_truth(posed: Posed, gt: Path) -> np.ndarray:
     return s * gt_xyz @ R.T + t
 
 
-def _render(
-    scene: Scene, c2w: np.ndarray, K: Intrinsics, width: int, height: int, frame: int | None = None
-) -> np.ndarray:
-    """The scene seen by camera ``c2w`` (fit frame ``frame``, or any pose): its nearest fields blended, as render
-    draws it, uint8 RGB."""
-    device = scene.fields[0].centre.device
-    candidates = scene.candidates(frame)
-    centres = np.stack([scene.fields[k].centre.cpu().numpy() for k in candidates]).astype(np.float64)
-    intr = torch.as_tensor(K.as_array(), dtype=torch.float32, device=device)
-    pose = torch.as_tensor(c2w, dtype=torch.float32, device=device)
-    colour = np.zeros((height, width, 3), np.float32)
-    for j, w in field_weights(centres, c2w[:3, 3]):
-        field = scene.fields[candidates[j]]
-        colour += w * render_image(field, intr, pose, width, height, scene.sampling)["rgb"].cpu().numpy()
-    return np.round(np.clip(colour, 0, 1) * 255).astype(np.uint8)
-
-
 def _serve_field(server, scene: Scene, config: ViewConfig) -> None:
     """Draw the field behind the scene from each browser's camera, once per camera move (the latest move wins)."""
     width, height = config.live_size
@@ -203,7 +183,8 @@ def _serve_field(server, scene: Scene, config: ViewConfig) -> None:
             c2w[:3, 3] = camera.position
             fy = 0.5 * height / math.tan(camera.fov / 2)
             K = Intrinsics(fy, fy, width / 2, height / 2)
-            camera.client.scene.set_background_image(_render(scene, c2w, K, width, height), format="jpeg")
+            colour = render_view(scene, c2w, K, width, height)[0]
+            camera.client.scene.set_background_image(np.round(colour * 255).astype(np.uint8), format="jpeg")
         finally:
             lock.release()
 
@@ -226,9 +207,8 @@ def _add_held_out_panel(server, scene: Scene, posed: Posed, config: ViewConfig) 
     def show(_=None) -> None:
         k = held[names.index(choice.value)]
         i = int(posed.index[k])
-        rgb = _render(scene, posed.c2w[k], scene.intrinsics, scene.width, scene.height, frame=i)
-        if scene.appearance is not None:
-            rgb = np.round(apply_affine(rgb / 255.0, scene.appearance[i]).clip(0, 1) * 255).astype(np.uint8)
+        colour = render_view(scene, posed.c2w[k], scene.intrinsics, scene.width, scene.height, frame=i)[0]
+        rgb = np.round(colour * 255).astype(np.uint8)
         real = cv2.resize(posed.frames.read(i), (scene.width, scene.height), interpolation=cv2.INTER_AREA)
         render_image_handle.image, real_image_handle.image = rgb, real
 
