@@ -70,9 +70,14 @@ def test_a_headless_browser_draws_the_scene(served, tmp_path):
     shot = tmp_path / "view.png"
     command = [CHROMIUM, "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
     command += ["--window-size=800,600", "--virtual-time-budget=20000", f"--screenshot={shot}", url]
-    subprocess.run(command, check=True, capture_output=True, timeout=120)
-    image = cv2.imread(str(shot))
-    assert image is not None and image.shape[:2] == (600, 800)
+    # The field's render arrives from the server in real time, which the browser's virtual clock does not wait
+    # for: on a loaded machine the first page can be taken before it comes, so the page is loaded up to 3 times.
+    for _ in range(3):
+        subprocess.run(command, check=True, capture_output=True, timeout=120)
+        image = cv2.imread(str(shot))
+        assert image is not None and image.shape[:2] == (600, 800)
+        if (image < 235).any(-1).mean() > 0.3:
+            break
     # The viewer's empty canvas is white; the scene brings the field's render behind it and coloured frustums.
     hsv = cv2.cvtColor(image, cv2.COLOR_BGR2HSV)
     assert (image < 235).any(-1).mean() > 0.3
