@@ -55,6 +55,7 @@ FIT_FIELDS: FieldMap = {
     "depth_weight": "train.depth_weight",
     "holdout": "holdout",
     "device": "device",
+    "kernel": "kernel",
     "seed": "seed",
 }
 RENDER_FIELDS: FieldMap = {
@@ -64,6 +65,7 @@ RENDER_FIELDS: FieldMap = {
     "fps": "fps",
     "path": "path",
     "device": "device",
+    "kernel": "kernel",
 }
 EVALUATE_FIELDS: FieldMap = {
     "align": "align",

@@ -486,6 +486,9 @@ def fit(
     depth_weight: float | None = typer.Option(None, help="lambda_2, weight of the normalised depth loss (0 = off)."),
     holdout: int | None = typer.Option(None, help="Hold out every N-th frame, frame 0 included (0 = none)."),
     device: str | None = typer.Option(None, help="auto | cpu | cuda."),
+    kernel: str | None = typer.Option(
+        None, help="CPU factor lookup: auto | fused (compiled C++ kernel) | torch (grid_sample reference)."
+    ),
     seed: int | None = typer.Option(None, help="Random seed."),
     size: str | None = typer.Option(None, help=SIZE_HELP),
     max_side: int | None = typer.Option(None, help=MAX_SIDE_HELP),
@@ -516,6 +519,7 @@ def fit(
         depth_weight=0.0 if no_depth_loss else depth_weight,
         holdout=holdout,
         device=device,
+        kernel=kernel,
         seed=seed,
     )
     config = override(fit_preset(preset or FitConfig().preset), FIT_FIELDS, values)
@@ -550,12 +554,15 @@ def render(
         None, help="smooth: a spline-like smoothed novel path through all cameras (pair with --video)."
     ),
     device: str | None = typer.Option(None, help="auto | cpu | cuda."),
+    kernel: str | None = typer.Option(
+        None, help="CPU factor lookup: auto | fused (compiled C++ kernel) | torch (grid_sample reference)."
+    ),
 ) -> None:
     """Render images, depth maps and a video from a fit artifact (each view by its nearest field, blended)."""
     from stages.common.frames import parse_size
     from stages.render.run import RenderConfig, run
 
-    values = dict(frames=frames, size=parse_size(size), chunk=chunk, fps=fps, path=path, device=device)
+    values = dict(frames=frames, size=parse_size(size), chunk=chunk, fps=fps, path=path, device=device, kernel=kernel)
     config = override(RenderConfig(), RENDER_FIELDS, values)
     typer.echo(str(run(config, fit, out, poses=poses, video=video)))
 

@@ -38,6 +38,7 @@ from ..common.device import resolve_device, seed_everything, trim_memory
 from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
 from ..common.geometry import Intrinsics, invert_pose
+from ..common.radiance import vm_kernel
 from ..common.radiance.appearance import IDENTITY, apply_affine
 from ..common.radiance.field import FieldConfig, VMField
 from ..common.radiance.volume import SamplingConfig, render_image
@@ -65,6 +66,7 @@ class FitConfig:
         holdout: every ``holdout``-th frame is a test view (0 = none).
         radius: world units per field unit; 0 = from the camera path and the scene depth.
         device: ``auto``, ``cpu`` or ``cuda``.
+        kernel: the factor lookup on the CPU: ``auto``, ``fused`` (the compiled kernel) or ``torch`` (reference).
         seed: random seed (initialisation and ray selection).
         preset: the named schedule (:mod:`.presets`) the options started from.
     """
@@ -77,6 +79,7 @@ class FitConfig:
     holdout: int = 10
     radius: float = 0.0
     device: str = "auto"
+    kernel: str = "auto"
     seed: int = 0
     preset: str = "default"
 
@@ -369,6 +372,7 @@ def _prepare(
     generator (``poses`` is the fixed poses, or the track whose poses start the incremental fit, ``refine``)."""
     _check(config)
     device = resolve_device(config.device)
+    vm_kernel.use(config.kernel)
     frames = config.frames.load(frames_path)
     inputs = _read_inputs(frames, frames_path, poses, depth, refine)
     test = test_split(len(frames), config.holdout)

@@ -31,6 +31,7 @@ from ..common.datasets import load_ground_truth
 from ..common.device import resolve_device
 from ..common.errors import DpsrInputError
 from ..common.geometry import Intrinsics, orthonormalize
+from ..common.radiance import vm_kernel
 from ..common.radiance.appearance import apply_affine
 from ..common.radiance.field import VMField
 from ..common.radiance.volume import SamplingConfig, render_image
@@ -52,6 +53,7 @@ class RenderConfig:
         size: output ``(W, H)``; default the fit's working size (intrinsics scale with it).
         chunk: rays rendered at once (memory against speed).
         device: ``auto``, ``cpu`` or ``cuda``.
+        kernel: the factor lookup on the CPU: ``auto``, ``fused`` (the compiled kernel) or ``torch`` (reference).
         fps: frame rate of ``--video``.
         path: ``smooth``: render a smoothed path through all the fit's cameras instead of its frames.
         path_sigma: smoothing of that path, in frames (Gaussian).
@@ -61,6 +63,7 @@ class RenderConfig:
     size: tuple[int, int] | None = None
     chunk: int = 4096
     device: str = "auto"
+    kernel: str = "auto"
     fps: float = 10.0
     path: str | None = None
     path_sigma: float = 3.0
@@ -175,6 +178,7 @@ def run(config: RenderConfig, fit: Path, out: Path, poses: Path | None = None, v
 
 def _run(config: RenderConfig, fit: Path, out: Path, poses: Path | None, video: Path | None) -> Path:
     device = resolve_device(config.device)
+    vm_kernel.use(config.kernel)
     scene = read_scene(fit, device)
     if config.path not in (None, "smooth"):
         raise DpsrInputError(f"--path must be smooth, got {config.path!r}")

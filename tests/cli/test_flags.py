@@ -119,6 +119,7 @@ COMMANDS = {
             ("--depth-weight", "0.3", "train.depth_weight", 0.3),
             ("--holdout", "4", "holdout", 4),
             ("--device", "cpu", "device", "cpu"),
+            ("--kernel", "torch", "kernel", "torch"),
             ("--seed", "9", "seed", 9),
             *FRAME_FLAGS,
         ],
@@ -134,6 +135,7 @@ COMMANDS = {
             ("--fps", "24", "fps", 24.0),
             ("--path", "smooth", "path", "smooth"),
             ("--device", "cpu", "device", "cpu"),
+            ("--kernel", "fused", "kernel", "fused"),
         ],
     ),
     "evaluate": (

@@ -5,9 +5,9 @@ whole unbounded surroundings fit in ``[-2, 2]^3`` (:func:`contract`), and the fa
 
 Per rank ``r`` and plane pair ``m``, a plane ``P_m[r]`` over two axes times a line ``L_m[r]`` along the
 third gives the feature ``sum_r P_m[r](a, b) * L_m[r](c)``: ``O(n^2)`` memory instead of ``O(n^3)``. The
-planes of one kind are one stacked ``[3, R, n, n]`` tensor (channels-last), sampled by one ``grid_sample``
-call for all three pairs; on 2 CPU cores that trained 1.5-2.3x faster than one call per plane
-(``benchmarks/fit.py`` times both; :func:`vm_features_separate` is the per-plane reference).
+planes of one kind are one stacked ``[3, R, n, n]`` tensor (channels-last). :func:`vm_features` samples them
+with one ``grid_sample`` call for all three pairs (the reference; :func:`vm_features_separate` is TensoRF's
+one call per plane); on the CPU the field uses the fused kernel of :mod:`.vm_kernel` instead.
 """
 
 from __future__ import annotations
@@ -20,6 +20,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from . import vm_kernel
 
 # Plane pair m spans axes PLANE_AXES[m]; its line runs along LINE_AXIS[m] (TensoRF's matMode / vecMode).
 PLANE_AXES = ((0, 1), (0, 2), (1, 2))
@@ -200,13 +202,19 @@ class VMField(nn.Module):
 
     def density(self, coords: torch.Tensor) -> torch.Tensor:
         """Volume density (per field unit) at factor coordinates ``[N, 3]``."""
-        feat = vm_features(self.density_planes, self.density_lines, coords).sum((0, 1))
+        if vm_kernel.fused_applies(self.density_planes, coords):
+            feat = vm_kernel.fused_vm_features(self.density_planes, self.density_lines, coords).sum(1)
+        else:
+            feat = vm_features(self.density_planes, self.density_lines, coords).sum((0, 1))
         return F.softplus(feat + self.spec.density_shift) * self.spec.density_scale
 
     def radiance(self, coords: torch.Tensor, viewdirs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
         """RGB in [0, 1] at factor coordinates ``[N, 3]`` seen along unit ``viewdirs [N, 3]``."""
-        feat = vm_features(self.app_planes, self.app_lines, coords)
-        feat = feat.reshape(-1, feat.shape[-1]).t()
+        if vm_kernel.fused_applies(self.app_planes, coords):
+            feat = vm_kernel.fused_vm_features(self.app_planes, self.app_lines, coords)
+        else:
+            feat = vm_features(self.app_planes, self.app_lines, coords)
+            feat = feat.reshape(-1, feat.shape[-1]).t()
         return self.shader(self.basis(feat), viewdirs, bf16)
 
     # ------------------------------------------------------------------------------------------ schedule

@@ -1,0 +1,108 @@
+"""The VM factor lookup at points, by a fused CPU kernel or by ``grid_sample`` (the reference).
+
+The fused kernel (``vm_kernel.cpp``) is a torch C++ extension compiled on first use (``make install`` builds
+it ahead) for this CPU (``-march=native``) into torch's extension cache, keyed by its source and the CPU.
+``--kernel`` chooses: ``torch`` is the reference path, ``fused`` requires the kernel, ``auto`` uses it for
+float32 CPU tensors when it builds and falls back to the reference otherwise (with one warning). CUDA tensors
+always take the reference path.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import platform
+from pathlib import Path
+from types import ModuleType
+
+import torch
+
+from ..errors import DpsrInputError
+
+log = logging.getLogger("dpsr")
+
+KERNELS = ("auto", "torch", "fused")
+_SOURCE = Path(__file__).with_name("vm_kernel.cpp")
+
+_choice = "auto"
+_module: ModuleType | None = None
+_build_error: str | None = None
+
+
+def use(kernel: str) -> None:
+    """Choose the lookup for this process: ``auto``, ``torch`` (reference) or ``fused`` (built now, or an error)."""
+    global _choice
+    if kernel not in KERNELS:
+        raise DpsrInputError(f"--kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
+    _choice = kernel
+    if kernel == "fused" and load() is None:
+        raise DpsrInputError(f"--kernel fused: the fused VM kernel did not build ({_build_error}); use --kernel torch")
+
+
+def load() -> ModuleType | None:
+    """The compiled kernel, building it on first call; ``None`` when it cannot be built (the reason is kept)."""
+    global _module, _build_error
+    if _module is not None or _build_error is not None:
+        return _module
+    try:
+        from torch.utils import cpp_extension
+
+        digest = hashlib.sha1(_SOURCE.read_bytes() + _cpu_signature()).hexdigest()[:12]
+        log.info("loading the fused VM kernel (compiled once per source version, about a minute)")
+        _module = cpp_extension.load(
+            name=f"dpsr_vm_kernel_{digest}",
+            sources=[str(_SOURCE)],
+            extra_cflags=["-O3", "-fopenmp", "-march=native"],
+            extra_ldflags=["-fopenmp"],
+            verbose=False,
+        )
+    except Exception as exc:  # a missing compiler or headers: the reference path still works
+        _build_error = " ".join(str(exc).split())[:300] or type(exc).__name__
+        log.warning("the fused VM kernel is unavailable (%s); using the torch path", _build_error)
+    return _module
+
+
+def _cpu_signature() -> bytes:
+    """What ``-march=native`` compiles for: a build cache shared between different CPUs keeps one build per kind."""
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor().encode()
+    return "".join(sorted({line for line in cpuinfo if line.startswith(("flags", "model name"))})).encode()
+
+
+def fused_applies(*tensors: torch.Tensor) -> bool:
+    """Whether the chosen kernel is the fused one for these tensors (float32, on the CPU)."""
+    if _choice == "torch" or not all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors):
+        return False
+    return load() is not None
+
+
+class _FusedVMFeatures(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, planes: torch.Tensor, lines: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+        # [3, R, n, n] channels-last is [3, n, n, R] in memory: the permute is free for the field's parameters.
+        planes_hwr = planes.detach().permute(0, 2, 3, 1).contiguous()
+        lines_lr = lines.detach()[..., 0].transpose(1, 2).contiguous()
+        coords = coords.detach().contiguous()
+        ctx.save_for_backward(planes_hwr, lines_lr, coords)
+        return _module.forward(planes_hwr, lines_lr, coords)
+
+    @staticmethod
+    def backward(ctx, grad_out: torch.Tensor):
+        planes_hwr, lines_lr, coords = ctx.saved_tensors
+        grad_planes, grad_lines, grad_coords = _module.backward(
+            grad_out.contiguous(), planes_hwr, lines_lr, coords, bool(ctx.needs_input_grad[2])
+        )
+        return (
+            grad_planes.permute(0, 3, 1, 2) if ctx.needs_input_grad[0] else None,
+            grad_lines.transpose(1, 2)[..., None] if ctx.needs_input_grad[1] else None,
+            grad_coords if ctx.needs_input_grad[2] else None,
+        )
+
+
+def fused_vm_features(planes: torch.Tensor, lines: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
+    """VM products ``[N, 3R]`` (column ``m * R + r``) at ``coords [N, 3]`` by the fused kernel (which must load)."""
+    if load() is None:
+        raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
+    return _FusedVMFeatures.apply(planes, lines, coords)

@@ -1,0 +1,124 @@
+"""The fused CPU kernel of the VM lookup against its reference (two ``grid_sample`` calls and a product)."""
+
+from __future__ import annotations
+
+import logging
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from stages.common.errors import DpsrInputError
+from stages.common.radiance import vm_kernel
+from stages.common.radiance.field import FieldConfig, VMField, vm_features
+
+pytestmark = pytest.mark.skipif(shutil.which("g++") is None, reason="no C++ compiler to build the fused kernel")
+
+
+@pytest.fixture(autouse=True)
+def _auto_kernel():
+    yield
+    vm_kernel.use("auto")
+
+
+def _factors(rank: int, n: int, seed: int, channels_last: bool = True):
+    g = torch.Generator().manual_seed(seed)
+    planes = 0.3 * torch.randn(3, rank, n, n, generator=g)
+    if channels_last:
+        planes = planes.contiguous(memory_format=torch.channels_last)
+    lines = 0.3 * torch.randn(3, rank, n, 1, generator=g)
+    return planes.requires_grad_(), lines.requires_grad_()
+
+
+def _points(count: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    inside = torch.rand(count, 3, generator=g) * 2 - 1
+    # Beyond the cube (zero padding), on its faces and on cell edges, where a corner's weight is exactly 0 or 1.
+    beyond = torch.rand(count // 4, 3, generator=g) * 3 - 1.5
+    faces = torch.tensor([[-1.0, 1.0, 0.0], [1.0, 1.0, 1.0], [-1.0, -1.0, -1.0], [0.0, 0.5, -0.5]])
+    return torch.cat([inside, beyond, faces]).requires_grad_()
+
+
+def _reference(planes, lines, coords):
+    out = vm_features(planes, lines, coords)
+    return out.reshape(-1, out.shape[-1]).t()
+
+
+@pytest.mark.parametrize(("rank", "n", "channels_last"), [(8, 17, True), (24, 40, True), (5, 9, False)])
+def test_fused_values_and_gradients_match_the_reference(rank, n, channels_last):
+    planes, lines = _factors(rank, n, seed=rank, channels_last=channels_last)
+    coords = _points(3000, seed=n)
+    upstream = torch.randn(len(coords), 3 * rank, generator=torch.Generator().manual_seed(7))
+    expected = _reference(planes, lines, coords)
+    grads_expected = torch.autograd.grad(expected, (planes, lines, coords), upstream)
+    fused = vm_kernel.fused_vm_features(planes, lines, coords)
+    grads_fused = torch.autograd.grad(fused, (planes, lines, coords), upstream)
+    assert fused.shape == expected.shape
+    torch.testing.assert_close(fused, expected, atol=1e-5, rtol=1e-5)
+    for name, got, want in zip(("planes", "lines", "coords"), grads_fused, grads_expected):
+        assert got.shape == want.shape, name
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5, msg=name)
+
+
+def test_fused_kernel_without_coordinate_gradients_leaves_them_out():
+    planes, lines = _factors(4, 11, seed=1)
+    coords = _points(200, seed=2).detach()
+    out = vm_kernel.fused_vm_features(planes, lines, coords)
+    grad_planes, grad_lines = torch.autograd.grad(out.square().sum(), (planes, lines))
+    ref_planes, ref_lines = torch.autograd.grad(_reference(planes, lines, coords).square().sum(), (planes, lines))
+    torch.testing.assert_close(grad_planes, ref_planes, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(grad_lines, ref_lines, atol=1e-5, rtol=1e-5)
+
+
+def test_a_field_gives_the_same_density_radiance_and_pose_gradient_with_either_kernel():
+    field = VMField(FieldConfig(density_rank=3, app_rank=4, hidden=16), 13, np.zeros(3), 1.0, torch.Generator())
+    with torch.no_grad():
+        field.density_planes.add_(1.0)  # densities well above softplus's floor, so gradients are not tiny
+    shift = torch.zeros(3, requires_grad=True)  # stands for a pose: the points move with it
+    base = _points(500, seed=3).detach() * 0.9
+    dirs = torch.nn.functional.normalize(torch.randn(len(base), 3), dim=-1)
+    results = {}
+    for kernel in ("torch", "fused"):
+        vm_kernel.use(kernel)
+        coords = base + shift
+        sigma, rgb = field.density(coords), field.radiance(coords, dirs)
+        loss = sigma.mean() + rgb.square().mean()
+        grads = torch.autograd.grad(loss, [shift, field.density_planes, field.app_lines])
+        results[kernel] = (sigma.detach(), rgb.detach(), grads)
+    (s0, c0, g0), (s1, c1, g1) = results["torch"], results["fused"]
+    torch.testing.assert_close(s1, s0, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(c1, c0, atol=1e-5, rtol=1e-5)
+    for got, want in zip(g1, g0):
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    assert g0[0].abs().max() > 1e-4  # the pose gradient is really exercised
+
+
+def test_torch_kernel_is_the_reference_path(monkeypatch):
+    def fail(*args):
+        raise AssertionError("the fused kernel ran")
+
+    monkeypatch.setattr(vm_kernel, "fused_vm_features", fail)
+    vm_kernel.use("torch")
+    field = VMField(FieldConfig(density_rank=2, app_rank=2, hidden=8), 5, np.zeros(3), 1.0)
+    coords = torch.rand(10, 3) * 2 - 1
+    field.radiance(coords, torch.nn.functional.normalize(torch.randn(10, 3), dim=-1))
+    field.density(coords)
+
+
+def test_a_kernel_that_does_not_build_falls_back_or_refuses_in_one_line(monkeypatch, tmp_path, caplog):
+    broken = tmp_path / "broken.cpp"
+    broken.write_text("this is not C++\n")
+    monkeypatch.setattr(vm_kernel, "_SOURCE", broken)
+    monkeypatch.setattr(vm_kernel, "_module", None)
+    monkeypatch.setattr(vm_kernel, "_build_error", None)
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path / "build"))
+    with caplog.at_level(logging.WARNING, logger="dpsr"):
+        vm_kernel.use("auto")
+        assert not vm_kernel.fused_applies(torch.zeros(1))
+    assert "unavailable" in caplog.text
+    with pytest.raises(DpsrInputError, match="--kernel fused") as refused:
+        vm_kernel.use("fused")
+    assert "\n" not in str(refused.value)
+    with pytest.raises(DpsrInputError, match="--kernel must be one of"):
+        vm_kernel.use("cuda-graph")
