@@ -154,3 +154,21 @@ def test_resolution_schedule_is_log_spaced_in_voxels():
     assert steps[-1] == 128 and steps == sorted(steps)
     voxels = np.array([64] + steps, float) ** 3
     assert np.allclose(np.diff(np.log(voxels)), np.log(voxels[1] / voxels[0]), rtol=0.05)
+
+
+def test_the_shader_input_equals_the_concatenated_encodings_in_value_and_gradient():
+    from stages.common.radiance.field import _EncodedInputs, positional_encoding
+
+    g = torch.Generator().manual_seed(4)
+    features = torch.randn(257, 5, generator=g, requires_grad=True)
+    dirs = torch.nn.functional.normalize(torch.randn(257, 3, generator=g), dim=-1).requires_grad_()
+    reference = torch.cat([features, positional_encoding(features, 2), dirs, positional_encoding(dirs, 3)], -1)
+    for dtype in (None, torch.bfloat16):
+        out = _EncodedInputs.apply(features, dirs, 2, 3, dtype)
+        expected = reference if dtype is None else reference.to(dtype)
+        assert out.dtype == expected.dtype and torch.equal(out, expected)
+        upstream = torch.randn(out.shape, generator=g).to(out.dtype)
+        got = torch.autograd.grad(out, (features, dirs), upstream)
+        want = torch.autograd.grad(expected, (features, dirs), upstream, retain_graph=True)
+        for a, b in zip(got, want):
+            torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)

@@ -135,19 +135,57 @@ class Shader(nn.Module):
         nn.init.constant_(self.mlp[-1].bias, 0.0)
 
     def forward(self, features: torch.Tensor, viewdirs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
-        x = torch.cat(
-            [
-                features,
-                positional_encoding(features, self.spec.feature_pe),
-                viewdirs,
-                positional_encoding(viewdirs, self.spec.view_pe),
-            ],
-            -1,
-        )
-        if bf16 and x.device.type == "cpu":
+        parts = ((features, self.spec.feature_pe), (viewdirs, self.spec.view_pe))
+        if bf16 and features.device.type == "cpu":
+            # The encoding is written once, straight in the MLP's precision (the cast autocast would make).
+            x = _EncodedInputs.apply(features, viewdirs, parts[0][1], parts[1][1], torch.bfloat16)
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 return torch.sigmoid(self.mlp(x).float())
-        return torch.sigmoid(self.mlp(x))
+        return torch.sigmoid(self.mlp(_EncodedInputs.apply(features, viewdirs, parts[0][1], parts[1][1], None)))
+
+
+class _EncodedInputs(torch.autograd.Function):
+    """``cat([a, positional_encoding(a), b, positional_encoding(b)])`` in one buffer, optionally cast.
+
+    Equal to the concatenation, value for value and in its gradient, with fewer passes over memory: the
+    backward reads ``sin`` and ``cos`` back from the saved output instead of recomputing them.
+    """
+
+    @staticmethod
+    def forward(ctx, a: torch.Tensor, b: torch.Tensor, a_pe: int, b_pe: int, dtype: torch.dtype | None):
+        n = a.shape[0]
+        layout = [(a.shape[1], a_pe), (b.shape[1], b_pe)]
+        out = torch.empty(n, sum(c * (1 + 2 * f) for c, f in layout), dtype=a.dtype, device=a.device)
+        col = 0
+        for x, (c, f) in zip((a, b), layout):
+            out[:, col : col + c] = x
+            if f:
+                angles = x[..., None] * 2.0 ** torch.arange(f, device=x.device, dtype=x.dtype)
+                torch.sin(angles, out=out[:, col + c : col + c + c * f].view(n, c, f))
+                torch.cos(angles, out=out[:, col + c + c * f : col + c + 2 * c * f].view(n, c, f))
+            col += c * (1 + 2 * f)
+        ctx.save_for_backward(out)
+        ctx.layout = layout
+        return out if dtype is None else out.to(dtype)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        (out,) = ctx.saved_tensors
+        grad = grad.to(out.dtype)
+        n = out.shape[0]
+        grads, col = [], 0
+        for c, f in ctx.layout:
+            g = grad[:, col : col + c]
+            if f:
+                sines = out[:, col + c : col + c + c * f].view(n, c, f)
+                cosines = out[:, col + c + c * f : col + c + 2 * c * f].view(n, c, f)
+                to_sines = grad[:, col + c : col + c + c * f].view(n, c, f)
+                to_cosines = grad[:, col + c + c * f : col + c + 2 * c * f].view(n, c, f)
+                scales = 2.0 ** torch.arange(f, device=out.device, dtype=out.dtype)
+                g = g + ((to_sines * cosines - to_cosines * sines) * scales).sum(-1)
+            grads.append(g)
+            col += c * (1 + 2 * f)
+        return grads[0], grads[1], None, None, None
 
 
 class VMField(nn.Module):
