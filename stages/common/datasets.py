@@ -80,9 +80,22 @@ class GroundTruth:
         return f"t={self.timestamps[0]:.6f}" if self.timestamps is not None and len(self.timestamps) else "nothing"
 
     def depth_m(self, index: int) -> np.ndarray | None:
-        """Ground-truth z-depth in metres for entry ``index``; 0 marks invalid pixels."""
+        """Ground-truth z-depth in metres for entry ``index``; 0 marks invalid pixels.
+
+        A depth map registered to images with known distortion (TUM's Kinect depth) is undistorted as the
+        frames are (nearest neighbour, so no depth is blended across an edge), to line up with the stages.
+        """
         path = self.depth_paths[index] if index < len(self.depth_paths) else None
-        return None if path is None else read_depth_m(path)
+        if path is None:
+            return None
+        depth = read_depth_m(path)
+        calib = self.calibration
+        if calib is not None and calib.distortion is not None and depth.shape == (calib.height, calib.width):
+            import cv2
+
+            map_x, map_y = calib.undistortion_maps()
+            depth = cv2.remap(depth, map_x, map_y, cv2.INTER_NEAREST, borderValue=0.0)
+        return depth
 
 
 def _match_by_timestamp(stamps: np.ndarray | None, frame_names: list[str], max_dt: float = 0.02) -> np.ndarray:

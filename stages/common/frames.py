@@ -218,7 +218,7 @@ def load_frames(
         calibration=calib,
         intrinsics_source=source,
         paths=files,
-        _maps=_undistort_maps(calib),
+        _maps=calib.undistortion_maps(),
     )
 
 
@@ -265,7 +265,7 @@ def _load_video(path, size, max_side, intrinsics, fov) -> FrameSet:
         intrinsics=calib.intrinsics.scaled(w / width, h / height),
         calibration=calib,
         intrinsics_source=source,
-        _maps=_undistort_maps(calib),
+        _maps=calib.undistortion_maps(),
     )
     frames._video = [frames._prepare(f) for f in raw]
     return frames
@@ -305,17 +305,6 @@ def _find_calibration(
         return Calibration(width, height, Intrinsics.from_fov(width, height, fov)), source
     except ValueError as exc:
         raise DpsrInputError(str(exc)) from None
-
-
-def _undistort_maps(calib: Calibration) -> tuple[np.ndarray, np.ndarray] | None:
-    if calib.distortion is None:
-        return None
-    # OpenCV puts pixel centres at integer coordinates; ours sit at +0.5.
-    K = calib.intrinsics.matrix()
-    K[0, 2] -= 0.5
-    K[1, 2] -= 0.5
-    dist = np.asarray(calib.distortion, dtype=np.float64)
-    return cv2.initUndistortRectifyMap(K, dist, None, K, (calib.width, calib.height), cv2.CV_32FC1)
 
 
 DEFAULT_MAX_SIDE = 320  # CPU-sized working resolution shared by every stage's default

@@ -300,3 +300,16 @@ class Calibration:
         """The same camera at another image size (distortion coefficients are resolution-free)."""
         K = self.intrinsics.scaled(width / self.width, height / self.height)
         return Calibration(width, height, K, self.distortion)
+
+    def undistortion_maps(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``cv2.remap`` maps from this camera's images to the ideal pinhole with the same intrinsics (None: none)."""
+        if self.distortion is None:
+            return None
+        import cv2
+
+        # OpenCV puts pixel centres at integer coordinates; ours sit at +0.5.
+        K = self.intrinsics.matrix()
+        K[0, 2] -= 0.5
+        K[1, 2] -= 0.5
+        dist = np.asarray(self.distortion, dtype=np.float64)
+        return cv2.initUndistortRectifyMap(K, dist, None, K, (self.width, self.height), cv2.CV_32FC1)

@@ -9,6 +9,7 @@ from stages.common.datasets import (
     read_colmap_model,
     read_transforms_json,
     read_tum_rgbd,
+    write_intrinsics_json,
     write_transforms_json,
     write_tum_trajectory,
 )
@@ -46,6 +47,32 @@ def test_tum_rgbd_association_and_depth_units(tmp_path):
     assert gt.depth_m(0) == pytest.approx(np.full((8, 8), 5000 / TUM_DEPTH_FACTOR))
     # Through the dispatcher too, and matching by name.
     assert (load_ground_truth(tmp_path).match(gt.names[::-1]) == np.arange(5)[::-1]).all()
+
+
+def test_depth_registered_to_distorted_images_is_undistorted_as_the_frames_are(tmp_path):
+    """Kinect depth lines up with the raw (distorted) images; scored against undistorted frames, it must move too."""
+    make_tum_folder(tmp_path, n=2)
+    w, h = 80, 60
+    K = Intrinsics(60.0, 60.0, 40.0, 30.0)
+    dist = (0.25, -0.3, 0.001, -0.002, 0.1)
+    v, u = np.indices((h, w)).astype(np.float32)
+    pinhole = (1.0 + u / 40.0 + v / 60.0).astype(np.float32)  # metres, smooth: nearest sampling is exact enough
+    Kcv = K.matrix()
+    Kcv[:2, 2] -= 0.5
+    pts = np.stack([u.ravel(), v.ravel()], -1)[:, None, :]
+    und = cv2.undistortPoints(pts, Kcv, np.array(dist), P=Kcv).reshape(h, w, 2)
+    distorted = cv2.remap(pinhole, und[..., 0], und[..., 1], cv2.INTER_LINEAR)
+    for png in sorted((tmp_path / "depth").glob("*.png")):
+        cv2.imwrite(str(png), np.round(distorted * TUM_DEPTH_FACTOR).astype(np.uint16))
+    inner = (slice(3, h - 3), slice(3, w - 3))
+    raw = load_ground_truth(tmp_path).depth_m(0)  # without a calibration it stays as recorded
+    write_intrinsics_json(tmp_path / "intrinsics.json", Calibration(w, h, K, dist))
+    restored = load_ground_truth(tmp_path).depth_m(0)
+    valid = (restored > 0)[inner]
+    raw_err, err = (np.abs(d - pinhole)[inner][valid] for d in (raw, restored))
+    assert valid.mean() > 0.95 and raw_err.mean() > 0.01
+    # Nearest-neighbour sampling leaves up to half a pixel of the ramp (1/40 + 1/60 m per pixel) in each pixel.
+    assert err.mean() < 0.4 * raw_err.mean() and err.max() < 0.03
 
 
 def test_plain_trajectory_matches_by_timestamp(tmp_path):
