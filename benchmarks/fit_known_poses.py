@@ -19,13 +19,12 @@ from pathlib import Path
 
 import h5py
 import numpy as np
-from evo.core.geometry import umeyama_alignment
 from typer.testing import CliRunner
 
 from dpsr_cli.main import app
 from stages.common import progress
-from stages.common.datasets import load_ground_truth
 from stages.common.geometry import se3_exp
+from stages.common.posed import aligned_ground_truth_poses, read_posed
 from stages.synth.run import SynthConfig
 from stages.synth.run import run as synth
 
@@ -58,15 +57,7 @@ def main() -> None:
         )
         _invoke("depth", str(scene), "-o", str(root / "depth.h5"))
         _invoke("track", str(scene), "--depth", str(root / "depth.h5"), "--features", "image", "-o", str(root / "t.h5"))
-        with h5py.File(root / "t.h5") as f:
-            tracked = f["poses/c2w"][()]
-            names = [n.decode() if isinstance(n, bytes) else str(n) for n in f["frames/names"][()]]
-        truth = load_ground_truth(scene)
-        gt = truth.c2w[truth.match(names)]
-        R, t, s = umeyama_alignment(gt[:, :3, 3].T, tracked[:, :3, 3].T, True)
-        exact = gt.copy()
-        exact[:, :3, :3] = R @ gt[:, :3, :3]
-        exact[:, :3, 3] = s * gt[:, :3, 3] @ R.T + t
+        exact, _, s = aligned_ground_truth_poses(read_posed(root / "t.h5", None, need_frames=False), scene)
         exact = np.linalg.inv(exact[0]) @ exact  # the track's gauge: frame 0 at the origin
         rng = np.random.default_rng(args.seed)
         perturbed = exact.copy()

@@ -70,6 +70,29 @@ def read_posed(artifact: Path, frames_path: Path | None, need_frames: bool) -> P
     return Posed(names, c2w[index], test[index], frames, index, stamps)  # type: ignore[arg-type]
 
 
+def aligned_ground_truth_poses(posed: Posed, gt: Path) -> tuple[np.ndarray, np.ndarray, float]:
+    """Ground-truth poses brought into ``posed``'s frame by the Sim(3) that maps their centres best onto its own.
+
+    Returns:
+        the aligned camera-to-world poses ``[M, 4, 4]`` of the matched frames, which of the posed frames matched
+        (``[N]`` bool), and the alignment's scale (artifact units per ground-truth unit).
+    """
+    from evo.core.geometry import umeyama_alignment
+
+    from .datasets import load_ground_truth
+
+    truth = load_ground_truth(gt)
+    idx = truth.match(posed.names)
+    matched = idx >= 0
+    if matched.sum() < 3:
+        raise DpsrInputError(f"ground truth {gt} matches {int(matched.sum())} posed frames; aligning needs 3")
+    aligned = truth.c2w[idx[matched]].copy()
+    R, t, s = umeyama_alignment(aligned[:, :3, 3].T, posed.c2w[matched, :3, 3].T, True)
+    aligned[:, :3, :3] = R @ aligned[:, :3, :3]
+    aligned[:, :3, 3] = s * aligned[:, :3, 3] @ R.T + t
+    return aligned, matched, float(s)
+
+
 @dataclass
 class FusedPoints:
     """A fit's refined depth of its train frames, back-projected and averaged per voxel.

@@ -20,11 +20,9 @@ import cv2
 import numpy as np
 
 from ..common.artifacts import read_header
-from ..common.datasets import load_ground_truth
 from ..common.device import resolve_device
-from ..common.errors import DpsrInputError
 from ..common.geometry import Intrinsics, quat_to_rotmat, rotmat_to_quat
-from ..common.posed import Posed, fused_points, has_refined_depth, read_posed
+from ..common.posed import Posed, aligned_ground_truth_poses, fused_points, has_refined_depth, read_posed
 from .run import Scene, read_scene, render_view
 
 log = logging.getLogger("dpsr")
@@ -156,16 +154,7 @@ def _add_ground_truth(server, posed: Posed, gt: Path, size: float) -> None:
 def aligned_ground_truth(posed: Posed, gt: Path) -> np.ndarray:
     """The ground-truth centres of the posed frames ``[M, 3]``, brought into the artifact's frame by the Sim(3)
     that maps them best onto its centres."""
-    from evo.core.geometry import umeyama_alignment
-
-    truth = load_ground_truth(gt)
-    idx = truth.match(posed.names)
-    matched = idx >= 0
-    if matched.sum() < 3:
-        raise DpsrInputError(f"ground truth {gt} matches {int(matched.sum())} posed frames; aligning needs 3")
-    gt_xyz, est_xyz = truth.c2w[idx[matched], :3, 3], posed.c2w[matched, :3, 3]
-    R, t, s = umeyama_alignment(gt_xyz.T, est_xyz.T, True)
-    return s * gt_xyz @ R.T + t
+    return aligned_ground_truth_poses(posed, gt)[0][:, :3, 3]
 
 
 def _serve_field(server, scene: Scene, config: ViewConfig) -> None:

@@ -10,7 +10,6 @@ from typer.testing import CliRunner
 
 from dpsr_cli.main import app
 from stages.common.camera import backproject, project
-from stages.common.datasets import load_ground_truth
 from stages.common.geometry import Intrinsics, se3_exp
 from stages.common.radiance.field import FieldConfig
 from stages.common.radiance.volume import SamplingConfig
@@ -247,18 +246,10 @@ def test_a_fit_from_exact_poses_keeps_them(pipeline, tmp_path):
     """Started from the true poses (brought into the track's units and gauge), the fit moves them by less than
     5 mm and 0.5 degree on average (measured: 2.3 mm and 0.29 degree of a 3 m walk; without L_FBA the poses drift
     by about 1.5 cm and 0.8 degree)."""
-    from evo.core.geometry import umeyama_alignment
+    from stages.common.posed import aligned_ground_truth_poses, read_posed
 
     scene, root = pipeline
-    with h5py.File(root / "track.h5") as f:
-        tracked = f["poses/c2w"][()]
-        names = [n.decode() if isinstance(n, bytes) else str(n) for n in f["frames/names"][()]]
-    truth = load_ground_truth(scene)
-    gt = truth.c2w[truth.match(names)]
-    R, t, s = umeyama_alignment(gt[:, :3, 3].T, tracked[:, :3, 3].T, True)
-    exact = gt.copy()
-    exact[:, :3, :3] = R @ gt[:, :3, :3]
-    exact[:, :3, 3] = s * gt[:, :3, 3] @ R.T + t
+    exact, _, s = aligned_ground_truth_poses(read_posed(root / "track.h5", None, need_frames=False), scene)
     exact = np.linalg.inv(exact[0]) @ exact  # the track's gauge: frame 0 at the origin
     out = tmp_path / "fit.h5"
     track = _track_with_poses(pipeline, tmp_path, exact)

@@ -135,13 +135,13 @@ class Shader(nn.Module):
         nn.init.constant_(self.mlp[-1].bias, 0.0)
 
     def forward(self, features: torch.Tensor, viewdirs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
-        parts = ((features, self.spec.feature_pe), (viewdirs, self.spec.view_pe))
+        frequencies = (self.spec.feature_pe, self.spec.view_pe)
         if bf16 and features.device.type == "cpu":
             # The encoding is written once, straight in the MLP's precision (the cast autocast would make).
-            x = _EncodedInputs.apply(features, viewdirs, parts[0][1], parts[1][1], torch.bfloat16)
+            x = _EncodedInputs.apply(features, viewdirs, *frequencies, torch.bfloat16)
             with torch.autocast("cpu", dtype=torch.bfloat16):
                 return torch.sigmoid(self.mlp(x).float())
-        return torch.sigmoid(self.mlp(_EncodedInputs.apply(features, viewdirs, parts[0][1], parts[1][1], None)))
+        return torch.sigmoid(self.mlp(_EncodedInputs.apply(features, viewdirs, *frequencies, None)))
 
 
 class _EncodedInputs(torch.autograd.Function):
