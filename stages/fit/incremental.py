@@ -12,9 +12,11 @@
 The loss is ``l1 L_p + l2 L_d + l3 L_FBA + l4 L_fa + l5 L_fb``: photometric, normalised depth (both from
 :mod:`.trainer`), the FBA consistency term and forward / backward induced-flow terms (:mod:`.losses`).
 
-Held-out frames (every ``holdout``-th) never give photometric supervision to a field. Their poses come from
-the same chain and, once their field is frozen, are optimised against it with the photometric loss alone
-(LocalRF's protocol), so held-out PSNR measures the representation rather than the pose error.
+Held-out frames (every ``holdout``-th) never give photometric supervision to a field, nor do they steer the
+trajectory: their pose in it is the chain's (the last train frame's refined pose composed with the tracker's
+relative motions). For view metrics, once their field is frozen, a copy of that pose (a view pose) is optimised
+against the field with the photometric loss alone (LocalRF's protocol), so held-out PSNR measures the
+representation rather than the pose error.
 """
 
 from __future__ import annotations
@@ -168,6 +170,7 @@ class IncrementalFit:
         self.appearance = FrameAppearance(n_frames).to(device) if self.spec.appearance else None
         self.frozen = np.zeros(n_frames, bool)
         self.posed = np.zeros(n_frames, bool)
+        self.view_c2w: dict[int, np.ndarray] = {}  # held-out frames' photometrically fitted view poses
         self.store = FrameStore(width, height, device)
         self.flow = DenseFlow(width, height)
         self._grey: dict[int, np.ndarray] = {}
@@ -211,7 +214,7 @@ class IncrementalFit:
     # ------------------------------------------------------------------------------------------- poses
     def _init_pose(self, k: int) -> None:
         """The last train frame's refined pose composed with the tracker's relative motions since (identity
-        for frame 0). Held-out poses are skipped: they are fitted to a frozen field and must not steer training."""
+        for frame 0). Held-out frames are never the anchor: nothing of theirs steers the trajectory."""
         if k == 0:
             self.poses.set(0, np.eye(4))
         else:
@@ -360,11 +363,26 @@ class IncrementalFit:
         drift = float(np.abs(position - trainer.field.centre.cpu().numpy()).max()) / trainer.field.radius
         return drift > self.spec.max_drift or len(window) >= self.spec.max_window
 
+    def view_poses(self) -> np.ndarray:
+        """The pose each frame is rendered from: a held-out frame's fitted view pose, else its trajectory pose."""
+        c2w = self.poses.matrices()
+        for k, pose in self.view_c2w.items():
+            c2w[k] = pose
+        return c2w
+
     def _optimise_test_poses(self, trainer: FieldTrainer, frames: list[int]) -> None:
-        """Held-out poses (and appearance) against the frozen field, photometric loss only (field untouched)."""
+        """Held-out view poses (and appearance) against the frozen field, photometric loss only (field untouched).
+
+        The photometric optimum of a held-out pose is where its render matches best, which is not its best
+        estimate: on a 40-frame corridor it turned the held-out frames' relative rotations 0.36 degrees RMS off
+        where the chain's were 0.03 off (docs/fit.md). So the optimised pose is kept as the frame's view pose,
+        and its trajectory pose is the chain's from the final train poses."""
         tests = [k for k in frames if self.test[k] and not self.frozen[k]]
+        for k in tests:
+            self._init_pose(k)
         if not tests or self.spec.test_pose_iters <= 0:
             return
+        chain = self.poses.matrices_of(tests)
         optimizer = self._pose_optimizer()
         for p in trainer.field.parameters():
             p.requires_grad_(False)
@@ -383,6 +401,9 @@ class IncrementalFit:
             for p in self._frame_parameters():
                 p.grad[others] = 0
             optimizer.step()
+        for k, fitted, pose in zip(tests, self.poses.matrices_of(tests), chain):
+            self.view_c2w[k] = fitted
+            self.poses.set(k, pose)
         trim_memory()
 
     def _bake(self) -> None:

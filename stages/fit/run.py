@@ -440,6 +440,7 @@ def _run_incremental(
             for name, values in closed.log.items():
                 g.create_dataset(f"log/{name}", data=np.asarray(values, np.float64))
             f["poses/c2w"][...] = np.where(loop.posed[:, None, None], loop.poses.matrices(), np.eye(4))
+            f["fit/view_c2w"][...] = np.where(loop.posed[:, None, None], loop.view_poses(), np.eye(4))
             f["fit/posed"][...] = loop.posed
             f["fit/depth_alignment"][...] = np.nan_to_num(alignment.scale_shift, nan=0.0)
             if loop.appearance is not None:
@@ -519,6 +520,10 @@ def _create_incremental_layout(f, n: int, frames: FrameSet, K: Intrinsics, test:
     g.create_dataset("test", data=test).attrs["meaning"] = (
         f"held out of photometric supervision: every {holdout}-th frame, frame 0 included"
     )
+    g.create_dataset("view_c2w", data=np.repeat(np.eye(4)[None], n, 0)).attrs["meaning"] = (
+        "the pose each frame is rendered from (camera-to-world, OpenCV axes, as /poses/c2w): a held-out frame's "
+        "pose fitted to its frozen field by the photometric loss alone (for view metrics), else /poses/c2w"
+    )
     g.create_dataset("depth_alignment", data=np.zeros((n, 2))).attrs["meaning"] = (
         "a, b: inverse depth in world units = a * prior + b"
     )
@@ -541,8 +546,11 @@ def _restore(f, loop: IncrementalFit) -> tuple[int, list[int]]:
     last = sorted(f["fields"])[-1]
     posed = f["fit/posed"][()].astype(bool)
     c2w = f["poses/c2w"][()]
+    view = f["fit/view_c2w"][()]
     for k in np.nonzero(posed)[0]:
         loop.poses.set(int(k), c2w[k])
+        if loop.test[k] and not np.array_equal(view[k], c2w[k]):
+            loop.view_c2w[int(k)] = view[k]
     loop.posed[:] = posed
     loop.frozen[:] = posed
     saved = f["fit/depth_alignment"][()]
@@ -559,6 +567,7 @@ def _incremental_test_psnr(
     pose was fitted to, as ``dpsr render`` picks it."""
     psnrs: dict[int, float] = {}
     affine = None if loop.appearance is None else loop.appearance.affine()
+    view = loop.view_poses()
     for key in sorted(f["fields"]):
         g = f["fields"][key]
         covered = [int(k) for k in g.attrs["frames"] if test[int(k)] and int(k) not in psnrs]
@@ -566,7 +575,7 @@ def _incremental_test_psnr(
             continue
         vm = VMField.read(g, loop.device)
         for k in covered:
-            c2w = loop.poses(torch.tensor([k], device=loop.device))[0]
+            c2w = torch.as_tensor(view[k], dtype=torch.float32, device=loop.device)
             rgb = render_image(vm, loop.Kt, c2w, frames.width, frames.height, sampling)["rgb"].cpu().numpy()
             if affine is not None:
                 rgb = apply_affine(rgb, affine[k])

@@ -87,7 +87,8 @@ class Scene:
     width: int
     height: int
     names: list[str]
-    c2w: np.ndarray
+    c2w: np.ndarray  # [N, 4, 4] the fit's trajectory
+    view_c2w: np.ndarray  # [N, 4, 4] the pose each fit frame is rendered from (held-out frames': fitted views)
     test: np.ndarray
     sha1: list[str]
     ranges: np.ndarray  # [F, 2] half-open frame range of each field
@@ -116,10 +117,11 @@ def read_scene(path: Path, device: str = "cpu") -> Scene:
         K = Intrinsics(*read_array(f, "fit/intrinsics").tolist())
         width, height = int(f["frames/intrinsics"].attrs["width"]), int(f["frames/intrinsics"].attrs["height"])
         c2w = read_array(f, "poses/c2w")
+        view_c2w = read_array(f, "fit/view_c2w") if "fit/view_c2w" in f else c2w  # fixed-pose fits: the same
         test = read_array(f, "fit/test").astype(bool)
         sha1 = [h.decode() if isinstance(h, bytes) else str(h) for h in f["frames/sha1"][()]]
         appearance = read_array(f, "fit/appearance") if "fit/appearance" in f else None
-    return Scene(fields, sampling, K, width, height, header.frame_names, c2w, test, sha1, ranges, appearance)
+    return Scene(fields, sampling, K, width, height, header.frame_names, c2w, view_c2w, test, sha1, ranges, appearance)
 
 
 def field_weights(centres: np.ndarray, position: np.ndarray) -> list[tuple[int, float]]:
@@ -245,7 +247,7 @@ def _views(scene: Scene, selection: str, poses: Path | None) -> Views:
         return Views(names, truth.c2w, [""] * len(names))
     keep = {"train": ~scene.test, "test": scene.test, "all": np.ones_like(scene.test)}[selection]
     idx = np.nonzero(keep)[0]
-    return Views([scene.names[i] for i in idx], scene.c2w[idx], [scene.sha1[i] for i in idx], idx.tolist())
+    return Views([scene.names[i] for i in idx], scene.view_c2w[idx], [scene.sha1[i] for i in idx], idx.tolist())
 
 
 def smooth_path(c2w: np.ndarray, sigma: float) -> Views:

@@ -196,7 +196,7 @@ def _add_held_out_panel(server, scene: Scene, posed: Posed, config: ViewConfig) 
     def show(_=None) -> None:
         k = held[names.index(choice.value)]
         i = int(posed.index[k])
-        colour = render_view(scene, posed.c2w[k], scene.intrinsics, scene.width, scene.height, frame=i)[0]
+        colour = render_view(scene, scene.view_c2w[i], scene.intrinsics, scene.width, scene.height, frame=i)[0]
         rgb = np.round(colour * 255).astype(np.uint8)
         real = cv2.resize(posed.frames.read(i), (scene.width, scene.height), interpolation=cv2.INTER_AREA)
         render_image_handle.image, real_image_handle.image = rgb, real

@@ -198,10 +198,23 @@ def test_end_to_end_depth_track_fit_render_evaluate(pipeline, tmp_path):
         ranges = [tuple(f["fields"][k].attrs["frame_range"]) for k in sorted(f["fields"])]
         assert f["fit/refined_depth"].shape == (16, 36, 48) and (f["fit/refined_depth"][()] > 0).all()
         assert f["poses/registered"][()].all()
+        c2w, view, test = f["poses/c2w"][()], f["fit/view_c2w"][()], f["fit/test"][()]
+    with h5py.File(root / "track.h5") as t:
+        relative = t["poses/relative"][()]
     assert n_fields >= 2 and ranges[0][0] == 0 and ranges[-1][1] == 16
+    # A held-out frame's trajectory pose is the chain's from the refined train frame before it; the pose it is
+    # rendered from was fitted to its field; a train frame is rendered from its trajectory pose.
+    held_out = np.nonzero(test)[0][1:]
+    assert len(held_out) == 3
+    for k in held_out:
+        assert np.abs(c2w[k] - c2w[k - 1] @ np.linalg.inv(relative[k])).max() < 1e-5
+        assert np.abs(view[k] - c2w[k]).max() > 1e-5
+    assert np.array_equal(view[~test], c2w[~test])
     renders = tmp_path / "renders"
     result = runner.invoke(app, ["-q", "render", str(out), "-o", str(renders), "--frames", "all", "--device", "cpu"])
     assert result.exit_code == 0, result.output
+    with h5py.File(renders / "render.h5") as r:
+        assert np.allclose(r["render/c2w"][()], view)
     report = tmp_path / "report"
     result = runner.invoke(
         app,
@@ -392,6 +405,7 @@ def test_a_fit_frame_is_rendered_only_by_the_fields_trained_with_it():
         height=6,
         names=[],
         c2w=np.zeros((20, 4, 4)),
+        view_c2w=np.zeros((20, 4, 4)),
         test=test,
         sha1=[],
         ranges=np.array([[0, 10], [6, 15], [11, 20]]),
