@@ -93,15 +93,18 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     out = np.empty((R.shape[0], 3))
     out[small] = (0.5 * (1 + theta[small] ** 2 / 6))[:, None] * vee[small]
     out[general] = (theta[general] / (2 * np.sin(theta[general])))[:, None] * vee[general]
-    for i in np.nonzero(near_pi & ~small)[0]:
+    pi = np.nonzero(near_pi & ~small)[0]
+    if len(pi):
         # Near pi the antisymmetric part vanishes; read the axis off the symmetric part instead.
         # Symmetric part: cos(theta) I + (1 - cos(theta)) a a^T.
-        B = ((R[i] + R[i].T) / 2 - cos[i] * np.eye(3)) / (1 - cos[i])
-        k = int(np.argmax(np.diag(B)))
-        axis = B[:, k] / np.sqrt(max(B[k, k], _SMALL_ANGLE))
-        if axis @ vee[i] < 0:
-            axis = -axis
-        out[i] = theta[i] * axis / np.linalg.norm(axis)
+        Rp, cp = R[pi], cos[pi][:, None, None]
+        B = ((Rp + Rp.transpose(0, 2, 1)) / 2 - cp * np.eye(3)) / (1 - cp)
+        diag = np.diagonal(B, axis1=1, axis2=2)
+        k = np.argmax(diag, axis=1)
+        rows = np.arange(len(pi))
+        axis = B[rows, :, k] / np.sqrt(np.maximum(diag[rows, k], _SMALL_ANGLE))[:, None]
+        axis *= np.where(np.einsum("ni,ni->n", axis, vee[pi]) < 0, -1.0, 1.0)[:, None]
+        out[pi] = theta[pi][:, None] * axis / np.linalg.norm(axis, axis=1, keepdims=True)
     return out.reshape(*batch, 3)
 
 
