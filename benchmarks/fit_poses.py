@@ -1,8 +1,9 @@
 """Does ``dpsr fit`` improve the poses it refines? The track's ATE and RPE_r beside the fit's, per loop variant.
 
 A synthetic corridor (``--frames``, 320x240, 0.2 m a frame, seed ``--seed``), the geometric depth prior and the
-default track, then the incremental fit (``--preset``, at 96x72 as in ``make demo``) once per ``--variants``
-entry: ``preset`` or comma-separated ``IncrementalConfig`` overrides such as ``lr_rotation=5e-4,lr_translation=5e-5``.
+default track, then the incremental fit (``--preset`` at ``--size``, default 96x72 as in ``make demo``) once per
+``--variants`` entry: ``preset`` or comma-separated ``IncrementalConfig`` overrides such as
+``lr_rotation=5e-4,lr_translation=5e-5``.
 Ground truth is used only to score. Columns: ATE after Sim(3) alignment (m), RMS of the frame-to-frame rotation
 error (deg), mean held-out PSNR, the fit's wall time.
 Run: ``.venv/bin/python benchmarks/fit_poses.py [--frames 40] [--variants "preset;fba_weight=10"]``.
@@ -50,6 +51,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--preset", default="fast")
+    parser.add_argument("--size", default="96x72", help="the fit's working size WxH")
     parser.add_argument(
         "--variants",
         default="preset;lr_rotation=5e-4,lr_translation=5e-5",
@@ -67,14 +69,15 @@ def main() -> None:
         with h5py.File(tracked) as f:
             ate, rpe_r = scores(f["poses/c2w"][()], truth)
         print(
-            f"cores: {os.cpu_count()}; corridor of {args.frames} frames, seed {args.seed}; fit --preset {args.preset}\n"
+            f"cores: {os.cpu_count()}; corridor of {args.frames} frames, seed {args.seed}; "
+            f"fit --preset {args.preset} --size {args.size}\n"
         )
         print("| poses | ATE (m) | RPE_r (deg/frame) | held-out PSNR (dB) | fit wall (s) |\n|---|---|---|---|---|")
         print(f"| the track (input) | {ate:.4f} | {rpe_r:.3f} | - | - |", flush=True)
         for variant in args.variants.split(";"):
             overrides = {} if variant == "preset" else dict(item.split("=") for item in variant.split(","))
             config = fit_preset(args.preset)
-            config.frames = replace(config.frames, size=(96, 72))
+            config.frames = replace(config.frames, size=tuple(int(v) for v in args.size.split("x")))
             config.device = "cpu"
             config.incremental = replace(
                 config.incremental,
