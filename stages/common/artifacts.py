@@ -458,6 +458,47 @@ def read_array(f: h5py.File, key: str, *, finite: bool = True) -> np.ndarray:
     return data
 
 
+class FrameReader:
+    """Frame-by-frame float32 reads of an ``[N, H, W]`` dataset of an open artifact, the last few kept decoded.
+
+    For stages that visit frames in order: a 1,000-frame depth artifact read whole (``inv_depth`` and
+    ``confidence``) held about 200 MB of the track's peak. The whole dataset is checked for NaN and inf here,
+    a block of frames at a time, so a bad value is refused before any work starts.
+    """
+
+    def __init__(self, f: h5py.File, key: str, keep: int = 8) -> None:
+        name = Path(f.filename).name
+        if key not in f:
+            raise ArtifactError(f"{name} has no dataset {key!r}")
+        self._data, self._keep = f[key], keep
+        self._cache: dict[int, np.ndarray] = {}
+        block = max(1, (64 << 20) // max(1, self._data[0].nbytes * 4))  # about 64 MB of float32 at a time
+        try:
+            for lo in range(0, len(self._data), block):
+                if not np.isfinite(self._data[lo : lo + block]).all():
+                    raise DpsrInputError(f"{name}: dataset {key!r} holds NaN or inf values")
+        except OSError:
+            raise ArtifactError(f"{name}: dataset {key!r} cannot be read (truncated or corrupt)") from None
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(self._data.shape)
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        """Frame ``k`` as a read-only float32 array."""
+        k = int(k)
+        if k not in self._cache:
+            if len(self._cache) >= self._keep:
+                del self._cache[next(iter(self._cache))]  # the oldest read
+            frame = np.asarray(self._data[k], dtype=np.float32)
+            frame.flags.writeable = False
+            self._cache[k] = frame
+        return self._cache[k]
+
+
 def describe(path: Path) -> dict[str, Any]:
     """Everything ``dpsr info`` prints: the header plus every dataset's shape, dtype and attrs."""
     path = Path(path)

@@ -37,6 +37,7 @@ GAUGE_FRAMES = 2  # the first adjusted frames are held: they set the origin, the
 POINT_STEPS = 3  # points-only Gauss-Newton steps after each accepted joint step
 EXPLODED_PX = 100.0  # a residual this large after a step means the point crossed or neared a camera
 MIN_DAMPING = 1e-10  # the scale walk is a direction of very low curvature: a higher floor damps its steps away
+PAIR_CHUNK = 16384  # observation pairs whose camera couplings are formed at once
 
 
 @dataclass
@@ -304,15 +305,20 @@ class _ReducedSystem:
         own = (Jc.transpose(1, 2) @ (Jc * w[:, None, None]))[self.free]
         own = own + damping * torch.diag_embed(torch.diagonal(own, dim1=1, dim2=2))  # diag(H_cc) is the sum of these
         blocks.index_add_(0, self.own_block, own.reshape(-1, 36))
-        blocks.index_add_(0, self.pair_block, -(WH[self.first] @ W[self.second].transpose(1, 2)).reshape(-1, 36))
+        # The pair products in chunks: formed at once they are the step's largest temporaries (288 bytes a pair).
+        for lo in range(0, len(self.first), PAIR_CHUNK):
+            first, second = self.first[lo : lo + PAIR_CHUNK], self.second[lo : lo + PAIR_CHUNK]
+            coupling = WH[first] @ W[second].transpose(1, 2)
+            blocks.index_add_(0, self.pair_block[lo : lo + PAIR_CHUNK], coupling.reshape(-1, 36), alpha=-1)
         S = blocks.reshape(n, n, 6, 6).permute(0, 2, 1, 3).reshape(size, size)
+        del blocks  # the dense system grows with the square of the cameras: one copy of it at a time
         reduced = g_c - (WH @ g_p[point][:, :, None])[..., 0]
         g = (
             torch.zeros(n, 6, dtype=torch.float64)
             .index_add_(0, self.cameras[self.free], reduced[self.free])
             .reshape(-1)
         )
-        S = S + 1e-9 * torch.eye(size, dtype=torch.float64)
+        S.diagonal().add_(1e-9)
         d_cam = -torch.linalg.solve(S, g)
         per_observation = torch.zeros(len(point), 6, dtype=torch.float64)
         per_observation[self.free] = d_cam.reshape(-1, 6)[self.cameras[self.free]]

@@ -18,15 +18,15 @@ import numpy as np
 from ..common.artifacts import (
     FRAME_STATES,
     LOST,
+    FrameReader,
     InputRef,
     create_artifact,
     file_sha256,
     open_artifact,
-    read_array,
     reserved,
 )
 from ..common.datasets import frame_timestamps, write_tum_trajectory
-from ..common.device import seed_everything
+from ..common.device import seed_everything, trim_memory
 from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
 from ..common.geometry import invert_pose, motion
@@ -156,29 +156,30 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
         raise DpsrInputError(
             f"FBA needs intrinsics, and none were found for {frames.source}: pass --intrinsics fx,fy,cx,cy or --fov DEG"
         )
+    # The prior is read a frame at a time as the tracker needs it, so the file stays open while it runs.
     with open_artifact(depth, "depth", frames=frames) as (f, _):
-        inv = read_array(f, "depth/inv_depth").astype(np.float32)
-        conf = read_array(f, "depth/confidence").astype(np.float32)
+        inv, conf = FrameReader(f, "depth/inv_depth"), FrameReader(f, "depth/confidence")
         prior_model = str(f["depth"].attrs.get("model", ""))
-    if inv.shape[1:] != (frames.height, frames.width):
-        raise DpsrInputError(
-            f"{depth.name} is {inv.shape[2]}x{inv.shape[1]}; these frames load at {frames.width}x{frames.height} "
-            "(use the same --size/--max-side)"
-        )
-    seed_everything(config.seed)
-    inputs = [InputRef.of(depth)]
-    weights_sha = ""
-    if config.features == "learned":
-        features = load_unet(config.weights)
-        weights_file = Path(config.weights) if config.weights is not None else DEFAULT_WEIGHTS
-        weights_sha = file_sha256(weights_file)
-        inputs.append(InputRef(str(weights_file), weights_sha, "weights"))
-    else:
-        features = ImagePyramid()
-    start = time.perf_counter()
-    # Network priors are affine-invariant (unknown shift); the geometric prior's inverse depth is not.
-    fba = replace(config.fba, fit_shift=prior_model != "geometric")
-    result = Tracker(frames, inv, conf, features, fba).run()
+        if inv.shape[1:] != (frames.height, frames.width):
+            raise DpsrInputError(
+                f"{depth.name} is {inv.shape[2]}x{inv.shape[1]}; these frames load at {frames.width}x{frames.height} "
+                "(use the same --size/--max-side)"
+            )
+        seed_everything(config.seed)
+        inputs = [InputRef.of(depth)]
+        weights_sha = ""
+        if config.features == "learned":
+            features = load_unet(config.weights)
+            weights_file = Path(config.weights) if config.weights is not None else DEFAULT_WEIGHTS
+            weights_sha = file_sha256(weights_file)
+            inputs.append(InputRef(str(weights_file), weights_sha, "weights"))
+        else:
+            features = ImagePyramid()
+        start = time.perf_counter()
+        # Network priors are affine-invariant (unknown shift); the geometric prior's inverse depth is not.
+        fba = replace(config.fba, fit_shift=prior_model != "geometric")
+        result = Tracker(frames, inv, conf, features, fba).run()
+    trim_memory()  # the tracker's freed feature maps would otherwise stay resident under the global adjustment
     fba_wall = time.perf_counter() - start
     counts = {name: int((result.state == k).sum()) for k, name in enumerate(FRAME_STATES)}
     failed = counts["lost"]

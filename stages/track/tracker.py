@@ -30,7 +30,7 @@ import numpy as np
 import torch
 
 from ..common import progress
-from ..common.artifacts import LOST, ROTATION_ONLY, TRACKED
+from ..common.artifacts import LOST, ROTATION_ONLY, TRACKED, FrameReader
 from ..common.camera import backproject, project
 from ..common.frames import FrameSet
 from ..common.geometry import (
@@ -51,6 +51,7 @@ log = logging.getLogger("dpsr")
 SAME_START_PX = 0.5  # starts closer than this (pixels) end in the same minimum at the finest level
 TRANSLATION_DECAY = 0.9  # per frame posed without depth, the motion model's translation shrinks by this
 RELOCALISE_KEYFRAMES = 3  # keyframes a lost frame is tried against, newest first
+FramePrior = np.ndarray | FrameReader  # [N, H, W], indexed by frame
 
 
 @dataclass
@@ -225,7 +226,9 @@ class FeatureCache:
 class Tracker:
     """Tracks a frame set given per-frame relative inverse-depth priors and a feature extractor."""
 
-    def __init__(self, frames: FrameSet, inv_prior: np.ndarray, confidence: np.ndarray, features, config: FBAConfig):
+    def __init__(self, frames: FrameSet, inv_prior: FramePrior, confidence: FramePrior, features, config: FBAConfig):
+        """``inv_prior`` and ``confidence`` give frame k's ``[H, W]`` prior inverse depth and its confidence at
+        ``[k]`` (arrays, or an artifact's :class:`~stages.common.artifacts.FrameReader`)."""
         self.frames, self.prior, self.conf = frames, inv_prior, confidence
         self.features, self.config = features, config
         self.K = torch.tensor(frames.intrinsics.as_array(), dtype=torch.float32)

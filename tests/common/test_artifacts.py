@@ -9,6 +9,7 @@ from typer.testing import CliRunner
 from dpsr_cli.main import app
 from stages import __version__
 from stages.common.artifacts import (
+    FrameReader,
     InputRef,
     create_artifact,
     describe,
@@ -140,6 +141,26 @@ def test_nan_datasets_are_refused(tmp_path, frames):
             read_array(f, "bad")
         with pytest.raises(ArtifactError, match="no dataset 'missing'"):
             read_array(f, "missing")
+
+
+def test_frame_reader_reads_frames_as_float32_keeps_a_few_and_refuses_nan(tmp_path, frames):
+    stack = np.random.default_rng(0).random((40, 5, 6)).astype(np.float16)
+    with create_artifact(tmp_path / "s.h5", "depth", ToyConfig(), frames=frames) as f:
+        f.create_dataset("stack", data=stack, chunks=(1, 5, 6), compression="gzip")
+        stack[33, 2, 1] = np.inf
+        f["bad"] = stack
+    with open_artifact(tmp_path / "s.h5") as (f, _):
+        reader = FrameReader(f, "stack", keep=3)
+        assert len(reader) == 40 and reader.shape == (40, 5, 6)
+        for k in [0, 1, 2, 3, 39, 0, 17]:
+            frame = reader[k]
+            assert frame.dtype == np.float32 and np.array_equal(frame, stack[k].astype(np.float32))
+            assert not frame.flags.writeable
+        assert len(reader._cache) == 3
+        with pytest.raises(DpsrInputError, match="'bad' holds NaN or inf"):
+            FrameReader(f, "bad")
+        with pytest.raises(ArtifactError, match="no dataset 'missing'"):
+            FrameReader(f, "missing")
 
 
 def test_cli_info_prints_an_artifact_and_refuses_a_corrupt_one(tmp_path, frames):
