@@ -21,8 +21,10 @@ For each frame:
    inverse depth is 1.
 
 The scale is arbitrary but consistent within a frame. A frame without any neighbour of enough parallax is
-flagged ``low_parallax`` and gets a flat inverse depth with zero confidence, never a triangulation of noise.
-Each frame records the farthest neighbour its depth came from (``offset``).
+flagged ``low_parallax`` and is never given a triangulation of noise: it takes the depth of the last earlier
+frame that measured its own (:meth:`GeometricDepth.propagated`: carried along the flow between the two, at a
+lower confidence), or, with none in reach, a flat inverse depth with zero confidence. Each frame records the
+farthest neighbour its depth came from (``offset``).
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ ROTATION_EXPLAINS_PX = 1.5  # a pair is a pure rotation when a rotation alone mo
 AGREEMENT = 0.2  # relative inverse-depth difference beyond which a view's pixel is an outlier
 PREWARP_PX = 4.0  # a pair whose rotation alone moves pixels this far (median) gets its flow pre-warped
 FLOW_CACHE = 128  # flows kept for a later frame of their pair (a far search computes many)
+PROPAGATED_CONFIDENCE = 0.5  # a carried depth's confidence is its source's times this
 
 
 @dataclass
@@ -71,6 +74,8 @@ class GeometricConfig:
         min_texture: structure-tensor eigenvalue (of [0, 1] intensities, Sobel 3x3) that earns full confidence.
         pose_rounds: rounds of multi-view refinement (each neighbour's pose by PnP against the fused depth, then
             re-triangulation and fusion); 0 keeps the two-view poses.
+        propagate: a frame with no parallax takes the depth of the last earlier frame (at most the farthest
+            ``search_offsets`` away) that measured its own; off leaves it flat with zero confidence.
     """
 
     max_offset: int = 3
@@ -86,6 +91,7 @@ class GeometricConfig:
     flow_min_side: int = 320
     min_texture: float = 0.002
     pose_rounds: int = 0
+    propagate: bool = True
 
 
 @dataclass
@@ -281,6 +287,42 @@ class GeometricDepth:
             t=t,
             target=target,
         )
+
+    def propagated(self, i: int, j: int, inv_j: np.ndarray, conf_j: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Frame ``j``'s measured inverse depth and confidence carried into frame ``i``, which has no parallax of
+        its own; ``None`` where the flow between them is consistent on too little of ``i``.
+
+        Each consistent pixel of ``i`` takes the value where its flow lands in ``j`` (nearest, so that edges do not
+        blend near and far), its z-depth corrected for the rotation between the frames, at
+        :data:`PROPAGATED_CONFIDENCE` times the source's confidence. A pair with no parallax is close to a pure
+        rotation, which moves no point along its ray, so the carried depth is as good as the source's.
+        """
+        cfg = self.config
+        fwd, bwd = self.flow(i, j), self.flow(j, i)
+        fb_err, inside = forward_backward_error(self._uv, fwd, bwd)
+        consistent = inside & (fb_err < cfg.fb_threshold_px)
+        if consistent.mean() < 0.1:
+            return None
+        target = (self._uv + fwd).astype(np.float32)
+        ys, xs = np.nonzero(consistent)
+        step = max(1, len(ys) // 2000)
+        R = best_rotation(self._uv[ys[::step], xs[::step]] - 0.5, target[ys[::step], xs[::step]] - 0.5, self._Kcv)
+        maps = target[..., 0] - 0.5, target[..., 1] - 0.5  # OpenCV: pixel centres at integers
+        inv = cv2.remap(inv_j.astype(np.float32), *maps, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+        conf = cv2.remap(conf_j.astype(np.float32), *maps, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+        # A point at inverse depth d on ray r_j of j is at z = (R^T r_j)_z / d in i (R maps i's rays to j's).
+        rays_j = normalised_rays(target, self.K)
+        z_factor = rays_j @ R[:, 2].astype(np.float32)
+        good = consistent & (conf > 0.1) & (inv > 1e-6) & (z_factor > 1e-3)
+        if good.mean() < 0.01:
+            return None
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = np.where(good, inv / z_factor, 0.0).astype(np.float32)
+        inv = np.maximum(fill_holes(inv, good.astype(np.float32)), 0.0)
+        inv /= max(float(np.median(inv)), 1e-12)
+        weight = np.exp(-((fb_err / cfg.fb_threshold_px) ** 2))
+        confidence = PROPAGATED_CONFIDENCE * np.where(good, conf * weight, 0.05)
+        return inv.astype(np.float32), confidence.astype(np.float32)
 
     def _repose(
         self, view: TwoView, inv: np.ndarray, mask: np.ndarray, R: np.ndarray, t: np.ndarray

@@ -41,7 +41,9 @@ STAGE = "depth"
 SCHEMA_VERSION = 1
 WEIGHTS_ENV = "DPSR_WEIGHTS_DIR"
 GEOMETRIC = "geometric"
-FRAME_DATASETS = ("inv_depth", "confidence", "low_parallax", "neighbour_offset")  # written per frame, checksummed
+CARRY_CANDIDATES = 4  # recent measured frames a frame without parallax may take its depth from
+# Written per frame, checksummed.
+FRAME_DATASETS = ("inv_depth", "confidence", "low_parallax", "neighbour_offset", "propagated_from")
 
 
 @dataclass
@@ -157,6 +159,10 @@ def _run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool) -> 
             offsets.attrs["units"] = (
                 "frames: the farthest neighbour the geometric prior triangulated against (0: none, or a network prior)"
             )
+            g.create_dataset("propagated_from", data=np.full(n, -1, np.int32)).attrs["meaning"] = (
+                "the earlier frame whose measured depth a frame with no parallax of its own took (at a lower "
+                "confidence); -1: the frame's own measurement (or none)"
+            )
             g.attrs["model"] = config.model
             g.attrs["weights_sha256"] = weights_sha
             g.attrs["scale"] = "relative"
@@ -187,31 +193,60 @@ def _up_to_date(out: Path, config: DepthConfig, frames: FrameSet, inputs: list[I
     )
 
 
-def _store(g, k: int, inv: np.ndarray, conf: np.ndarray, low_parallax: bool, offset: int = 0) -> None:
+def _store(g, k: int, inv: np.ndarray, conf: np.ndarray, low_parallax: bool, offset: int = 0, source: int = -1) -> None:
     if not np.isfinite(inv).all():
         raise RuntimeError(f"depth of frame {k} is not finite")
     # What is done survives an interruption; what was being written when it came is redone.
-    write_frame(g, k, inv_depth=inv, confidence=conf, low_parallax=low_parallax, neighbour_offset=offset)
+    write_frame(
+        g,
+        k,
+        inv_depth=inv,
+        confidence=conf,
+        low_parallax=low_parallax,
+        neighbour_offset=offset,
+        propagated_from=source,
+    )
 
 
 def _geometric(config: DepthConfig, frames: FrameSet, g, todo: np.ndarray) -> None:
-    prior = GeometricDepth(frames, config.geometric)
+    cfg = config.geometric
+    prior = GeometricDepth(frames, cfg)
     g.attrs["input_size"] = (frames.height, frames.width)
-    flagged = searched = 0
+    reach = max((*cfg.search_offsets, cfg.max_offset))
+    # The frames that measured their own depth most recently (on resume: among the frames already done).
+    done = np.flatnonzero(g["done"][()] & ~g["low_parallax"][()])
+    measured = [int(j) for j in done[done < todo[0]][-CARRY_CANDIDATES:]] if len(todo) else []
+    flagged = searched = carried = 0
     for k in progress.track(todo.tolist(), "geometric depth"):
         inv, conf, low, offset = prior.predict(k)
+        searched += offset > cfg.max_offset
+        source = -1
+        if not low:
+            measured = (measured + [k])[-CARRY_CANDIDATES:]
+        elif cfg.propagate:
+            # Of the recent measurements in reach, the one whose carried depth is the most confident: the last
+            # frame before a turn often measured its depth from little parallax.
+            best = 0.0
+            for j in (j for j in measured if k - j <= reach):
+                found = prior.propagated(k, j, g["inv_depth"][j], g["confidence"][j])
+                if found is not None and float(found[1].mean()) > best:
+                    (inv, conf), source, best = found, j, float(found[1].mean())
         flagged += low
-        searched += offset > config.geometric.max_offset
-        _store(g, k, inv, conf, low, offset)
+        carried += source >= 0
+        _store(g, k, inv, conf, low, offset, source)
     if searched:
         log.info(
             "%d frames took their depth from neighbours more than %d frames away (the near ones gave no parallax)",
             searched,
-            config.geometric.max_offset,
+            cfg.max_offset,
         )
     if flagged:
         log.warning(
-            "%d frames had no neighbour with enough parallax (near-pure rotation): flat depth, zero confidence", flagged
+            "%d frames had no neighbour with enough parallax (near-pure rotation): %d took an earlier frame's "
+            "depth at a lower confidence, %d are flat with zero confidence",
+            flagged,
+            carried,
+            flagged - carried,
         )
 
 

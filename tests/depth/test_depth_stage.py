@@ -12,7 +12,7 @@ from stages.common.frames import FrameOptions, load_frames
 from stages.common.geometry import Intrinsics
 from stages.depth import vit
 from stages.depth.geometric import GeometricConfig, GeometricDepth, fill_holes
-from stages.depth.run import DepthConfig, run
+from stages.depth.run import CARRY_CANDIDATES, DepthConfig, run
 from stages.evaluate.depth import evaluate_depth, inverse_to_depth
 from stages.synth.raycast import Renderer
 from stages.synth.scenes import build_scene
@@ -107,6 +107,56 @@ def test_pure_rotation_is_flagged_not_triangulated(tmp_path):
     flags = [prior.predict(k) for k in range(5)]
     assert all(low for _, _, low, _ in flags)
     assert all(conf.max() == 0 for _, conf, _, _ in flags)
+
+
+def test_frames_without_parallax_take_the_depth_of_the_last_measured_frame(tmp_path):
+    """A sideways walk, then the camera turns in place: the turning frames have no parallax of their own, and
+    carry the last measured frame's depth (lower confidence, named source) instead of a flat one."""
+    moves = [(0.1 * k, 0.0) for k in range(4)] + [(0.3, 2.5 * k) for k in range(1, 6)]
+    frames, _, depths = _corridor_views(tmp_path / "walk_then_turn", moves)
+    geometric = GeometricConfig(search_offsets=())
+    options = FrameOptions(intrinsics=tuple(frames.intrinsics.as_array()))
+    outputs = {}
+    for propagate in (True, False):
+        spec = GeometricConfig(**{**geometric.__dict__, "propagate": propagate})
+        config = DepthConfig(frames=options, geometric=spec)
+        out = run(config, tmp_path / "walk_then_turn", tmp_path / f"depth_{propagate}.h5")
+        with open_artifact(out, "depth") as (f, _):
+            g = f["depth"]
+            outputs[propagate] = {k: g[k][()] for k in ("inv_depth", "confidence", "low_parallax", "propagated_from")}
+    carried, flat = outputs[True], outputs[False]
+    low = np.flatnonzero(carried["low_parallax"])
+    assert np.array_equal(low, np.flatnonzero(flat["low_parallax"])) and len(low) >= 2
+    assert (flat["propagated_from"] == -1).all() and flat["confidence"][low].max() == 0
+    sources, measured = carried["propagated_from"], np.flatnonzero(~carried["low_parallax"])
+    assert (sources[measured] == -1).all()
+    # Within reach (max_offset frames, without a search) of a recent measured frame a frame takes its depth from
+    # one of them; beyond it, it stays flat.
+    recent = {k: measured[measured < k][-CARRY_CANDIDATES:] for k in low}
+    reached = [k for k in low if k - recent[k].max() <= geometric.max_offset]
+    assert len(reached) >= 2
+    assert all(sources[k] in recent[k] and k - sources[k] <= geometric.max_offset for k in reached)
+    for k in set(low) - set(reached):
+        assert sources[k] == -1 and carried["confidence"][k].max() == 0
+    for k in reached:
+        assert 0 < carried["confidence"][k].max() <= 0.5 * carried["confidence"][sources[k]].max() + 1e-3
+    # Carried depth is about as good as its source's.
+    quality = {
+        name: abs_rel_of(carried["inv_depth"][ks], [depths[k] for k in ks])
+        for name, ks in (("carried", reached), ("measured", measured))
+    }
+    assert quality["carried"] < max(1.5 * quality["measured"], 0.1), quality
+
+
+def abs_rel_of(inv_depths, truths) -> float:
+    """Mean Abs Rel of inverse depths against true z-depths, each frame scaled by its median ratio."""
+    errors = []
+    for inv, truth in zip(inv_depths, truths):
+        seen = (truth > 0) & (inv > 1e-6)
+        depth = 1.0 / inv[seen].astype(np.float64)
+        depth *= np.median(truth[seen] / depth)
+        errors.append(float(np.mean(np.abs(depth - truth[seen]) / truth[seen])))
+    return float(np.mean(errors))
 
 
 def test_fast_turn_flow_is_found_against_the_rotation_prewarp(tmp_path):

@@ -23,7 +23,7 @@ from stages.synth.run import SynthConfig
 from stages.synth.run import run as synth
 
 runner = CliRunner()
-DEPTH_DATA = ("inv_depth", "confidence", "low_parallax", "neighbour_offset")
+DEPTH_DATA = depth_stage.FRAME_DATASETS
 SLOW_FIT = [
     "--init-iters",
     "10",
