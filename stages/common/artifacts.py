@@ -466,11 +466,13 @@ class FrameReader:
     a block of frames at a time, so a bad value is refused before any work starts.
     """
 
-    def __init__(self, f: h5py.File, key: str, keep: int = 8) -> None:
+    def __init__(self, f: h5py.File, key: str, keep: int = 8, blank: np.ndarray | None = None) -> None:
+        """``blank``: ``[N]`` bool, frames to read as zeros (their data left unread)."""
         name = Path(f.filename).name
         if key not in f:
             raise ArtifactError(f"{name} has no dataset {key!r}")
         self._data, self._keep = f[key], keep
+        self._blank = np.zeros(len(self._data), bool) if blank is None else np.asarray(blank, bool)
         self._cache: dict[int, np.ndarray] = {}
         block = max(1, (64 << 20) // max(1, self._data[0].nbytes * 4))  # about 64 MB of float32 at a time
         try:
@@ -493,7 +495,10 @@ class FrameReader:
         if k not in self._cache:
             if len(self._cache) >= self._keep:
                 del self._cache[next(iter(self._cache))]  # the oldest read
-            frame = np.asarray(self._data[k], dtype=np.float32)
+            if self._blank[k]:
+                frame = np.zeros(self._data.shape[1:], np.float32)
+            else:
+                frame = np.asarray(self._data[k], dtype=np.float32)
             frame.flags.writeable = False
             self._cache[k] = frame
         return self._cache[k]

@@ -158,7 +158,11 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
         )
     # The prior is read a frame at a time as the tracker needs it, so the file stays open while it runs.
     with open_artifact(depth, "depth", frames=frames) as (f, _):
-        inv, conf = FrameReader(f, "depth/inv_depth"), FrameReader(f, "depth/confidence")
+        # A frame whose depth the prior carried from another (it had no parallax of its own) holds nothing the
+        # tracker's map lacks, the keyframes' own depth, and on hand-held footage anchoring on it turned the
+        # rotations worse: it is tracked as a frame without depth.
+        carried = f["depth/propagated_from"][()] >= 0 if "depth/propagated_from" in f else None
+        inv, conf = FrameReader(f, "depth/inv_depth"), FrameReader(f, "depth/confidence", blank=carried)
         prior_model = str(f["depth"].attrs.get("model", ""))
         if inv.shape[1:] != (frames.height, frames.width):
             raise DpsrInputError(

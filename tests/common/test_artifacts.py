@@ -157,6 +157,8 @@ def test_frame_reader_reads_frames_as_float32_keeps_a_few_and_refuses_nan(tmp_pa
             assert frame.dtype == np.float32 and np.array_equal(frame, stack[k].astype(np.float32))
             assert not frame.flags.writeable
         assert len(reader._cache) == 3
+        blanked = FrameReader(f, "stack", blank=np.arange(40) % 2 == 1)
+        assert np.array_equal(blanked[2], stack[2].astype(np.float32)) and not blanked[3].any()
         with pytest.raises(DpsrInputError, match="'bad' holds NaN or inf"):
             FrameReader(f, "bad")
         with pytest.raises(ArtifactError, match="no dataset 'missing'"):

@@ -88,6 +88,31 @@ def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features, wi
     assert result.exit_code == 0, result.output
 
 
+def test_depth_the_prior_carried_from_another_frame_is_not_tracked_on(tiny_scene, depth_of_tiny, tmp_path):
+    """Frames whose depth is marked carried (``/depth/propagated_from``) are tracked as frames without depth: the
+    track is the one of an artifact whose confidence there is zero."""
+    import shutil
+
+    import h5py
+
+    carried, zeroed = tmp_path / "carried.h5", tmp_path / "zeroed.h5"
+    for path in (carried, zeroed):
+        shutil.copy(depth_of_tiny, path)
+    with h5py.File(carried, "r+") as f:
+        f["depth/propagated_from"][5:8] = 4
+    with h5py.File(zeroed, "r+") as f:
+        f["depth/confidence"][5:8] = 0
+    poses = {}
+    for name, depth in (("carried", carried), ("zeroed", zeroed), ("plain", depth_of_tiny)):
+        out = tmp_path / f"track_{name}.h5"
+        args = ["-q", "track", str(tiny_scene), "--depth", str(depth), "--no-global-ba", "-o", str(out)]
+        assert runner.invoke(app, args).exit_code == 0
+        with open_artifact(out, "track") as (f, _):
+            poses[name] = f["poses/c2w"][()]
+    assert np.array_equal(poses["carried"], poses["zeroed"])
+    assert not np.array_equal(poses["carried"], poses["plain"])
+
+
 def test_a_jump_in_translation_or_rotation_is_flagged():
     config, recent = FBAConfig(), [(0.1, 1.0)] * 5
     steady = np.eye(4)
