@@ -467,7 +467,7 @@ class FrameReader:
     """
 
     def __init__(self, f: h5py.File, key: str, keep: int = 8, blank: np.ndarray | None = None) -> None:
-        """``blank``: ``[N]`` bool, frames to read as zeros (their data left unread)."""
+        """``blank``: ``[N]`` bool, frames to read as zeros whatever they hold."""
         name = Path(f.filename).name
         if key not in f:
             raise ArtifactError(f"{name} has no dataset {key!r}")

@@ -21,9 +21,10 @@ For each frame:
    inverse depth is 1.
 
 The scale is arbitrary but consistent within a frame. A frame without any neighbour of enough parallax is
-flagged ``low_parallax`` and is never given a triangulation of noise: it takes the depth of the last earlier
+flagged ``low_parallax`` and is never given a triangulation of noise: it takes the depth of a recent earlier
 frame that measured its own (:meth:`GeometricDepth.propagated`: carried along the flow between the two, at a
-lower confidence), or, with none in reach, a flat inverse depth with zero confidence. Each frame records the
+lower confidence; the stage picks the source), or, with none in reach, a flat inverse depth with zero
+confidence. Each frame records the
 farthest neighbour its depth came from (``offset``).
 """
 
@@ -74,8 +75,9 @@ class GeometricConfig:
         min_texture: structure-tensor eigenvalue (of [0, 1] intensities, Sobel 3x3) that earns full confidence.
         pose_rounds: rounds of multi-view refinement (each neighbour's pose by PnP against the fused depth, then
             re-triangulation and fusion); 0 keeps the two-view poses.
-        propagate: a frame with no parallax takes the depth of the last earlier frame (at most the farthest
-            ``search_offsets`` away) that measured its own; off leaves it flat with zero confidence.
+        propagate: a frame with no parallax takes the depth of one of the latest earlier frames (at most the
+            farthest ``search_offsets`` away) that measured their own, the one whose carried depth is the most
+            confident; off leaves it flat with zero confidence.
     """
 
     max_offset: int = 3

@@ -229,8 +229,9 @@ def _geometric(config: DepthConfig, frames: FrameSet, g, todo: np.ndarray) -> No
             best = 0.0
             for j in (j for j in measured if k - j <= reach):
                 found = prior.propagated(k, j, g["inv_depth"][j], g["confidence"][j])
-                if found is not None and float(found[1].mean()) > best:
-                    (inv, conf), source, best = found, j, float(found[1].mean())
+                score = 0.0 if found is None else float(found[1].mean())
+                if score > best:
+                    (inv, conf), source, best = found, j, score
         flagged += low
         carried += source >= 0
         _store(g, k, inv, conf, low, offset, source)

@@ -549,7 +549,7 @@ def _restore(f, loop: IncrementalFit) -> tuple[int, list[int]]:
     view = f["fit/view_c2w"][()]
     for k in np.nonzero(posed)[0]:
         loop.poses.set(int(k), c2w[k])
-        if loop.test[k] and not np.array_equal(view[k], c2w[k]):
+        if loop.test[k]:
             loop.view_c2w[int(k)] = view[k]
     loop.posed[:] = posed
     loop.frozen[:] = posed

@@ -60,7 +60,8 @@ class FieldConfig:
 
 
 def positional_encoding(x: torch.Tensor, frequencies: int) -> torch.Tensor:
-    """``[sin(2^k x), cos(2^k x)]`` for ``k < frequencies``, flattened per point."""
+    """``[sin(2^k x), cos(2^k x)]`` for ``k < frequencies``, flattened per point (the reference of the shader's
+    one-buffer encoding, :class:`_EncodedInputs`)."""
     if frequencies == 0:
         return x[..., :0]
     scales = 2.0 ** torch.arange(frequencies, device=x.device, dtype=x.dtype)
