@@ -427,9 +427,8 @@ class IncrementalFit:
         out = {}
         for k in frames:
             c2w = self.poses(torch.tensor([k], device=self.device))[0]
-            out[k] = (
-                render_image(trainer.field, self.Kt, c2w, self.width, self.height, self.sampling)["depth"].cpu().numpy()
-            )
+            depth = render_image(trainer.field, self.Kt, c2w, self.width, self.height, self.sampling, colour=False)
+            out[k] = depth["depth"].cpu().numpy()
         return out
 
     def _close(

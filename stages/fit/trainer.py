@@ -108,7 +108,9 @@ class PoseSet(torch.nn.Module):
         self.omega = torch.nn.Parameter(torch.zeros(len(c2w), 3))
 
     def forward(self, index: torch.Tensor) -> torch.Tensor:
-        return self.base[index] @ se3_exp(torch.cat([self.rho[index], self.omega[index]], -1))
+        # A batch names each of its few frames once per ray: take each frame's exponential once.
+        frames, of_frame = torch.unique(index, return_inverse=True)
+        return (self.base[frames] @ se3_exp(torch.cat([self.rho[frames], self.omega[frames]], -1)))[of_frame]
 
     def freeze(self) -> PoseSet:
         self.rho.requires_grad_(False)

@@ -15,7 +15,7 @@ from stages.common.radiance.field import (
     vm_features_separate,
 )
 from stages.common.radiance.rays import camera_rays, stratified_samples, surface_samples, unit_box_exit
-from stages.common.radiance.volume import SamplingConfig, composite, render_rays
+from stages.common.radiance.volume import SamplingConfig, composite, render_image, render_rays
 
 
 def _field(resolution=9, seed=0):
@@ -114,6 +114,21 @@ def test_a_surface_placed_in_the_factors_renders_at_its_depth():
     # The slab is one voxel (0.125 field units) either side of z = 0.5; the ray stops in its front half.
     assert ((out["depth"] > 0.375) & (out["depth"] < 0.51)).all()
     assert (out["acc"] > 0.99).all()
+
+
+def test_a_depth_only_render_gives_the_full_render_s_depth_and_opacity():
+    field = _field(resolution=17, seed=3)
+    with torch.no_grad():
+        field.density_planes.mul_(40.0)  # a cloudy field, so that depth and opacity vary over the view
+    K = torch.tensor([20.0, 20.0, 12.0, 9.0])
+    c2w = torch.eye(4)
+    c2w[:3, 3] = torch.tensor([0.1, -0.2, -0.5])
+    spec = SamplingConfig(strat=24, surface=4)
+    full = render_image(field, K, c2w, 24, 18, spec)
+    depth_only = render_image(field, K, c2w, 24, 18, spec, colour=False)
+    assert torch.equal(depth_only["depth"], full["depth"]) and torch.equal(depth_only["acc"], full["acc"])
+    assert full["rgb"].abs().sum() > 0 and not depth_only["rgb"].any()
+    assert full["acc"].std() > 0.01
 
 
 def test_upsampling_keeps_the_field_and_occupancy_skips_empty_space():

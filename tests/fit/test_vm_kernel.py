@@ -1,4 +1,5 @@
-"""The fused CPU kernel of the VM lookup against its reference (two ``grid_sample`` calls and a product)."""
+"""The fused CPU kernels against their references: the VM lookup (two ``grid_sample`` calls and a product) and the
+shader's input encoding (``field._EncodedInputs``)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import torch
 
 from stages.common.errors import DpsrInputError
 from stages.common.radiance import vm_kernel
-from stages.common.radiance.field import FieldConfig, VMField, vm_features
+from stages.common.radiance.field import MLP_ROWS, FieldConfig, Shader, VMField, _EncodedInputs, vm_features
 
 pytestmark = pytest.mark.skipif(shutil.which("g++") is None, reason="no C++ compiler to build the fused kernel")
 
@@ -94,11 +95,75 @@ def test_a_field_gives_the_same_density_radiance_and_pose_gradient_with_either_k
     assert g0[0].abs().max() > 1e-4  # the pose gradient is really exercised
 
 
+def _encoding_inputs(count: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    features = 4 * torch.randn(count, 7, generator=g)
+    # Quadrant boundaries, zero, and values beyond the polynomials' range (taken by libm instead).
+    features[:8, 0] = torch.tensor([0.0, np.pi / 2, -np.pi / 2, np.pi, -np.pi, 2e4, -3e5, 12345.678])
+    dirs = torch.nn.functional.normalize(torch.randn(count, 3, generator=g), dim=-1)
+    return features.requires_grad_(), dirs.requires_grad_()
+
+
+@pytest.mark.parametrize(("feature_pe", "view_pe"), [(2, 2), (0, 3), (4, 0)])
+def test_fused_encoding_matches_the_reference_in_value_and_gradient(feature_pe, view_pe):
+    features, dirs = _encoding_inputs(1000, seed=feature_pe + 10 * view_pe)
+    expected = _EncodedInputs.apply(features, dirs, feature_pe, view_pe, None)
+    fused = vm_kernel.fused_encoding(features, dirs, feature_pe, view_pe, False)
+    assert fused.shape == expected.shape and fused.dtype == torch.float32
+    torch.testing.assert_close(fused, expected, atol=1e-5, rtol=1e-5)
+    upstream = torch.randn(expected.shape, generator=torch.Generator().manual_seed(3))
+    want = torch.autograd.grad(expected, (features, dirs), upstream)
+    got = torch.autograd.grad(fused, (features, dirs), upstream)
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-5)
+
+
+def test_fused_encoding_in_bfloat16_is_the_rounded_float32_encoding():
+    features, dirs = _encoding_inputs(1000, seed=5)
+    expected = _EncodedInputs.apply(features, dirs, 2, 2, None)
+    fused = vm_kernel.fused_encoding(features, dirs, 2, 2, True)
+    assert fused.dtype == torch.bfloat16
+    # Rounded to nearest: within half a bfloat16 step (2^-8 relative) of the float32 values.
+    assert ((fused.float() - expected).abs() <= expected.abs() * 2.0**-8 + 1e-30).all()
+    upstream = torch.randn(expected.shape, generator=torch.Generator().manual_seed(6)).to(torch.bfloat16)
+    reference = _EncodedInputs.apply(features, dirs, 2, 2, torch.bfloat16)
+    want = torch.autograd.grad(reference, (features, dirs), upstream)
+    got = torch.autograd.grad(fused, (features, dirs), upstream)
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-5)
+
+
+def test_fused_encoding_carries_nan_through():
+    features, dirs = _encoding_inputs(20, seed=8)
+    features = features.detach().clone()
+    features[3, 2] = float("nan")
+    for bfloat16 in (False, True):
+        out = vm_kernel.fused_encoding(features, dirs.detach(), 2, 2, bfloat16).float()
+        assert out[3].isnan().sum() == 5 and not out[[0, 1, 2, 4]].isnan().any()
+
+
+@pytest.mark.parametrize("kernel", ["torch", "fused"])
+def test_the_shader_pads_its_bfloat16_batches_without_changing_them(kernel):
+    vm_kernel.use(kernel)
+    shader = Shader(FieldConfig(app_dim=7, hidden=16))
+    features, dirs = _encoding_inputs(MLP_ROWS + 37, seed=9)
+    padded = shader(features, dirs, bf16=True)
+    x = _EncodedInputs.apply(features, dirs, shader.spec.feature_pe, shader.spec.view_pe, torch.bfloat16)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        direct = torch.sigmoid(shader.mlp(x).float())
+    assert padded.shape == (MLP_ROWS + 37, 3)
+    torch.testing.assert_close(padded, direct, atol=2e-3, rtol=0)
+    grad_padded = torch.autograd.grad(padded.sum(), features)[0]
+    grad_direct = torch.autograd.grad(direct.sum(), features)[0]
+    torch.testing.assert_close(grad_padded, grad_direct, atol=2e-3, rtol=1e-2)
+
+
 def test_torch_kernel_is_the_reference_path(monkeypatch):
     def fail(*args):
         raise AssertionError("the fused kernel ran")
 
     monkeypatch.setattr(vm_kernel, "fused_vm_features", fail)
+    monkeypatch.setattr(vm_kernel, "fused_encoding", fail)
     vm_kernel.use("torch")
     field = VMField(FieldConfig(density_rank=2, app_rank=2, hidden=8), 5, np.zeros(3), 1.0)
     coords = torch.rand(10, 3) * 2 - 1

@@ -27,6 +27,8 @@ from . import vm_kernel
 PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 LINE_AXIS = (2, 1, 0)
 
+MLP_ROWS = 1024  # the shader's bfloat16 batches are padded to a multiple of this many samples
+
 
 def contract(x: torch.Tensor) -> torch.Tensor:
     """Scene contraction (L-inf): identity inside the unit cube, ``(2 - 1/|x|) x/|x|`` outside; lands in [-2, 2]^3."""
@@ -136,13 +138,23 @@ class Shader(nn.Module):
         nn.init.constant_(self.mlp[-1].bias, 0.0)
 
     def forward(self, features: torch.Tensor, viewdirs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
+        if not (bf16 and features.device.type == "cpu"):
+            return torch.sigmoid(self.mlp(self._encode(features, viewdirs, False, len(features))))
+        # oneDNN compiles a bfloat16 matmul for each new shape, which costs more than the product itself when
+        # every batch shades a different number of samples: rows padded to a multiple of MLP_ROWS reuse them.
+        rows = -(-len(features) // MLP_ROWS) * MLP_ROWS
+        x = self._encode(features, viewdirs, True, rows)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return torch.sigmoid(self.mlp(x)[: len(features)].float())
+
+    def _encode(self, features: torch.Tensor, viewdirs: torch.Tensor, bf16: bool, rows: int) -> torch.Tensor:
+        """The MLP's input, written once, straight in its precision (the cast autocast would make), zero-padded
+        to ``rows``."""
         frequencies = (self.spec.feature_pe, self.spec.view_pe)
-        if bf16 and features.device.type == "cpu":
-            # The encoding is written once, straight in the MLP's precision (the cast autocast would make).
-            x = _EncodedInputs.apply(features, viewdirs, *frequencies, torch.bfloat16)
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                return torch.sigmoid(self.mlp(x).float())
-        return torch.sigmoid(self.mlp(_EncodedInputs.apply(features, viewdirs, *frequencies, None)))
+        if vm_kernel.fused_applies(features, viewdirs):
+            return vm_kernel.fused_encoding(features, viewdirs, *frequencies, bf16, rows)
+        x = _EncodedInputs.apply(features, viewdirs, *frequencies, torch.bfloat16 if bf16 else None)
+        return F.pad(x, (0, 0, 0, rows - len(features))) if rows > len(features) else x
 
 
 class _EncodedInputs(torch.autograd.Function):

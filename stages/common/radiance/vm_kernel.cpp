@@ -1,5 +1,7 @@
-// Fused CPU kernel for the VM (vector-matrix) factor lookup of stages/common/radiance/field.py.
+// Fused CPU kernels of stages/common/radiance/field.py: the VM (vector-matrix) factor lookup, and the shader's
+// input encoding.
 //
+// The lookup:
 // One pass per point computes, for each plane pair m and rank r, the bilinear plane value times the linear line
 // value, exactly as two grid_sample calls (align_corners=True, zero padding) and a product would, without the
 // [3, R, N] intermediates. The backward pass scatters into per-thread gradient buffers (no atomics) and, when
@@ -7,11 +9,16 @@
 //
 // Layouts: planes [3, H, W, R] (the channels-last memory of the field's [3, R, n, n] parameter), lines [3, L, R],
 // coords [N, 3] in [-1, 1], output [N, 3R] with column m * R + r.
+//
+// The encoding writes [a, sin(2^k a), cos(2^k a), b, sin(2^k b), cos(2^k b)] per point (field._EncodedInputs's
+// layout) straight in the shader's precision, float32 or bfloat16. One polynomial sin / cos per value, then the
+// double-angle recurrence for the higher frequencies; the backward recomputes them from the inputs.
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
 
 #include <cmath>
+#include <cstring>
 #include <vector>
 
 namespace {
@@ -176,9 +183,201 @@ std::vector<torch::Tensor> backward(const torch::Tensor& grad_out, const torch::
   return {grad_planes.sum(0), grad_lines.sum(0), grad_coords};
 }
 
+// sin and cos of x: Cody-Waite reduction by pi/2, then Cephes' single-precision polynomials on [-pi/4, pi/4].
+// Branch-free, so loops over it vectorise; within 2e-7 of libm for |x| < 1e4 (larger values are fixed up by
+// the caller with std::sin / std::cos).
+inline void sincos_poly(float x, float& s, float& c) {
+  const float j = std::nearbyint(x * 0.636619772367581343f);  // floor() would not vectorise
+  float r = x - j * 1.5703125f;
+  r = r - j * 4.837512969970703125e-4f;
+  r = r - j * 7.54978995489188216e-8f;
+  const float r2 = r * r;
+  const float sp = ((-1.9515295891e-4f * r2 + 8.3321608736e-3f) * r2 - 1.6666654611e-1f) * r2 * r + r;
+  const float cp = ((2.443315711809948e-5f * r2 - 1.388731625493765e-3f) * r2 + 4.166664568298827e-2f) * r2 * r2 -
+                   0.5f * r2 + 1.f;
+  const int q = static_cast<int>(j) & 3;
+  const float s_abs = (q & 1) ? cp : sp;
+  const float c_abs = (q & 1) ? sp : cp;
+  s = (q & 2) ? -s_abs : s_abs;
+  c = ((q + 1) & 2) ? -c_abs : c_abs;
+}
+
+constexpr float EXACT_RANGE = 1e4f;
+
+// sin(2^k x) and cos(2^k x) for k < f of `count` contiguous values, at sines[v * f + k] (likewise cosines): a
+// point's block of channels and frequencies is then contiguous, in the encoding's own column order.
+void sincos_frequencies(const float* __restrict__ x, int64_t count, int64_t f, float* __restrict__ sines,
+                        float* __restrict__ cosines) {
+  if (f == 0) return;
+  int64_t outside = 0;  // values beyond the polynomials' range, NaN included
+#pragma omp simd reduction(+ : outside)
+  for (int64_t v = 0; v < count; ++v) {
+    sincos_poly(x[v], sines[v * f], cosines[v * f]);
+    outside += std::abs(x[v]) < EXACT_RANGE ? 0 : 1;
+  }
+  for (int64_t v = 0; outside > 0 && v < count; ++v) {
+    if (!(std::abs(x[v]) < EXACT_RANGE)) {
+      sines[v * f] = std::sin(x[v]);
+      cosines[v * f] = std::cos(x[v]);
+    }
+  }
+  for (int64_t k = 1; k < f; ++k) {
+#pragma omp simd
+    for (int64_t v = 0; v < count; ++v) {
+      const float s = sines[v * f + k - 1], c = cosines[v * f + k - 1];
+      sines[v * f + k] = 2.f * s * c;
+      cosines[v * f + k] = (c - s) * (c + s);
+    }
+  }
+}
+
+constexpr int64_t ENCODE_ROWS = 64;  // points per block: their sines and cosines stay in cache
+
+int64_t encoded_width(int64_t c, int64_t f) { return c * (1 + 2 * f); }
+
+// Float to bfloat16 with rounding to nearest even, as c10::BFloat16 does, but in a form that vectorises.
+inline uint16_t to_bfloat16_bits(float value) {
+  uint32_t bits;
+  std::memcpy(&bits, &value, sizeof bits);
+  const uint32_t rounded = (bits + 0x7FFFu + ((bits >> 16) & 1u)) >> 16;
+  return std::isnan(value) ? uint16_t{0x7FC0} : static_cast<uint16_t>(rounded);
+}
+
+inline float from_bfloat16_bits(uint16_t bits) {
+  const uint32_t wide = static_cast<uint32_t>(bits) << 16;
+  float value;
+  std::memcpy(&value, &wide, sizeof value);
+  return value;
+}
+
+inline void store(float* __restrict__ out, const float* __restrict__ in, int64_t n) {
+  std::memcpy(out, in, n * sizeof(float));
+}
+
+inline void store(c10::BFloat16* __restrict__ out, const float* __restrict__ in, int64_t n) {
+  auto* bits = reinterpret_cast<uint16_t*>(out);
+#pragma omp simd
+  for (int64_t v = 0; v < n; ++v) bits[v] = to_bfloat16_bits(in[v]);
+}
+
+inline float load(const float* in, int64_t v) { return in[v]; }
+inline float load(const c10::BFloat16* in, int64_t v) { return from_bfloat16_bits(reinterpret_cast<const uint16_t*>(in)[v]); }
+
+// One input block (c channels, f frequencies) of rows [begin, end) into the output columns from `col`.
+template <typename T>
+void encode_block(const float* in, int64_t c, int64_t f, int64_t begin, int64_t end, T* out, int64_t width,
+                  int64_t col, std::vector<float>& scratch) {
+  const int64_t count = (end - begin) * c;
+  scratch.resize(2 * f * count);
+  float* sines = scratch.data();
+  float* cosines = sines + f * count;
+  const float* x = in + begin * c;
+  sincos_frequencies(x, count, f, sines, cosines);
+  for (int64_t i = begin; i < end; ++i) {
+    T* row = out + i * width + col;
+    const int64_t v0 = (i - begin) * c;
+    store(row, x + v0, c);
+    store(row + c, sines + v0 * f, c * f);
+    store(row + c + c * f, cosines + v0 * f, c * f);
+  }
+}
+
+template <typename T>
+void encode_backward_block(const T* grad, int64_t width, int64_t col, const float* in, int64_t c, int64_t f,
+                           int64_t begin, int64_t end, float* grad_in, std::vector<float>& scratch) {
+  const int64_t count = (end - begin) * c;
+  scratch.resize(2 * f * count);
+  float* sines = scratch.data();
+  float* cosines = sines + f * count;
+  sincos_frequencies(in + begin * c, count, f, sines, cosines);
+  for (int64_t i = begin; i < end; ++i) {
+    const T* row = grad + i * width + col;
+    const float* s = sines + (i - begin) * c * f;
+    const float* cs = cosines + (i - begin) * c * f;
+    float* g = grad_in + i * c;
+    for (int64_t j = 0; j < c; ++j) {
+      float sum = load(row, j);
+      float scale = 1.f;
+      for (int64_t k = 0; k < f; ++k) {
+        const int64_t v = j * f + k;
+        sum += scale * (load(row + c, v) * cs[v] - load(row + c + c * f, v) * s[v]);
+        scale *= 2.f;
+      }
+      g[j] = sum;
+    }
+  }
+}
+
+void check_encode_inputs(const torch::Tensor& a, const torch::Tensor& b, int64_t a_pe, int64_t b_pe) {
+  for (const auto* x : {&a, &b}) {
+    TORCH_CHECK(x->device().is_cpu() && x->scalar_type() == torch::kFloat && x->dim() == 2 && x->is_contiguous(),
+                "inputs must be contiguous float32 [N, C] CPU tensors");
+  }
+  TORCH_CHECK(a.size(0) == b.size(0), "inputs differ in their number of points");
+  TORCH_CHECK(a_pe >= 0 && b_pe >= 0, "frequencies must be non-negative");
+}
+
+// `rows` >= N rows out, those past N zero (the caller pads to a shape its matmuls have seen).
+torch::Tensor encode(const torch::Tensor& a, const torch::Tensor& b, int64_t a_pe, int64_t b_pe, bool bfloat16,
+                     int64_t rows) {
+  check_encode_inputs(a, b, a_pe, b_pe);
+  const int64_t N = a.size(0), ca = a.size(1), cb = b.size(1);
+  TORCH_CHECK(rows >= N, "rows must be at least the number of points");
+  const int64_t width = encoded_width(ca, a_pe) + encoded_width(cb, b_pe);
+  auto out = torch::empty({rows, width}, a.options().dtype(bfloat16 ? torch::kBFloat16 : torch::kFloat));
+  out.narrow(0, N, rows - N).zero_();
+  const auto run = [&](auto* O) {
+    at::parallel_for(0, N, ENCODE_ROWS, [&](int64_t begin, int64_t end) {
+      std::vector<float> scratch;
+      for (int64_t r = begin; r < end; r += ENCODE_ROWS) {
+        const int64_t stop = std::min(end, r + ENCODE_ROWS);
+        encode_block(a.data_ptr<float>(), ca, a_pe, r, stop, O, width, 0, scratch);
+        encode_block(b.data_ptr<float>(), cb, b_pe, r, stop, O, width, encoded_width(ca, a_pe), scratch);
+      }
+    });
+  };
+  if (bfloat16) {
+    run(out.data_ptr<c10::BFloat16>());
+  } else {
+    run(out.data_ptr<float>());
+  }
+  return out;
+}
+
+std::vector<torch::Tensor> encode_backward(const torch::Tensor& grad, const torch::Tensor& a, const torch::Tensor& b,
+                                           int64_t a_pe, int64_t b_pe) {
+  check_encode_inputs(a, b, a_pe, b_pe);
+  const int64_t N = a.size(0), ca = a.size(1), cb = b.size(1);
+  const int64_t width = encoded_width(ca, a_pe) + encoded_width(cb, b_pe);
+  TORCH_CHECK(grad.is_contiguous() && grad.dim() == 2 && grad.size(0) >= N && grad.size(1) == width, "bad grad");
+  auto grad_a = torch::empty_like(a);
+  auto grad_b = torch::empty_like(b);
+  TORCH_CHECK(grad.scalar_type() == torch::kFloat || grad.scalar_type() == torch::kBFloat16,
+              "grad must be float32 or bfloat16");
+  const auto run = [&](const auto* G) {
+    at::parallel_for(0, N, ENCODE_ROWS, [&](int64_t begin, int64_t end) {
+      std::vector<float> scratch;
+      for (int64_t r = begin; r < end; r += ENCODE_ROWS) {
+        const int64_t stop = std::min(end, r + ENCODE_ROWS);
+        encode_backward_block(G, width, 0, a.data_ptr<float>(), ca, a_pe, r, stop, grad_a.data_ptr<float>(), scratch);
+        encode_backward_block(G, width, encoded_width(ca, a_pe), b.data_ptr<float>(), cb, b_pe, r, stop,
+                              grad_b.data_ptr<float>(), scratch);
+      }
+    });
+  };
+  if (grad.scalar_type() == torch::kBFloat16) {
+    run(grad.data_ptr<c10::BFloat16>());
+  } else {
+    run(grad.data_ptr<float>());
+  }
+  return {grad_a, grad_b};
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, module) {
   module.def("forward", &forward, "VM features [N, 3R] at coords [N, 3]");
   module.def("backward", &backward, "Gradients of the VM features: planes, lines and (optionally) coords");
+  module.def("encode", &encode, "The shader input [a, sin, cos, b, sin, cos] at 2^k, k < a_pe / b_pe, zero-padded");
+  module.def("encode_backward", &encode_backward, "Gradients of the encoding with respect to a and b");
 }

@@ -1,8 +1,9 @@
-"""The VM factor lookup at points, by a fused CPU kernel or by ``grid_sample`` (the reference).
+"""The field's fused CPU kernels: the VM factor lookup at points (reference: ``grid_sample``) and the shader's
+input encoding (reference: ``field._EncodedInputs``).
 
-The fused kernel (``vm_kernel.cpp``) is a torch C++ extension compiled on first use (``make install`` builds
+The fused kernels (``vm_kernel.cpp``) are one torch C++ extension compiled on first use (``make install`` builds
 it ahead) for this CPU (``-march=native``) into torch's extension cache, keyed by its source and the CPU.
-``--kernel`` chooses: ``torch`` is the reference path, ``fused`` requires the kernel, ``auto`` uses it for
+``--kernel`` chooses: ``torch`` is the reference path, ``fused`` requires the kernels, ``auto`` uses them for
 float32 CPU tensors when it builds and falls back to the reference otherwise (with one warning). CUDA tensors
 always take the reference path.
 """
@@ -106,3 +107,28 @@ def fused_vm_features(planes: torch.Tensor, lines: torch.Tensor, coords: torch.T
     if load() is None:
         raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
     return _FusedVMFeatures.apply(planes, lines, coords)
+
+
+class _FusedEncoding(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, a: torch.Tensor, b: torch.Tensor, a_pe: int, b_pe: int, bfloat16: bool, rows: int):
+        a, b = a.detach().contiguous(), b.detach().contiguous()
+        ctx.save_for_backward(a, b)
+        ctx.frequencies = (a_pe, b_pe)
+        return _module.encode(a, b, a_pe, b_pe, bfloat16, rows)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        a, b = ctx.saved_tensors
+        grad_a, grad_b = _module.encode_backward(grad.contiguous(), a, b, *ctx.frequencies)
+        return grad_a, grad_b, None, None, None, None
+
+
+def fused_encoding(
+    a: torch.Tensor, b: torch.Tensor, a_pe: int, b_pe: int, bfloat16: bool, rows: int | None = None
+) -> torch.Tensor:
+    """``[a, sin(2^k a), cos(2^k a), b, sin(2^k b), cos(2^k b)]`` per point (``field._EncodedInputs``'s layout)
+    by the fused kernel (which must load), in bfloat16 or float32; ``rows`` (at least the points) pads with zeros."""
+    if load() is None:
+        raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
+    return _FusedEncoding.apply(a, b, a_pe, b_pe, bfloat16, a.shape[0] if rows is None else rows)

@@ -71,6 +71,7 @@ def render_rays(
     spec: SamplingConfig,
     guide: torch.Tensor | None = None,
     training: bool = False,
+    colour: bool = True,
 ) -> dict[str, torch.Tensor]:
     """Render world rays ``[B, 3]`` (z-unit ``dirs``, see :mod:`.rays`) through ``field``.
 
@@ -79,6 +80,8 @@ def render_rays(
             Rays where it is NaN, and every ray when it is None, are guided by the field's own depth from a
             density-only pass over the stratified samples.
         training: jitter the stratified samples and draw the surface samples at random.
+        colour: shade the samples; without, ``rgb`` is black and depth, opacity and weights are unchanged
+            (they come from density alone).
 
     Returns:
         :func:`composite`'s outputs, plus ``t [B, S]``.
@@ -99,7 +102,7 @@ def render_rays(
         t = torch.sort(
             torch.cat([t, surface_samples(centre, spec.surface_sigma, spec.surface, near, far, training)], -1), -1
         ).values
-    out = _shade(field, o_f, d_f, t, step_scale, spec)
+    out = _shade(field, o_f, d_f, t, step_scale, spec, colour)
     out["t"] = t
     return out
 
@@ -137,6 +140,7 @@ def _shade(
     t: torch.Tensor,
     step_scale: torch.Tensor,
     spec: SamplingConfig,
+    colour: bool,
 ) -> dict[str, torch.Tensor]:
     batch, samples = t.shape
     coords = _coords(field, o_f, d_f, t)
@@ -146,7 +150,7 @@ def _shade(
         w = composite(sigma, torch.zeros(batch, samples, 3, device=t.device), t, step_scale)["weights"]
     visible = (w > spec.weight_threshold).reshape(-1)
     rgb = torch.zeros(batch * samples, 3, device=t.device)
-    if visible.any():
+    if colour and visible.any():
         viewdirs = torch.nn.functional.normalize(d_f, dim=-1)[:, None, :].expand(batch, samples, 3).reshape(-1, 3)
         rgb = rgb.masked_scatter(visible[:, None], field.radiance(coords[visible], viewdirs[visible], spec.bf16))
     return composite(sigma, rgb.reshape(batch, samples, 3), t, step_scale)
@@ -161,14 +165,16 @@ def render_image(
     height: int,
     spec: SamplingConfig,
     chunk: int = 4096,
+    colour: bool = True,
 ) -> dict[str, torch.Tensor]:
-    """Render a whole ``height x width`` view of camera ``c2w [4, 4]``: ``rgb [H, W, 3]``, ``depth``, ``acc [H, W]``."""
+    """Render a whole ``height x width`` view of camera ``c2w [4, 4]``: ``rgb [H, W, 3]``, ``depth``, ``acc [H, W]``
+    (``colour=False``: depth and opacity only, ``rgb`` black)."""
     uv = pixel_grid(width, height, device=c2w.device)
     parts: dict[str, list[torch.Tensor]] = {"rgb": [], "depth": [], "acc": []}
     for start in range(0, len(uv), chunk):
         sub = uv[start : start + chunk]
         origins, dirs = camera_rays(intrinsics, c2w.expand(len(sub), 4, 4), sub)
-        out = render_rays(field, origins, dirs, spec)
+        out = render_rays(field, origins, dirs, spec, colour=colour)
         for name in parts:
             parts[name].append(out[name])
     return {name: torch.cat(values).reshape(height, width, -1).squeeze(-1) for name, values in parts.items()}
