@@ -62,8 +62,8 @@ def main() -> None:
         for n in lengths:
             scene, out = work / f"walk{n}", work / f"walk{n}_out"
             out.mkdir(parents=True, exist_ok=True)
-            for stale in ("track.h5", "fit.h5"):  # these stages refuse to overwrite; each run measures afresh
-                (out / stale).unlink(missing_ok=True)
+            for name in {"track", "fit"} & set(args.stages.split(",")):  # they refuse to overwrite; measure afresh
+                (out / f"{name}.h5").unlink(missing_ok=True)
             if not scene.is_dir():
                 synth = ["synth", str(scene), "--frames", str(n), "--size", args.size, "--seed", str(args.seed)]
                 _stage([*synth, "--distance", str(METRES_PER_FRAME * n)])
