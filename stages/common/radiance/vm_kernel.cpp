@@ -251,7 +251,7 @@ inline float from_bfloat16_bits(uint16_t bits) {
 }
 
 inline void store(float* __restrict__ out, const float* __restrict__ in, int64_t n) {
-  std::memcpy(out, in, n * sizeof(float));
+  if (n > 0) std::memcpy(out, in, n * sizeof(float));  // with no frequencies `in` is an empty buffer's null
 }
 
 inline void store(c10::BFloat16* __restrict__ out, const float* __restrict__ in, int64_t n) {
