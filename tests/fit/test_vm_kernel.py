@@ -104,6 +104,12 @@ def _encoding_inputs(count: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]
     return features.requires_grad_(), dirs.requires_grad_()
 
 
+def _assert_same_input_gradients(got, want, inputs, upstream):
+    """``got`` and ``want`` (outputs of ``inputs``) pass ``upstream`` back to the same gradients, within 1e-5."""
+    for g, w in zip(torch.autograd.grad(got, inputs, upstream), torch.autograd.grad(want, inputs, upstream)):
+        torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-5)
+
+
 @pytest.mark.parametrize(("feature_pe", "view_pe"), [(2, 2), (0, 3), (4, 0)])
 def test_fused_encoding_matches_the_reference_in_value_and_gradient(feature_pe, view_pe):
     features, dirs = _encoding_inputs(1000, seed=feature_pe + 10 * view_pe)
@@ -112,10 +118,7 @@ def test_fused_encoding_matches_the_reference_in_value_and_gradient(feature_pe, 
     assert fused.shape == expected.shape and fused.dtype == torch.float32
     torch.testing.assert_close(fused, expected, atol=1e-5, rtol=1e-5)
     upstream = torch.randn(expected.shape, generator=torch.Generator().manual_seed(3))
-    want = torch.autograd.grad(expected, (features, dirs), upstream)
-    got = torch.autograd.grad(fused, (features, dirs), upstream)
-    for g, w in zip(got, want):
-        torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-5)
+    _assert_same_input_gradients(fused, expected, (features, dirs), upstream)
 
 
 def test_fused_encoding_in_bfloat16_is_the_rounded_float32_encoding():
@@ -127,10 +130,7 @@ def test_fused_encoding_in_bfloat16_is_the_rounded_float32_encoding():
     assert ((fused.float() - expected).abs() <= expected.abs() * 2.0**-8 + 1e-30).all()
     upstream = torch.randn(expected.shape, generator=torch.Generator().manual_seed(6)).to(torch.bfloat16)
     reference = _EncodedInputs.apply(features, dirs, 2, 2, torch.bfloat16)
-    want = torch.autograd.grad(reference, (features, dirs), upstream)
-    got = torch.autograd.grad(fused, (features, dirs), upstream)
-    for g, w in zip(got, want):
-        torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-5)
+    _assert_same_input_gradients(fused, reference, (features, dirs), upstream)
 
 
 def test_fused_encoding_carries_nan_through():

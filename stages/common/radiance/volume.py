@@ -145,14 +145,15 @@ def _shade(
     batch, samples = t.shape
     coords = _coords(field, o_f, d_f, t)
     sigma = _density(field, coords, t.shape)
-    # Shade only samples whose weight can show; the weights come from density alone.
-    with torch.no_grad():
-        w = composite(sigma, torch.zeros(batch, samples, 3, device=t.device), t, step_scale)["weights"]
-    visible = (w > spec.weight_threshold).reshape(-1)
     rgb = torch.zeros(batch * samples, 3, device=t.device)
-    if colour and visible.any():
-        viewdirs = torch.nn.functional.normalize(d_f, dim=-1)[:, None, :].expand(batch, samples, 3).reshape(-1, 3)
-        rgb = rgb.masked_scatter(visible[:, None], field.radiance(coords[visible], viewdirs[visible], spec.bf16))
+    if colour:
+        # Shade only samples whose weight can show; the weights come from density alone.
+        with torch.no_grad():
+            w = composite(sigma, rgb.reshape(batch, samples, 3), t, step_scale)["weights"]
+        visible = (w > spec.weight_threshold).reshape(-1)
+        if visible.any():
+            viewdirs = torch.nn.functional.normalize(d_f, dim=-1)[:, None, :].expand(batch, samples, 3).reshape(-1, 3)
+            rgb = rgb.masked_scatter(visible[:, None], field.radiance(coords[visible], viewdirs[visible], spec.bf16))
     return composite(sigma, rgb.reshape(batch, samples, 3), t, step_scale)
 
 
