@@ -50,6 +50,7 @@ log = logging.getLogger("dpsr")
 
 SAME_START_PX = 0.5  # starts closer than this (pixels) end in the same minimum at the finest level
 TRANSLATION_DECAY = 0.9  # per frame posed without depth, the motion model's translation shrinks by this
+COMPARABLE_INLIERS = 0.05  # inlier share below which a solve is not ranked on shared points, having too few
 RELOCALISE_KEYFRAMES = 3  # keyframes a lost frame is tried against, newest first
 FramePrior = np.ndarray | FrameReader  # [N, H, W], indexed by frame
 
@@ -137,16 +138,20 @@ def motion_jumps(
     median_depth: float,
     config: FBAConfig,
     rotation_only: bool = False,
+    stale: int = 1,
 ) -> bool:
     """Whether a pair's motion (translation, or rotation in degrees) jumps far beyond the median of the
     ``recent`` good pairs' motions; the margins keep a start from rest from being flagged. A rotation-only
-    pair is tested on its rotation alone."""
+    pair is tested on its rotation alone. ``stale``: frames since the last of ``recent``; the camera's motion
+    can have changed unseen in between (a turn that began on a blank wall), so the margins grow with its
+    square root, as a random walk's spread does."""
     if not recent:
         return False
     step, turn = np.median(np.array(recent[-5:]), axis=0)
     moved, turned = motion(T_ab)
-    jumped = not rotation_only and moved > config.jump_factor * step + 0.02 * median_depth
-    return jumped or turned > config.jump_factor * turn + config.jump_rotation_deg
+    widen = np.sqrt(max(stale, 1))
+    jumped = not rotation_only and moved > config.jump_factor * step + 0.02 * median_depth * widen
+    return jumped or turned > config.jump_factor * turn + config.jump_rotation_deg * widen
 
 
 def _decayed(T: np.ndarray) -> np.ndarray:
@@ -348,9 +353,17 @@ class Tracker:
             if T0 is None:
                 continue
             other = self._align(anchor, b, T0, lm)
-            kept, cost = self._shared_costs(anchor, b, [best.T, other.T])
-            best = other if cost < kept else best
+            best = other if self._preferred(anchor, b, other, best) else best
         return best
+
+    def _preferred(self, anchor: _Anchor, b: int, other: AlignResult, best: AlignResult) -> bool:
+        """Whether ``other`` beats ``best``: by their finest-level costs on the points both keep in view, unless
+        either keeps almost none of the anchor's points in view (a start from a wrong motion model can lose the
+        scene altogether, and then shares no points to be ranked on): then the one with more inliers."""
+        if min(other.inlier_ratio, best.inlier_ratio) < COMPARABLE_INLIERS:
+            return other.inlier_ratio > best.inlier_ratio
+        kept, cost = self._shared_costs(anchor, b, [best.T, other.T])
+        return cost < kept
 
     def _orb(self, k: int) -> tuple[np.ndarray, np.ndarray | None]:
         if k not in self._keypoints:
@@ -463,6 +476,7 @@ class Tracker:
         r.keyframe[0] = bool(keys)
         r.state[0] = LOST if prev is None else TRACKED  # frame 0 defines the world frame
         steps: list[tuple[float, float]] = []  # recent good motions: translation, rotation (degrees)
+        last_step = 0  # the frame of the latest of them
         window: list[tuple[_Anchor, WindowFrame]] = []
         if keys and cfg.window.keyframes:
             window = self._adjust(window, prev, 0, r.c2w)
@@ -485,9 +499,10 @@ class Tracker:
                 )
                 best = self._solve_pair(prev, b, guess, lm, fine_only, accelerated)
                 T_ab = _as_pose(best.T)
-                ok = self._good(best) and not motion_jumps(T_ab, steps, median_depth, cfg, not prev.has_depth)
+                stale = b - last_step
+                ok = self._good(best) and not motion_jumps(T_ab, steps, median_depth, cfg, not prev.has_depth, stale)
                 if ok and prev.has_depth:
-                    T_ab = self._refine_on_map(prev, keys, r.c2w, b, T_ab, best, steps, fine_only)
+                    T_ab = self._refine_on_map(prev, keys, r.c2w, b, T_ab, best, steps, fine_only, stale)
                     located = (prev, T_ab)
                 elif ok:
                     # Only the rotation is known: the translation keeps the motion model's, fading.
@@ -510,6 +525,7 @@ class Tracker:
                 r.cost[b], r.iterations[b], r.inlier_ratio[b] = best.cost, best.iterations, best.inlier_ratio
             if r.state[b] == TRACKED and prev is not None and prev.has_depth:
                 steps.append(motion(r.relative[b]))
+                last_step = b
             # b's prior to the map's scale, from the depth anchor that located b, else from the last keyframe.
             if located is not None and located[0] is prev:
                 reference = (prev, r.relative[b])
@@ -555,9 +571,11 @@ class Tracker:
         best: AlignResult,
         steps: list[tuple[float, float]],
         fine_only: LMConfig,
+        stale: int,
     ) -> np.ndarray:
         """The pair's pose refined against the local map (a's points and the recent keyframes', at the two finer
-        levels), where that converges with at least 80 % of the pair's inlier share."""
+        levels), where that converges with at least 80 % of the pair's inlier share (``steps`` and ``stale`` as
+        for :func:`motion_jumps`)."""
         cfg = self.config
         others = [k for k in keys[-cfg.map_keyframes :] if k.index != prev.index] if cfg.map_keyframes else []
         if not others:
@@ -567,7 +585,7 @@ class Tracker:
         if (
             self._good(refined)
             and refined.inlier_ratio >= 0.8 * best.inlier_ratio
-            and not motion_jumps(T_ref, steps, prev.median_depth, cfg)
+            and not motion_jumps(T_ref, steps, prev.median_depth, cfg, stale=stale)
         ):
             return T_ref
         return T_ab
@@ -608,12 +626,18 @@ class Tracker:
         and from ORB matches; the first that converges locates b."""
         predicted = invert_pose(c2w[a] @ invert_pose(guess))  # b's world-to-camera
         for key in reversed(keys[-RELOCALISE_KEYFRAMES:]):
-            for T0 in (predicted @ c2w[key.index], self._feature_start(key, b)):
+            from_model = predicted @ c2w[key.index]
+            for T0 in (from_model, self._feature_start(key, b)):
                 if T0 is None:
                     continue
                 found = self._align(key, b, T0, lm)
-                if self._good(found) and found.inlier_ratio >= 0.5:
-                    return key, _as_pose(found.T)
+                if not (self._good(found) and found.inlier_ratio >= 0.5):
+                    continue
+                # A solve that slid far from the motion model has followed a cost with nothing to hold it (a
+                # blank wall fits any pose); a far pose needs the matches' evidence, the second start.
+                if T0 is from_model and self._jumped_from(_as_pose(found.T), T0, key.median_depth):
+                    continue
+                return key, _as_pose(found.T)
         return None
 
     def _jumped_from(self, T: np.ndarray, start: np.ndarray, median_depth: float) -> bool:

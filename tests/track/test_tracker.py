@@ -13,7 +13,7 @@ from stages.common.datasets import load_ground_truth
 from stages.common.frames import load_frames
 from stages.track.fba import AlignResult, LMConfig
 from stages.track.features import load_unet
-from stages.track.tracker import FBAConfig, Tracker, _robust_slope
+from stages.track.tracker import FBAConfig, Tracker, _robust_slope, motion_jumps
 from stages.track.window import WindowConfig
 
 
@@ -184,6 +184,15 @@ def test_a_pair_keeps_the_best_pose_seen_and_tries_the_identity_only_when_needed
             "feature",
             ["full", "fine", "identity", "feature"],
         ),
+        # A wrong motion model loses the scene: no point in view, so no shared point to rank on (both cost 0);
+        # the identity, which sees the scene, wins.
+        (
+            {**costs, "fine solved": 0.0, "identity solved": 0.0},
+            {"full": 0.0, "fine": 0.0},
+            None,
+            "identity",
+            ["full", "fine", "identity"],
+        ),
     ]
     for costs_, inliers, accelerated, kept, starts in cases:
         tried: list[str] = []
@@ -191,3 +200,50 @@ def test_a_pair_keeps_the_best_pose_seen_and_tries_the_identity_only_when_needed
         best = tracker._solve_pair(anchor, 1, velocity, lm, fine_only, accelerated)
         assert np.allclose(best.T.double().numpy(), solved[kept]), (costs_, inliers, kept)
         assert tried == starts, (costs_, inliers, tried)
+
+
+def test_a_relocalisation_that_slides_far_from_the_motion_model_is_refused(tiny_scene):
+    """On a blank wall any pose fits: a solve from the motion model's pose that ends far from it is not a
+    relocalisation; one from the matches' start is (the matches are the evidence), and a solve that stays near
+    the model's pose is too."""
+    frames = load_frames(tiny_scene)
+    inv = np.ones((len(frames), frames.height, frames.width), np.float32)
+    tracker = Tracker(frames, inv, np.ones_like(inv), load_unet(), FBAConfig())
+    key = SimpleNamespace(index=0, median_depth=1.0)
+    c2w = np.repeat(np.eye(4)[None], 3, 0)
+    far = np.eye(4)
+    far[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(60.0), 0.0]))[0]
+    near = np.eye(4)
+    near[2, 3] = 0.01
+
+    def solving_to(T: np.ndarray):
+        return lambda anchor, b, T0, config: AlignResult(torch.tensor(T, dtype=torch.float32), 0.001, 0.01, 10, 0.9, [])
+
+    tracker._feature_start = lambda anchor, b: None
+    tracker._align = solving_to(far)
+    assert tracker._relocalise([key], c2w, 1, 2, np.eye(4), LMConfig()) is None
+    tracker._align = solving_to(near)
+    located = tracker._relocalise([key], c2w, 1, 2, np.eye(4), LMConfig())
+    assert located is not None and np.allclose(located[1], near, atol=1e-6)
+    tracker._feature_start = lambda anchor, b: far
+    tracker._align = solving_to(far)
+    located = tracker._relocalise([key], c2w, 1, 2, np.eye(4), LMConfig())
+    assert located is not None and np.allclose(located[1], far, atol=1e-6)
+
+
+def test_the_jump_test_widens_with_the_frames_since_its_history():
+    """A turn that speeds up while the tracker cannot see (a blank wall at a corner) is not a jump once the
+    history is stale; a wild one still is, and a fresh history keeps the tight margin."""
+    config = FBAConfig()
+    history = [(0.02, 0.5)] * 5
+
+    def turn(degrees: float) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(degrees), 0.0]))[0]
+        T[2, 3] = 0.02
+        return T
+
+    assert motion_jumps(turn(9.0), history, 1.0, config)
+    assert not motion_jumps(turn(9.0), history, 1.0, config, stale=14)
+    assert motion_jumps(turn(60.0), history, 1.0, config, stale=14)
+    assert not motion_jumps(turn(1.0), history, 1.0, config)
