@@ -28,7 +28,7 @@ from ..common.errors import DpsrInputError
 from ..common.geometry import Calibration, Intrinsics
 from .raycast import Renderer
 from .scenes import SCENES, build_scene, with_object
-from .trajectory import FRAME_RATES_HZ, MOTIONS, handheld, orbit, orbit_site, path_length, walk
+from .trajectory import FRAME_RATES_HZ, MOTIONS, WALK_MARGIN_M, handheld, orbit, orbit_site, path_length, walk
 
 log = logging.getLogger("dpsr")
 
@@ -45,7 +45,8 @@ class SynthConfig:
         width, height: image size in pixels.
         seed: seeds the layout, textures and walk; the same seed gives the same files.
         length: metres of path to lay out (default: the scene's own, 120 m indoors, 150 m outdoors).
-        distance: metres the camera walks (default: the whole path; ``walk`` only).
+        distance: metres the camera walks (default: the whole path; ``walk`` only). Longer than the scene's own
+            path, the path is laid out that long.
         fov: horizontal field of view in degrees.
         supersample: rays per pixel side for colour (2 means 2x2).
         exposure_drift: amplitude of a slow sinusoidal exposure change (0.05 = +-5 %); 0 turns it off.
@@ -108,6 +109,26 @@ def run(config: SynthConfig, out: Path, overwrite: bool = False) -> Path:
         raise DpsrInputError(f"{out} exists and is not empty (pass --overwrite to replace it)")
     rng = np.random.default_rng(config.seed)
     scene = build_scene(config.scene, rng, config.length)
+    if (
+        config.motion == "walk"
+        and config.distance is not None
+        and config.distance > path_length(scene) - 2 * WALK_MARGIN_M
+    ):
+        if config.length is not None:
+            raise DpsrInputError(
+                f"--distance {config.distance:g} m does not fit a --length {config.length:g} m layout "
+                f"({path_length(scene):.0f} m of path); give a longer --length, or leave it out"
+            )
+        # A walk longer than the scene's own layout gets a layout long enough for it, not a shorter walk (laying
+        # out L metres gives a little less once the path's corners are smoothed: lengthen until it fits).
+        needed = config.distance + 2 * WALK_MARGIN_M
+        length = needed
+        while True:
+            rng = np.random.default_rng(config.seed)
+            scene = build_scene(config.scene, rng, length)
+            if path_length(scene) >= needed:
+                break
+            length += needed - path_length(scene) + 1.0
     extra: dict = {}  # what scene.json says of the motion
     if config.motion == "walk":
         poses = walk(scene, config.frames, rng, config.distance)

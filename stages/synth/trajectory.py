@@ -18,6 +18,7 @@ PIVOT_M = 0.12  # a hand-held camera turns about the wrist, this far behind its 
 ORBIT_RADII_M = (1.0, 3.0)
 ORBIT_STEPS_DEG = (5.0, 15.0)
 ORBIT_WALL_MARGIN_M = 0.4  # an orbit keeps this far from the walls
+WALK_MARGIN_M = 0.5  # a walk starts and ends this far inside its path
 
 
 def _dense_path(path: np.ndarray) -> np.ndarray:
@@ -60,10 +61,9 @@ def walk(
     dense = _dense_path(scene.path)
     seg = np.linalg.norm(np.diff(dense, axis=0), axis=1)
     arc = np.concatenate([[0.0], np.cumsum(seg)])
-    margin = 0.5
-    available = arc[-1] - 2 * margin
+    available = arc[-1] - 2 * WALK_MARGIN_M
     walked = available if distance is None else min(distance, available)
-    s = margin + np.linspace(0.0, walked, n_frames)
+    s = WALK_MARGIN_M + np.linspace(0.0, walked, n_frames)
     xy = np.stack([np.interp(s, arc, dense[:, k]) for k in range(2)], -1)
     tangent = np.gradient(dense, axis=0)
     heading = np.unwrap(np.arctan2(tangent[:, 1], tangent[:, 0]))

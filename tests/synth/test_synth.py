@@ -114,3 +114,20 @@ def test_cli_synth_and_bad_options(tmp_path):
     result = runner.invoke(app, ["synth", str(tmp_path / "x"), "--frames", "1"])
     assert result.exit_code == 2 and "at least 2" in result.output
     assert not (tmp_path / "x").exists() and not (tmp_path / "x.tmp").exists()
+
+
+def test_a_walk_longer_than_the_layout_gets_a_longer_layout(tmp_path):
+    """``--distance`` beyond the scene's own 120 m path lays out a longer one (it was silently cut to the path);
+    with an explicit ``--length`` that is too short it is refused."""
+    runner = CliRunner()
+    out = tmp_path / "long"
+    args = ["-q", "synth", str(out), "--frames", "41", "--size", "16x12", "--workers", "1", "--distance", "200"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    info = json.loads((out / "scene.json").read_text())
+    assert info["walked_m"] == pytest.approx(200.0, rel=0.03) and info["path_length_m"] >= 201.0
+    centres = load_ground_truth(out).c2w[:, :3, 3]
+    assert np.linalg.norm(centres[-1, :2] - centres[0, :2]) > 20.0  # it walked on, past the default layout
+    result = runner.invoke(app, ["synth", str(tmp_path / "x"), "--distance", "200", "--length", "100"])
+    assert result.exit_code == 2 and "does not fit" in result.output
+    assert not (tmp_path / "x").exists()
