@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
 import torch
 
 from ..common import progress
@@ -272,8 +274,18 @@ class _ReducedSystem:
         cameras = torch.from_numpy(slot[tracks.frame])
         self.free = torch.from_numpy(free)
         self.cameras = cameras
-        self.own_block = cameras[self.free] * (self.n + 1)  # block (c, c) of the n x n grid of 6x6 blocks
-        self.pair_block = cameras[self.first] * self.n + cameras[self.second]
+        # The reduced system is sparse: cameras couple only through shared points, and corner tracks are
+        # sequential. Only the 6x6 blocks of coupled cameras are stored (a dense system grew with the square of
+        # the adjusted frames: about 100 MB of copies at 333 of them), each at its slot of ``blocks``.
+        own_block = cameras[self.free] * (self.n + 1)  # block (c, c) of the n x n grid of 6x6 blocks
+        pair_block = cameras[self.first] * self.n + cameras[self.second]
+        block, slot_of = torch.unique(torch.cat([own_block, pair_block]), return_inverse=True)
+        self.own_slot, self.pair_slot = slot_of[: len(own_block)], slot_of[len(own_block) :]
+        self.n_blocks = len(block)
+        row, col = (block // max(self.n, 1)).numpy(), (block % max(self.n, 1)).numpy()
+        i, j = (index.ravel() for index in np.meshgrid(np.arange(6), np.arange(6), indexing="ij"))
+        self.rows = (6 * row[:, None] + i).ravel()  # entry (i, j) of a block is its value 6 i + j
+        self.cols = (6 * col[:, None] + j).ravel()
 
     def solve(self, Jc, Jp, weights, residuals, damping: float) -> tuple[np.ndarray, np.ndarray]:
         """The damped Gauss-Newton step: camera twists ``[n_free, 6]`` and point updates ``[n_points, 3]``."""
@@ -299,27 +311,26 @@ class _ReducedSystem:
         H_pp_inv = torch.linalg.inv(H_pp)
         WH = W @ H_pp_inv[point]  # [n, 6, 3]
         n, size = self.n, 6 * self.n
-        blocks = torch.zeros(n * n, 36, dtype=torch.float64)
+        blocks = torch.zeros(self.n_blocks, 36, dtype=torch.float64)
         # The cameras' own blocks: each free observation's J_c^T w J_c; then minus W H^-1 W^T over pairs sharing
         # a point.
         own = (Jc.transpose(1, 2) @ (Jc * w[:, None, None]))[self.free]
         own = own + damping * torch.diag_embed(torch.diagonal(own, dim1=1, dim2=2))  # diag(H_cc) is the sum of these
-        blocks.index_add_(0, self.own_block, own.reshape(-1, 36))
+        blocks.index_add_(0, self.own_slot, own.reshape(-1, 36))
         # The pair products in chunks: formed at once they are the step's largest temporaries (288 bytes a pair).
         for lo in range(0, len(self.first), PAIR_CHUNK):
             first, second = self.first[lo : lo + PAIR_CHUNK], self.second[lo : lo + PAIR_CHUNK]
             coupling = WH[first] @ W[second].transpose(1, 2)
-            blocks.index_add_(0, self.pair_block[lo : lo + PAIR_CHUNK], coupling.reshape(-1, 36), alpha=-1)
-        S = blocks.reshape(n, n, 6, 6).permute(0, 2, 1, 3).reshape(size, size)
-        del blocks  # the dense system grows with the square of the cameras: one copy of it at a time
+            blocks.index_add_(0, self.pair_slot[lo : lo + PAIR_CHUNK], coupling.reshape(-1, 36), alpha=-1)
+        S = scipy.sparse.csc_matrix((blocks.numpy().ravel(), (self.rows, self.cols)), shape=(size, size))
+        S = S + 1e-9 * scipy.sparse.identity(size, format="csc")
         reduced = g_c - (WH @ g_p[point][:, :, None])[..., 0]
         g = (
             torch.zeros(n, 6, dtype=torch.float64)
             .index_add_(0, self.cameras[self.free], reduced[self.free])
             .reshape(-1)
         )
-        S.diagonal().add_(1e-9)
-        d_cam = -torch.linalg.solve(S, g)
+        d_cam = -torch.from_numpy(np.atleast_1d(scipy.sparse.linalg.spsolve(S, g.numpy())))
         per_observation = torch.zeros(len(point), 6, dtype=torch.float64)
         per_observation[self.free] = d_cam.reshape(-1, 6)[self.cameras[self.free]]
         coupled = torch.zeros(self.tracks.n_points, 3, dtype=torch.float64).index_add_(

@@ -62,19 +62,32 @@ def test_jacobians_match_finite_differences():
         np.testing.assert_allclose(Jp[:, :, i], numeric, rtol=1e-4, atol=1e-3)
 
 
-def test_reduced_step_matches_the_dense_damped_normal_equations():
-    c2w, X, tracks = _scene(5, 25, seed=1)
+@pytest.mark.parametrize("sequential", [False, True])
+def test_reduced_step_matches_the_dense_damped_normal_equations(sequential):
+    """The Schur-complement step against the full damped normal equations, solved densely. ``sequential``: each
+    point is seen by at most three neighbouring frames (as corner tracks are), so far cameras share no point and
+    the reduced system is sparse."""
+    n_frames = 8 if sequential else 5
+    c2w, X, tracks = _scene(n_frames, 60 if sequential else 25, seed=1)
+    if sequential:
+        near = np.abs(tracks.frame - tracks.point % n_frames) <= 1
+        keep = near & (np.bincount(tracks.point[near], minlength=tracks.n_points) >= 2)[tracks.point]
+        X = X[np.unique(tracks.point[keep])]  # subset renumbers the points it keeps, in order
+        tracks = tracks.subset(keep)
     rng = np.random.default_rng(2)
     X0 = X + rng.normal(0, 0.05, X.shape)
     w2c = invert_pose(c2w)
     P, r = reprojection(w2c, X0, tracks, K)
     Jc, Jp = _jacobians(w2c, P, tracks, K)
     weights = rng.uniform(0.3, 1.0, len(r))
-    slot = np.array([-1, -1, 0, 1, 2])  # two gauge frames
+    slot = np.r_[-1, -1, np.arange(n_frames - 2)]  # two gauge frames
     damping = 0.05
-    d_cam, d_point = _ReducedSystem(tracks, slot).solve(Jc, Jp, weights, r, damping)
+    system = _ReducedSystem(tracks, slot)
+    if sequential:
+        assert system.n_blocks < system.n**2  # cameras three apart are not coupled
+    d_cam, d_point = system.solve(Jc, Jp, weights, r, damping)
     # Dense reference: every residual row against every free parameter.
-    n_obs, n_cam = len(r), 3
+    n_obs, n_cam = len(r), n_frames - 2
     J = np.zeros((2 * n_obs, 6 * n_cam + 3 * tracks.n_points))
     for o in range(n_obs):
         s = slot[tracks.frame[o]]
