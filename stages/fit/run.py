@@ -581,4 +581,7 @@ def _incremental_test_psnr(
                 rgb = apply_affine(rgb, affine[k])
             rgb = np.clip(rgb, 0, 1)
             psnrs[k] = psnr_from_mse(float(((rgb - frames.read_float(k)) ** 2).mean()))
+            # Each view's chunks shade different numbers of samples and fragment the heap: untrimmed, the
+            # held-out views of a 1,000-frame fit took its resident memory from 650 MB to 1.24 GB.
+            trim_memory()
     return [psnrs[k] for k in sorted(psnrs)]
