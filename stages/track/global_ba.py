@@ -5,8 +5,8 @@ long sequence: every scale fit and window passes its error on. A point that stay
 ties all of them to one scale. This pass follows corners through the whole sequence (pyramidal Lucas-Kanade,
 forward-backward checked), triangulates each track with the tracker's poses, and refines every pose and point
 together: Levenberg-Marquardt on the Cauchy-robust reprojection error, with the points eliminated by a Schur
-complement and the reduced camera system solved densely. Every third frame is adjusted (every frame in fast
-turns), the first two of them held (the gauge: origin, orientation and scale); the frames between, and those
+complement and the reduced camera system solved as a sparse matrix (SuperLU). Every third frame is adjusted
+(every frame in fast turns), the first two of them held (the gauge: origin, orientation and scale); the frames between, and those
 with too few observations, move by a blend of the corrections of the adjusted frames on either side. Points
 come from the frames and the tracker's poses alone.
 """
