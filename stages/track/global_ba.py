@@ -6,9 +6,9 @@ ties all of them to one scale. This pass follows corners through the whole seque
 forward-backward checked), triangulates each track with the tracker's poses, and refines every pose and point
 together: Levenberg-Marquardt on the Cauchy-robust reprojection error, with the points eliminated by a Schur
 complement and the reduced camera system solved as a sparse matrix (SuperLU). Every third frame is adjusted
-(every frame in fast turns), the first two of them held (the gauge: origin, orientation and scale); the frames between, and those
-with too few observations, move by a blend of the corrections of the adjusted frames on either side. Points
-come from the frames and the tracker's poses alone.
+(every frame in fast turns), the first two of them held (the gauge: origin, orientation and scale); the frames
+between, and those with too few observations, move by a blend of the corrections of the adjusted frames on
+either side. Points come from the frames and the tracker's poses alone.
 """
 
 from __future__ import annotations
