@@ -633,11 +633,12 @@ class Tracker:
                 found = self._align(key, b, T0, lm)
                 if not (self._good(found) and found.inlier_ratio >= 0.5):
                     continue
+                T = _as_pose(found.T)
                 # A solve that slid far from the motion model has followed a cost with nothing to hold it (a
                 # blank wall fits any pose); a far pose needs the matches' evidence, the second start.
-                if T0 is from_model and self._jumped_from(_as_pose(found.T), T0, key.median_depth):
+                if T0 is from_model and self._jumped_from(T, T0, key.median_depth):
                     continue
-                return key, _as_pose(found.T)
+                return key, T
         return None
 
     def _jumped_from(self, T: np.ndarray, start: np.ndarray, median_depth: float) -> bool:
