@@ -73,6 +73,7 @@ def test_fused_kernel_without_coordinate_gradients_leaves_them_out():
 
 
 def test_a_field_gives_the_same_density_radiance_and_pose_gradient_with_either_kernel():
+    torch.manual_seed(0)  # the shader's layers and the directions draw from the global stream: fix it
     field = VMField(FieldConfig(density_rank=3, app_rank=4, hidden=16), 13, np.zeros(3), 1.0, torch.Generator())
     with torch.no_grad():
         field.density_planes.add_(1.0)  # densities well above softplus's floor, so gradients are not tiny
@@ -84,7 +85,7 @@ def test_a_field_gives_the_same_density_radiance_and_pose_gradient_with_either_k
         vm_kernel.use(kernel)
         coords = base + shift
         sigma, rgb = field.density(coords), field.radiance(coords, dirs)
-        loss = sigma.mean() + rgb.square().mean()
+        loss = sigma.sum() + rgb.square().sum()  # sums: a pose gradient far above the tolerance below
         grads = torch.autograd.grad(loss, [shift, field.density_planes, field.app_lines])
         results[kernel] = (sigma.detach(), rgb.detach(), grads)
     (s0, c0, g0), (s1, c1, g1) = results["torch"], results["fused"]
@@ -92,7 +93,7 @@ def test_a_field_gives_the_same_density_radiance_and_pose_gradient_with_either_k
     torch.testing.assert_close(c1, c0, atol=1e-5, rtol=1e-5)
     for got, want in zip(g1, g0):
         torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
-    assert g0[0].abs().max() > 1e-4  # the pose gradient is really exercised
+    assert g0[0].abs().max() > 1e-2  # the pose gradient is really exercised
 
 
 def _encoding_inputs(count: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
