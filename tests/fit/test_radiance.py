@@ -15,7 +15,7 @@ from stages.common.radiance.field import (
     vm_features_separate,
 )
 from stages.common.radiance.rays import camera_rays, stratified_samples, surface_samples, unit_box_exit
-from stages.common.radiance.volume import SamplingConfig, composite, render_image, render_rays
+from stages.common.radiance.volume import SamplingConfig, composite, render_image, render_rays, surface_depth
 
 
 def _field(resolution=9, seed=0):
@@ -89,6 +89,13 @@ def test_composite_gives_the_known_answer_on_a_hand_made_ray():
     assert torch.allclose(out["acc"], torch.tensor([0.5]), atol=1e-5)  # reached before the open-ended last sample
 
 
+def test_surface_depth_is_the_opacity_normalised_mean_and_far_where_empty():
+    t = torch.tensor([[1.0, 2.0, 3.0, 1000.0], [1.0, 2.0, 3.0, 1000.0]])
+    weights = torch.tensor([[0.0, 0.6, 0.0, 0.4], [0.0, 0.0, 0.0, 1.0]])
+    # composite's depth would be 0.6 * 2 + 0.4 * 1000: the unreached light counted at the far bound.
+    assert torch.allclose(surface_depth(weights, t), torch.tensor([2.0, 1000.0]))
+
+
 def test_rays_follow_opencv_axes_and_z_depth():
     K = torch.tensor([100.0, 100.0, 50.0, 40.0])
     c2w = torch.eye(4)[None].repeat(2, 1, 1)
@@ -114,6 +121,15 @@ def test_a_surface_placed_in_the_factors_renders_at_its_depth():
     # The slab is one voxel (0.125 field units) either side of z = 0.5; the ray stops in its front half.
     assert ((out["depth"] > 0.375) & (out["depth"] < 0.51)).all()
     assert (out["acc"] > 0.99).all()
+
+
+def test_a_camera_at_the_cube_s_face_samples_the_space_ahead_of_it():
+    # A field's last frames sit at its cube's face (the drift that closes it), so their rays leave the cube at
+    # once. Disparity spacing from there crowded 44 of 48 samples into the first quarter field unit, and a
+    # learnt surface further on went unseen.
+    o, d = torch.tensor([[0.0, 0.0, 1.0]]), torch.tensor([[0.0, 0.0, 1.0]])
+    t = render_rays(_field(), o, d, SamplingConfig(strat=48, surface=0, bf16=False))["t"][0]
+    assert int(((t > 0.25) & (t < 1.0)).sum()) >= 12
 
 
 def test_a_depth_only_render_gives_the_full_render_s_depth_and_opacity():

@@ -14,6 +14,11 @@ import torch
 from .field import VMField
 from .rays import camera_rays, pixel_grid, stratified_samples, surface_samples, unit_box_exit
 
+# The uniform stratified samples reach at least this far (field units) even when the ray leaves the cube sooner:
+# a camera at the cube's face (where a field closes, or beyond it) otherwise crowded its disparity-spaced samples
+# against the lens, and a field rendered its own last frames almost empty (opacity 0.004 instead of 0.98).
+MIN_UNIFORM_REACH = 0.5
+
 
 @dataclass
 class SamplingConfig:
@@ -64,6 +69,21 @@ def composite(
     }
 
 
+def surface_depth(weights: torch.Tensor, t: torch.Tensor, min_opacity: float = 1e-4) -> torch.Tensor:
+    """Expected z-depth of the surface a ray meets: the samples' depths ``t [B, S]`` averaged by their
+    compositing ``weights`` (the open-ended last sample left out) and normalised by the opacity, as nerfstudio's
+    expected depth; ``t``'s last depth where the ray meets nothing.
+
+    :func:`composite`'s ``depth`` instead lets unreached transmittance count at the far bound, which suits the
+    depth loss (it pulls a transparent ray towards opacity) but makes a depth map of a 98 %-opaque pixel
+    tens of radii too deep.
+    """
+    w = weights[:, :-1]
+    opacity = w.sum(-1)
+    depth = (w * t[:, :-1]).sum(-1) / opacity.clamp_min(min_opacity)
+    return torch.where(opacity > min_opacity, depth.clamp(t[:, 0], t[:, -1]), t[:, -1])
+
+
 def render_rays(
     field: VMField,
     origins: torch.Tensor,
@@ -90,7 +110,7 @@ def render_rays(
     d_f = dirs / field.radius
     near = torch.full_like(o_f[:, 0], spec.near * field.radius)
     far = spec.far * field.radius
-    mid = torch.maximum(unit_box_exit(o_f, d_f), near * 2)
+    mid = torch.maximum(unit_box_exit(o_f, d_f), torch.full_like(near, MIN_UNIFORM_REACH * field.radius))
     t = stratified_samples(near, mid, far, spec.strat, training)
     step_scale = d_f.norm(dim=-1)
     if spec.surface > 0:
@@ -168,14 +188,15 @@ def render_image(
     chunk: int = 4096,
     colour: bool = True,
 ) -> dict[str, torch.Tensor]:
-    """Render a whole ``height x width`` view of camera ``c2w [4, 4]``: ``rgb [H, W, 3]``, ``depth``, ``acc [H, W]``
-    (``colour=False``: depth and opacity only, ``rgb`` black)."""
+    """Render a whole ``height x width`` view of camera ``c2w [4, 4]``: ``rgb [H, W, 3]``, ``depth`` (the
+    :func:`surface_depth`), ``acc [H, W]`` (``colour=False``: depth and opacity only, ``rgb`` black)."""
     uv = pixel_grid(width, height, device=c2w.device)
     parts: dict[str, list[torch.Tensor]] = {"rgb": [], "depth": [], "acc": []}
     for start in range(0, len(uv), chunk):
         sub = uv[start : start + chunk]
         origins, dirs = camera_rays(intrinsics, c2w.expand(len(sub), 4, 4), sub)
         out = render_rays(field, origins, dirs, spec, colour=colour)
+        out["depth"] = surface_depth(out["weights"], out["t"])
         for name in parts:
             parts[name].append(out[name])
     return {name: torch.cat(values).reshape(height, width, -1).squeeze(-1) for name, values in parts.items()}
