@@ -15,8 +15,8 @@ from .field import VMField
 from .rays import camera_rays, pixel_grid, stratified_samples, surface_samples, unit_box_exit
 
 # The uniform stratified samples reach at least this far (field units) even when the ray leaves the cube sooner:
-# a camera at the cube's face (where a field closes, or beyond it) otherwise crowded its disparity-spaced samples
-# against the lens, and a field rendered its own last frames almost empty (opacity 0.004 instead of 0.98).
+# a camera at the cube's face (where a field closes, or beyond it) otherwise crowds its disparity-spaced samples
+# against the lens, and the field renders its own last frames almost empty (docs/fit.md).
 MIN_UNIFORM_REACH = 0.5
 
 
