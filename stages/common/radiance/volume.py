@@ -110,7 +110,7 @@ def render_rays(
     d_f = dirs / field.radius
     near = torch.full_like(o_f[:, 0], spec.near * field.radius)
     far = spec.far * field.radius
-    mid = torch.maximum(unit_box_exit(o_f, d_f), torch.full_like(near, MIN_UNIFORM_REACH * field.radius))
+    mid = unit_box_exit(o_f, d_f).clamp_min(MIN_UNIFORM_REACH * field.radius)
     t = stratified_samples(near, mid, far, spec.strat, training)
     step_scale = d_f.norm(dim=-1)
     if spec.surface > 0:
