@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from ..common import progress
 from ..common.artifacts import (
     LOST,
     TRACKED,
+    FrameReader,
     InputRef,
     create_artifact,
     open_artifact,
@@ -84,6 +86,26 @@ class FitConfig:
     preset: str = "default"
 
 
+class PriorFrames:
+    """A depth artifact's ``[N, H, W]`` dataset read a frame at a time, resized to the fit's ``width x height``:
+    a long sequence's prior is never held whole (the incremental fit holds a window of it)."""
+
+    def __init__(self, reader: FrameReader, width: int, height: int) -> None:
+        self._reader, self._size = reader, (width, height)
+
+    def __len__(self) -> int:
+        return len(self._reader)
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        """Frame ``k`` as float32 ``[H, W]``."""
+        if not 0 <= k < len(self):
+            raise IndexError(k)
+        frame = self._reader[k]
+        if frame.shape[::-1] != self._size:
+            frame = cv2.resize(frame, self._size, interpolation=cv2.INTER_AREA)
+        return frame
+
+
 @dataclass
 class Inputs:
     """What a fit reads, resolved and checked."""
@@ -92,8 +114,8 @@ class Inputs:
     c2w: np.ndarray
     intrinsics: Intrinsics
     pose_source: str
-    prior: np.ndarray | None  # [N, H, W] inverse depth at the fit's resolution
-    confidence: np.ndarray | None
+    prior: PriorFrames | None  # inverse depth at the fit's resolution, by frame
+    confidence: PriorFrames | None
     prior_model: str
     refs: list[InputRef]
 
@@ -137,9 +159,16 @@ def _run(
     track: Path | None,
     resume: bool,
 ) -> Path:
-    if track is not None:
-        return _run_incremental(config, Path(frames_path), Path(out), Path(track), depth, resume)
-    device, frames, inputs, test, rng = _prepare(config, Path(frames_path), poses, depth)
+    with ExitStack() as open_inputs:
+        if track is not None:
+            return _run_incremental(config, Path(frames_path), Path(out), Path(track), depth, resume, open_inputs)
+        return _run_fixed(config, Path(frames_path), out, poses, depth, open_inputs)
+
+
+def _run_fixed(
+    config: FitConfig, frames_path: Path, out: Path, poses: Path | str, depth: Path | None, open_inputs: ExitStack
+) -> Path:
+    device, frames, inputs, test, rng = _prepare(config, frames_path, poses, depth, open_inputs)
     start = time.perf_counter()
 
     store = FrameStore(frames.width, frames.height, device)
@@ -238,11 +267,16 @@ def _check(config: FitConfig) -> None:
 
 
 def _read_inputs(
-    frames: FrameSet, frames_path: Path, poses: Path | str, depth: Path | None, refine: bool = False
+    frames: FrameSet,
+    frames_path: Path,
+    poses: Path | str,
+    depth: Path | None,
+    open_inputs: ExitStack,
+    refine: bool = False,
 ) -> Inputs:
-    """The poses (and intrinsics) the fit starts from, and the depth prior. With ``refine`` (the incremental
-    fit, which refines poses), frames an FBA track lost start from the track's motion-model guess; fixed poses
-    must all be measured."""
+    """The poses (and intrinsics) the fit starts from, and the depth prior (its artifact left open on
+    ``open_inputs``, read as frames are needed). With ``refine`` (the incremental fit, which refines poses),
+    frames an FBA track lost start from the track's motion-model guess; fixed poses must all be measured."""
     refs: list[InputRef] = []
     K = frames.intrinsics
     if str(poses) == "gt":
@@ -286,18 +320,11 @@ def _read_inputs(
     prior = confidence = None
     model = ""
     if depth is not None:
-        with open_artifact(depth, "depth", frames=frames) as (f, _):
-            prior = read_array(f, "depth/inv_depth").astype(np.float32)
-            confidence = read_array(f, "depth/confidence").astype(np.float32)
-            model = str(f["depth"].attrs.get("model", ""))
+        f, _ = open_inputs.enter_context(open_artifact(depth, "depth", frames=frames))
+        prior = PriorFrames(FrameReader(f, "depth/inv_depth"), frames.width, frames.height)
+        confidence = PriorFrames(FrameReader(f, "depth/confidence"), frames.width, frames.height)
+        model = str(f["depth"].attrs.get("model", ""))
         refs.append(InputRef.of(depth))
-        if prior.shape[1:] != (frames.height, frames.width):
-            prior = np.stack(
-                [cv2.resize(p, (frames.width, frames.height), interpolation=cv2.INTER_AREA) for p in prior]
-            )
-            confidence = np.stack(
-                [cv2.resize(c, (frames.width, frames.height), interpolation=cv2.INTER_AREA) for c in confidence]
-            )
     return Inputs(frames, c2w, K, source, prior, confidence, model, refs)
 
 
@@ -312,9 +339,7 @@ def _field_frame(
     if inputs.prior is not None:
         n = len(inputs.frames)
         images = {i: inputs.frames.read(i) for i in range(n)}
-        scales = prior_scales(
-            images, inputs.c2w, dict(enumerate(inputs.prior)), dict(enumerate(inputs.confidence)), inputs.intrinsics
-        )
+        scales = prior_scales(images, inputs.c2w, inputs.prior, inputs.confidence, inputs.intrinsics)
         if scales:
             fallback = float(np.median(list(scales.values())))
             for i in range(n):
@@ -366,7 +391,12 @@ def _read_track(
 
 
 def _prepare(
-    config: FitConfig, frames_path: Path, poses: Path | str, depth: Path | None, refine: bool = False
+    config: FitConfig,
+    frames_path: Path,
+    poses: Path | str,
+    depth: Path | None,
+    open_inputs: ExitStack,
+    refine: bool = False,
 ) -> tuple[str, FrameSet, Inputs, np.ndarray, np.random.Generator]:
     """What both fits start with: the checked config, the device, frames and inputs, the held-out split, a seeded
     generator (``poses`` is the fixed poses, or the track whose poses start the incremental fit, ``refine``)."""
@@ -374,7 +404,7 @@ def _prepare(
     device = resolve_device(config.device)
     vm_kernel.use(config.kernel)
     frames = config.frames.load(frames_path)
-    inputs = _read_inputs(frames, frames_path, poses, depth, refine)
+    inputs = _read_inputs(frames, frames_path, poses, depth, open_inputs, refine)
     test = test_split(len(frames), config.holdout)
     if test.all():
         raise DpsrInputError(f"--holdout {config.holdout} leaves no training frame among {len(frames)}")
@@ -387,9 +417,17 @@ def _alignment(inputs: Inputs) -> DepthAlignment:
 
 
 def _run_incremental(
-    config: FitConfig, frames_path: Path, out: Path, track: Path, depth: Path | None, resume: bool
+    config: FitConfig,
+    frames_path: Path,
+    out: Path,
+    track: Path,
+    depth: Path | None,
+    resume: bool,
+    open_inputs: ExitStack,
 ) -> Path:
-    device, frames, inputs, test, _ = _prepare(config, frames_path, track, depth, config.incremental.refine_poses)
+    device, frames, inputs, test, _ = _prepare(
+        config, frames_path, track, depth, open_inputs, config.incremental.refine_poses
+    )
     relative, state, depth_scale, method = _read_track(frames, track, inputs.c2w)
     track_c2w, K = inputs.c2w, inputs.intrinsics
     n = len(frames)
@@ -495,14 +533,12 @@ def _seed_alignment(
             alignment.set(k, float(depth_scale[k, 0]), float(depth_scale[k, 1]))
     else:
         images = {i: inputs.frames.read(i) for i in range(n)}
-        scales = prior_scales(
-            images, track_c2w, dict(enumerate(inputs.prior)), dict(enumerate(inputs.confidence)), inputs.intrinsics
-        )
+        scales = prior_scales(images, track_c2w, inputs.prior, inputs.confidence, inputs.intrinsics)
         fallback = float(np.median(list(scales.values()))) if scales else 1.0
         for k in range(n):
             alignment.set(k, 1.0 / scales.get(k, fallback))
     ab = alignment.scale_shift
-    inv = ab[:, 0] * np.median(inputs.prior.reshape(n, -1), axis=1) + ab[:, 1]
+    inv = ab[:, 0] * np.array([np.median(inputs.prior[k]) for k in range(n)]) + ab[:, 1]
     return float(np.median(1.0 / np.maximum(inv, 1e-9)))
 
 

@@ -9,6 +9,8 @@ rendered depth) and sizes the fields.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+
 import numpy as np
 
 from ..common.camera import project
@@ -22,8 +24,8 @@ MIN_PARALLAX_PX = 1.0
 def prior_scales(
     images: dict[int, np.ndarray],
     c2w: np.ndarray,
-    prior_inv: dict[int, np.ndarray],
-    confidence: dict[int, np.ndarray],
+    prior_inv: Mapping[int, np.ndarray] | Sequence[np.ndarray],
+    confidence: Mapping[int, np.ndarray] | Sequence[np.ndarray],
     K: Intrinsics,
     max_offset: int = 4,
 ) -> dict[int, float]:

@@ -61,7 +61,7 @@ class RenderConfig:
 
     frames: str = "test"
     size: tuple[int, int] | None = None
-    chunk: int = 4096
+    chunk: int = 2048
     device: str = "auto"
     kernel: str = "auto"
     fps: float = 10.0
@@ -143,7 +143,7 @@ def render_view(
     width: int,
     height: int,
     frame: int | None = None,
-    chunk: int = 4096,
+    chunk: int = 2048,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Camera ``c2w`` (fit frame ``frame``, or any pose) seen through its nearest fields, blended: colour
     ``[H, W, 3]`` in [0, 1] (a fit frame through its colour transform), depth and opacity ``[H, W]``."""

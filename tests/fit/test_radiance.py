@@ -166,6 +166,18 @@ def test_upsampling_keeps_the_field_and_occupancy_skips_empty_space():
     assert field.occupied(pts).tolist() == [True, False, False]
 
 
+def test_occupancy_does_not_depend_on_the_slabs_it_is_computed_in():
+    field = _field(resolution=17)
+    with torch.no_grad():
+        generator = torch.Generator().manual_seed(3)
+        field.density_planes.normal_(0, 2, generator=generator)
+        field.density_lines.normal_(0, 2, generator=generator)
+    whole = field.update_occupancy(cells=24, threshold=0.9, min_share=0.0, chunk=24**3)
+    mask = field.occupancy.clone()
+    sliced = field.update_occupancy(cells=24, threshold=0.9, min_share=0.0, chunk=1)  # one z slice at a time
+    assert 0.05 < whole < 0.95 and sliced == whole and torch.equal(field.occupancy, mask)
+
+
 def test_field_round_trips_through_hdf5(tmp_path):
     field = _field()
     field.update_occupancy(cells=8, min_share=0.0)

@@ -285,7 +285,7 @@ class VMField(nn.Module):
 
     @torch.no_grad()
     def update_occupancy(
-        self, cells: int = 128, threshold: float = 1e-4, min_share: float = 2e-3, chunk: int = 1 << 18
+        self, cells: int = 128, threshold: float = 1e-4, min_share: float = 2e-3, chunk: int = 1 << 16
     ) -> float:
         """Mark cells whose density could matter; later queries skip the rest. Returns the occupied share.
 
@@ -293,16 +293,25 @@ class VMField(nn.Module):
         cell's side in field units (contraction stretches outer cells by ``1 / (2 - |x|)^2``), dilated by one
         cell so that surfaces between centres survive. A mask keeping less than ``min_share`` of the cube
         means the density has not formed yet; it is not applied (pruning then would empty the field for good).
+        The cube is visited a slab of z at a time (about ``chunk`` cells): its density's temporaries are what
+        set a fit's peak memory.
         """
-        ax = (torch.arange(cells, device=self.centre.device, dtype=torch.float32) + 0.5) / cells * 2 - 1
-        zz, yy, xx = torch.meshgrid(ax, ax, ax, indexing="ij")
-        coords = torch.stack([xx, yy, zz], -1).reshape(-1, 3)
-        sigma = torch.cat([self.density(coords[i : i + chunk]) for i in range(0, len(coords), chunk)])
-        radius = (2 * coords).abs().amax(-1)
-        stretch = torch.where(radius > 1, 1 / (2 - radius).clamp_min(1e-2).square(), torch.ones_like(radius))
-        alpha = 1 - torch.exp(-sigma * (4.0 / cells) * stretch)
-        keep = (alpha > threshold).float().reshape(1, 1, cells, cells, cells)
-        occupancy = F.max_pool3d(keep, 3, stride=1, padding=1)[0, 0] > 0
+        device = self.centre.device
+        ax = (torch.arange(cells, device=device, dtype=torch.float32) + 0.5) / cells * 2 - 1
+        yy, xx = torch.meshgrid(ax, ax, indexing="ij")
+        keep = torch.empty(cells, cells, cells, device=device)
+        slab = max(1, chunk // (cells * cells))
+        for z0 in range(0, cells, slab):
+            zs = ax[z0 : z0 + slab]
+            shape = (len(zs), cells, cells)
+            coords = torch.stack([xx.expand(shape), yy.expand(shape), zs[:, None, None].expand(shape)], -1)
+            coords = coords.reshape(-1, 3)
+            sigma = self.density(coords)
+            radius = (2 * coords).abs().amax(-1)
+            stretch = torch.where(radius > 1, 1 / (2 - radius).clamp_min(1e-2).square(), torch.ones_like(radius))
+            alpha = 1 - torch.exp(-sigma * (4.0 / cells) * stretch)
+            keep[z0 : z0 + slab] = (alpha > threshold).reshape(shape)
+        occupancy = F.max_pool3d(keep[None, None], 3, stride=1, padding=1)[0, 0] > 0
         share = float(occupancy.float().mean())
         if share >= min_share:
             self.occupancy = occupancy

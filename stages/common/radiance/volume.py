@@ -185,7 +185,7 @@ def render_image(
     width: int,
     height: int,
     spec: SamplingConfig,
-    chunk: int = 4096,
+    chunk: int = 2048,
     colour: bool = True,
 ) -> dict[str, torch.Tensor]:
     """Render a whole ``height x width`` view of camera ``c2w [4, 4]``: ``rgb [H, W, 3]``, ``depth`` (the
