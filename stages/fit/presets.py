@@ -16,12 +16,12 @@ from .run import FitConfig
 
 PRESETS: dict[str, dict[str, dict[str, object]]] = {
     "fast": {
-        "train": {"iters": 300, "rays": 1024, "final_res": 96},
+        "train": {"iters": 300, "rays": 512, "final_res": 96},
         "sampling": {"strat": 32, "surface": 8},
         "incremental": {
-            "init_iters": 40,
-            "iters_per_frame": 8,
-            "refine_iters": 40,
+            "init_iters": 60,
+            "iters_per_frame": 12,
+            "refine_iters": 60,
             "test_pose_iters": 15,
             "flow_pixels": 256,
             "fba_points": 32,
