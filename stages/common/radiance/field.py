@@ -293,8 +293,8 @@ class VMField(nn.Module):
         cell's side in field units (contraction stretches outer cells by ``1 / (2 - |x|)^2``), dilated by one
         cell so that surfaces between centres survive. A mask keeping less than ``min_share`` of the cube
         means the density has not formed yet; it is not applied (pruning then would empty the field for good).
-        The cube is visited a slab of z at a time (about ``chunk`` cells): its density's temporaries are what
-        set a fit's peak memory.
+        The cube is visited a slab of z at a time (about ``chunk`` cells), so that the density's temporaries stay
+        small: done whole, they set a long fit's peak memory (benchmarks/results/scale.md).
         """
         device = self.centre.device
         ax = (torch.arange(cells, device=device, dtype=torch.float32) + 0.5) / cells * 2 - 1
