@@ -34,7 +34,7 @@ from ..common.geometry import Intrinsics, orthonormalize
 from ..common.radiance import vm_kernel
 from ..common.radiance.appearance import apply_affine
 from ..common.radiance.field import VMField
-from ..common.radiance.volume import SamplingConfig, render_image
+from ..common.radiance.volume import RENDER_CHUNK, SamplingConfig, render_image
 
 log = logging.getLogger("dpsr")
 
@@ -61,7 +61,7 @@ class RenderConfig:
 
     frames: str = "test"
     size: tuple[int, int] | None = None
-    chunk: int = 2048
+    chunk: int = RENDER_CHUNK
     device: str = "auto"
     kernel: str = "auto"
     fps: float = 10.0
@@ -143,7 +143,7 @@ def render_view(
     width: int,
     height: int,
     frame: int | None = None,
-    chunk: int = 2048,
+    chunk: int = RENDER_CHUNK,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Camera ``c2w`` (fit frame ``frame``, or any pose) seen through its nearest fields, blended: colour
     ``[H, W, 3]`` in [0, 1] (a fit frame through its colour transform), depth and opacity ``[H, W]``."""

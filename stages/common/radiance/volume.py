@@ -18,6 +18,8 @@ from .rays import camera_rays, pixel_grid, stratified_samples, surface_samples, 
 # a camera at the cube's face (where a field closes, or beyond it) otherwise crowds its disparity-spaced samples
 # against the lens, and the field renders its own last frames almost empty (docs/fit.md).
 MIN_UNIFORM_REACH = 0.5
+# Rays a whole-image render shades at once: larger chunks raise peak memory, not speed (benchmarks/results/scale.md).
+RENDER_CHUNK = 2048
 
 
 @dataclass
@@ -185,7 +187,7 @@ def render_image(
     width: int,
     height: int,
     spec: SamplingConfig,
-    chunk: int = 2048,
+    chunk: int = RENDER_CHUNK,
     colour: bool = True,
 ) -> dict[str, torch.Tensor]:
     """Render a whole ``height x width`` view of camera ``c2w [4, 4]``: ``rgb [H, W, 3]``, ``depth`` (the
