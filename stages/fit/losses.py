@@ -19,31 +19,45 @@ def photometric_loss(rendered: torch.Tensor, target: torch.Tensor) -> torch.Tens
     return (rendered - target).square().mean()
 
 
+def _masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    return (values * mask).sum(-1, keepdim=True) / mask.sum(-1, keepdim=True).clamp_min(1)
+
+
 def _normalise(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """``(D - t(D)) / s(D)`` per row, with ``t`` the masked mean and ``s`` the masked mean absolute deviation."""
-    count = mask.sum(-1, keepdim=True).clamp_min(1)
-    mean = (values * mask).sum(-1, keepdim=True) / count
-    spread = ((values - mean).abs() * mask).sum(-1, keepdim=True) / count
-    return (values - mean) / spread.clamp_min(1e-6)
+    centred = values - _masked_mean(values, mask)
+    return centred / _masked_mean(centred.abs(), mask).clamp_min(1e-6)
 
 
 def normalised_depth_loss(
-    rendered_inv: torch.Tensor, prior_inv: torch.Tensor, mask: torch.Tensor, min_rays: int = 8
+    rendered_inv: torch.Tensor, prior_inv: torch.Tensor, mask: torch.Tensor, shift: bool = True, min_rays: int = 8
 ) -> torch.Tensor:
-    """``L_d = |D_hat* - D*|``: inverse depths normalised by mean and mean absolute deviation, per frame.
+    """``L_d = |D_hat* - D*|``: inverse depths normalised per frame.
+
+    With ``shift`` (the paper's form, for affine-invariant network priors) each side is normalised by its mean
+    and mean absolute deviation, which leaves the field's inverse depth free to take any per-frame shift. A
+    prior known up to scale only (the geometric prior) must not grant that freedom: a shift bends far depths
+    most, and on a 150-frame corridor the fields took one (docs/fit.md). Without ``shift`` each side is divided
+    by its mean and the difference by the prior's relative spread, so the loss keeps the paper's units.
 
     Args:
         rendered_inv, prior_inv: ``[F, R]`` inverse depths of ``R`` rays from each of ``F`` frames. Each row is
-            normalised on its own, which makes the loss blind to the prior's unknown per-frame scale and shift.
+            normalised on its own, which makes the loss blind to the prior's unknown per-frame scale (and shift).
         mask: ``[F, R]`` rays where the prior is confident; rows with fewer than ``min_rays`` are left out.
+        shift: whether the prior's inverse depth has an unknown shift as well as an unknown scale.
     """
     mask = mask.float()
     rows = mask.sum(-1) >= min_rays
     if not rows.any():
         return rendered_inv.sum() * 0.0
     r, p, m = rendered_inv[rows], prior_inv[rows], mask[rows]
-    diff = (_normalise(r, m) - _normalise(p, m)).abs() * m
-    return diff.sum() / m.sum()
+    if shift:
+        diff = _normalise(r, m) - _normalise(p, m)
+    else:
+        r_rel = r / _masked_mean(r, m).clamp_min(1e-9)
+        p_rel = p / _masked_mean(p, m).clamp_min(1e-9)
+        diff = (r_rel - p_rel) / _masked_mean((p_rel - 1).abs(), m).clamp_min(1e-6)
+    return (diff.abs() * m).sum() / m.sum()
 
 
 def induced_flow_loss(

@@ -412,7 +412,8 @@ def _prepare(
 
 
 def _alignment(inputs: Inputs) -> DepthAlignment:
-    # Network priors are affine-invariant (unknown shift); the geometric prior's inverse depth is not.
+    # Network priors are affine-invariant (unknown shift); the geometric prior's inverse depth is not. The
+    # alignment and L_d (through the trainer) grant a frame's prior a shift only where it has one.
     return DepthAlignment(len(inputs.frames), shift=inputs.prior_model != "geometric")
 
 

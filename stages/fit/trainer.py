@@ -42,7 +42,6 @@ class FieldTrainingConfig:
         align_every: steps between refits of the per-frame prior alignment.
         align_start: fraction of ``iters`` before which the alignment is not refitted (the field's depth is
             not yet worth fitting to; frames keep the alignment they started with).
-        align_shift: fit a shift as well as a scale of the prior's inverse depth (affine-invariant priors).
     """
 
     iters: int = 1000
@@ -62,7 +61,6 @@ class FieldTrainingConfig:
     prior_confidence: float = 0.3
     align_every: int = 100
     align_start: float = 0.3
-    align_shift: bool = False
 
 
 class FrameStore:
@@ -343,7 +341,9 @@ class FieldTrainer:
             shape = tuple(batch["shape"].tolist())
             confident = (batch["confidence"] >= spec.prior_confidence).reshape(shape)
             if spec.depth_weight > 0:
-                depth = normalised_depth_loss(rendered_inv.reshape(shape), batch["prior"].reshape(shape), confident)
+                depth = normalised_depth_loss(
+                    rendered_inv.reshape(shape), batch["prior"].reshape(shape), confident, shift=self.alignment.shift
+                )
                 loss = loss + spec.depth_weight * depth
                 losses["depth"] = float(depth.detach())
             settled = (out["acc"] > 0.9) & confident.reshape(-1)

@@ -15,7 +15,7 @@ from stages.common.radiance.field import FieldConfig
 from stages.common.radiance.volume import SamplingConfig
 from stages.fit import incremental as incremental_module
 from stages.fit.incremental import IncrementalConfig, IncrementalFit, LoopInputs
-from stages.fit.losses import fba_consistency_loss, induced_flow_loss
+from stages.fit.losses import fba_consistency_loss, induced_flow_loss, normalised_depth_loss
 from stages.fit.run import FitConfig
 from stages.fit.trainer import DepthAlignment, FieldTrainingConfig
 from stages.synth.run import SynthConfig
@@ -125,6 +125,27 @@ def test_flow_loss_is_zero_for_true_depth_and_pose_and_grows_with_pose_error():
         wrong = torch.from_numpy(se3_exp(np.array([error, 0, 0, 0, error, 0]))).float() @ a_to_b
         losses.append(float(induced_flow_loss(K, uv, depth, wrong.expand(400, 4, 4), flow, valid, 64.0)))
     assert losses[0] > 1e-4 and losses == sorted(losses)
+
+
+def test_depth_loss_forgives_the_prior_what_it_does_not_know_and_nothing_more():
+    gen = torch.Generator().manual_seed(0)
+    prior = 0.2 + torch.rand(3, 64, generator=gen)
+    mask = torch.rand(3, 64, generator=gen) > 0.2
+    scale = torch.tensor([[0.5], [2.0], [7.0]])
+    for shift in (False, True):  # an unknown scale is free either way
+        assert float(normalised_depth_loss(prior * scale, prior, mask, shift=shift)) < 1e-5
+    shifted = prior * scale + 0.3
+    assert float(normalised_depth_loss(shifted, prior, mask, shift=True)) < 1e-5
+    # A prior known up to scale only (the geometric prior) holds the field to its shift.
+    assert float(normalised_depth_loss(shifted, prior, mask, shift=False)) > 0.1
+    # Both forms measure a change of shape in the same units: the deviation over the prior's spread.
+    bent = prior * scale * (1 + 0.2 * torch.linspace(-1, 1, 64))
+    ratio = normalised_depth_loss(bent, prior, mask, shift=False) / normalised_depth_loss(bent, prior, mask)
+    assert 0.5 < float(ratio) < 2.0
+    # Rows with too few confident rays are left out rather than normalised on noise.
+    few = torch.zeros(3, 64, dtype=torch.bool)
+    few[:, :4] = True
+    assert float(normalised_depth_loss(shifted, prior, few, shift=False)) == 0.0
 
 
 def test_fba_consistency_is_zero_for_agreeing_poses_and_grows_apart():
