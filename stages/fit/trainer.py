@@ -140,7 +140,8 @@ class DepthAlignment:
     """Per-frame affine alignment of the prior's inverse depth to the field's: ``inv = a * prior + b``.
 
     Fitted by Huber-weighted least squares on rays whose rendered depth is settled (high accumulation) and
-    whose prior is confident, from the batches the training already renders.
+    whose prior is confident, from the batches the training already renders. ``shift`` says whether the prior
+    has an unknown shift (network priors); without one ``b`` stays 0, and L_d forgives the prior a scale only.
     """
 
     def __init__(self, n_frames: int, shift: bool, min_rays: int = 64) -> None:
