@@ -37,6 +37,9 @@ class FieldTrainingConfig:
         upsample_at: fractions of ``iters`` at which the factors are upsampled (log-spaced voxel counts).
         occupancy_at: fractions of ``iters`` at which the occupancy mask is recomputed.
         photometric_weight, depth_weight: lambda_1 and lambda_2 of the paper.
+        depth_decay: L_d's weight falls exponentially to this fraction of ``depth_weight`` over ``iters``, as the
+            learning rates do (LocalRF weighs its regularisers so): the prior shapes a young field, the images
+            finish it.
         tv_weight, l1_weight: total-variation and L1 regularisers of the density factors.
         prior_confidence: prior pixels below this confidence neither guide samples nor enter L_d.
         align_every: steps between refits of the per-frame prior alignment.
@@ -56,6 +59,7 @@ class FieldTrainingConfig:
     occupancy_at: tuple[float, ...] = (0.15, 0.3, 0.5)
     photometric_weight: float = 0.25
     depth_weight: float = 0.1
+    depth_decay: float = 0.1
     tv_weight: float = 0.05
     l1_weight: float = 1e-4
     prior_confidence: float = 0.3
@@ -329,7 +333,8 @@ class FieldTrainer:
         spec = self.spec
         self.step_count += 1
         self._schedule()
-        scale = spec.lr_decay ** min(self.step_count / max(spec.iters, 1), 1.0)
+        progress = min(self.step_count / max(spec.iters, 1), 1.0)
+        scale = spec.lr_decay**progress
         for group in self.optimizer.param_groups:
             group["lr"] = group["base"] * scale
         batch = self.sample_batch(frames, list(recent))
@@ -345,7 +350,7 @@ class FieldTrainer:
                 depth = normalised_depth_loss(
                     rendered_inv.reshape(shape), batch["prior"].reshape(shape), confident, shift=self.alignment.shift
                 )
-                loss = loss + spec.depth_weight * depth
+                loss = loss + spec.depth_weight * spec.depth_decay**progress * depth
                 losses["depth"] = float(depth.detach())
             settled = (out["acc"] > 0.9) & confident.reshape(-1)
             self.alignment.observe(
