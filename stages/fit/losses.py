@@ -36,9 +36,9 @@ def normalised_depth_loss(
 
     With ``shift`` (the paper's form, for affine-invariant network priors) each side is normalised by its mean
     and mean absolute deviation, which leaves the field's inverse depth free to take any per-frame shift. A
-    prior known up to scale only (the geometric prior) must not grant that freedom: a shift bends far depths
-    most, and on a 150-frame corridor the fields took one (docs/fit.md). Without ``shift`` each side is divided
-    by its mean and the difference by the prior's relative spread, so the loss keeps the paper's units.
+    prior known up to scale only (the geometric prior) must not grant that freedom, because a shift bends far
+    depths most (docs/fit.md). Without ``shift`` each side is divided by its mean and the difference by the
+    prior's relative spread, so the loss keeps the paper's units.
 
     Args:
         rendered_inv, prior_inv: ``[F, R]`` inverse depths of ``R`` rays from each of ``F`` frames. Each row is
