@@ -65,3 +65,25 @@ def projection_jacobian(points: Any, K: Any) -> Any:
     zero = 0 * z  # z is positive and finite here
     rows = [_stack([fx / z, zero, -fx * x / z**2], points), _stack([zero, fy / z, -fy * y / z**2], points)]
     return _stack(rows, points, -2)
+
+
+def twist_jacobian(points: Any) -> Any:
+    """``d(exp(delta) P) / d delta = [I | -[P]x]`` ``[..., 3, 6]`` of points, for a left twist ``(rho, omega)``."""
+    x, y, z = points[..., 0], points[..., 1], points[..., 2]
+    zero, one = 0 * z, 0 * z + 1
+    rows = [[one, zero, zero, zero, z, -y], [zero, one, zero, -z, zero, x], [zero, zero, one, y, -x, zero]]
+    return _stack([_stack(row, points) for row in rows], points, -2)
+
+
+def pose_jacobian(points: Any, K: Any) -> Any:
+    """``d uv / d delta`` ``[..., 2, 6]`` of camera-frame points for a left twist of their camera:
+    ``projection_jacobian @ twist_jacobian``, multiplied out (it is the inner loop of every tracker)."""
+    fx, fy, _, _ = _focal_and_centre(K)
+    z = _at_least(points[..., 2], MIN_DEPTH)
+    a, b, inverse_z = points[..., 0] / z, points[..., 1] / z, 1 / z
+    zero, ab = 0 * z, a * b
+    rows = [
+        _stack([fx * inverse_z, zero, -fx * a * inverse_z, -fx * ab, fx * (1 + a * a), -fx * b], points),
+        _stack([zero, fy * inverse_z, -fy * b * inverse_z, -fy * (1 + b * b), fy * ab, fy * a], points),
+    ]
+    return _stack(rows, points, -2)

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ..common.camera import project
+from ..common.camera import pose_jacobian, project
 from ..common.lie_torch import se3_exp
 from .features import Level
 
@@ -116,22 +116,6 @@ def feature_gradients(uv: torch.Tensor, level: Prepared, size: tuple[int, int]) 
     sampled = sample(level.gradients, uv, width, height)
     # Feature gradients are per level pixel; one full-resolution pixel is w_l / width level pixels.
     return torch.stack([sampled[:, :d] * (w_l / width), sampled[:, d:] * (h_l / height)], -1)
-
-
-def pose_jacobian(points: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
-    """``du/d delta [N, 2, 6]`` of camera points ``P`` for a left twist ``delta = (rho, omega)``: the projection
-    Jacobian times ``d(exp(delta) P)/d delta = [I | -[P]x]``, multiplied out."""
-    z = points[:, 2].clamp_min(1e-6)
-    a, b, inverse_z = points[:, 0] / z, points[:, 1] / z, 1 / z
-    fx, fy = K[0], K[1]
-    zero, ab = torch.zeros_like(z), a * b
-    return torch.stack(
-        [
-            torch.stack([fx * inverse_z, zero, -fx * a * inverse_z, -fx * ab, fx * (1 + a * a), -fx * b], -1),
-            torch.stack([zero, fy * inverse_z, -fy * b * inverse_z, -fy * (1 + b * b), fy * ab, fy * a], -1),
-        ],
-        -2,
-    )
 
 
 def normal_equations(

@@ -23,7 +23,7 @@ import scipy.sparse.linalg
 import torch
 
 from ..common import progress
-from ..common.camera import backproject, project, projection_jacobian
+from ..common.camera import backproject, pose_jacobian, project, projection_jacobian
 from ..common.frames import FrameSet
 from ..common.geometry import Intrinsics, blend_poses, invert_pose, orthonormalize, se3_exp, so3_log
 
@@ -241,14 +241,7 @@ def usable_tracks(
 def _jacobians(w2c: np.ndarray, P: np.ndarray, tracks: PointTracks, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Residual Jacobians ``[n, 2, 6]`` for a left twist ``(rho, omega)`` of the observing camera's w2c, and
     ``[n, 2, 3]`` for the world point."""
-    x, y, z = P[:, 0], P[:, 1], P[:, 2]
-    d_proj = projection_jacobian(P, K)
-    d_point = np.zeros((len(z), 3, 6))
-    d_point[:, :, :3] = np.eye(3)
-    d_point[:, 0, 4], d_point[:, 0, 5] = z, -y  # d(omega x P) / d omega = -[P]x
-    d_point[:, 1, 3], d_point[:, 1, 5] = -z, x
-    d_point[:, 2, 3], d_point[:, 2, 4] = y, -x
-    return d_proj @ d_point, d_proj @ w2c[tracks.frame, :3, :3]
+    return pose_jacobian(P, K), projection_jacobian(P, K) @ w2c[tracks.frame, :3, :3]
 
 
 class _ReducedSystem:

@@ -33,10 +33,10 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from ..common.camera import project, projection_jacobian
+from ..common.camera import pose_jacobian, project, projection_jacobian, twist_jacobian
 from ..common.geometry import invert_pose, motion, orthonormalize
-from ..common.lie_torch import hat, se3_exp
-from .fba import Prepared, feature_gradients, in_view, normal_equations, pose_jacobian, sample
+from ..common.lie_torch import se3_exp
+from .fba import Prepared, feature_gradients, in_view, normal_equations, sample
 
 
 @dataclass
@@ -117,8 +117,7 @@ class _Observation:
     @cached_property
     def factors(self) -> _Factors:
         J_proj_R = projection_jacobian(self.P_t, self.K) @ self.R
-        eye = torch.eye(3, dtype=self.P_t.dtype).expand(len(self.P_t), 3, 3)
-        X_h = -J_proj_R @ torch.cat([eye, -hat(self.P_h)], -1)
+        X_h = -J_proj_R @ twist_jacobian(self.P_h)
         X_eta = -(J_proj_R @ self.P_h[:, :, None])[..., 0]
         return _Factors(feature_gradients(self.uv, self.maps, self.size), X_h, pose_jacobian(self.P_t, self.K), X_eta)
 

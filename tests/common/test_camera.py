@@ -3,8 +3,8 @@
 import numpy as np
 import torch
 
-from stages.common.camera import backproject, in_front, project, projection_jacobian
-from stages.common.geometry import Intrinsics
+from stages.common.camera import backproject, in_front, pose_jacobian, project, projection_jacobian, twist_jacobian
+from stages.common.geometry import Intrinsics, se3_exp
 
 K = Intrinsics(200.0, 210.0, 161.0, 119.5)
 
@@ -29,6 +29,8 @@ def test_numpy_and_torch_and_every_form_of_intrinsics_agree():
     assert np.array_equal(project(points, tuple(K.as_array()))[0], project(points, K)[0])
     assert np.array_equal(backproject(torch.tensor(uv), torch.tensor(depth), as_tensor).numpy(), points)
     assert np.array_equal(projection_jacobian(torch.tensor(points), as_tensor).numpy(), projection_jacobian(points, K))
+    assert np.array_equal(twist_jacobian(torch.tensor(points)).numpy(), twist_jacobian(points))
+    assert np.array_equal(pose_jacobian(torch.tensor(points), as_tensor).numpy(), pose_jacobian(points, K))
 
 
 def test_points_behind_the_camera_are_finite_and_masked():
@@ -49,9 +51,26 @@ def test_projection_jacobian_matches_autograd():
     assert torch.allclose(projection_jacobian(points.detach(), Kt), per_point, atol=1e-10)
 
 
+def test_twist_and_pose_jacobians_match_finite_differences():
+    """A left twist moves camera points by ``exp(delta) P``; its pixel Jacobian is the closed form of the chain."""
+    uv, depth = _pixels_and_depths(20)
+    points = backproject(uv, depth, K)
+    step = 1e-6
+    for i in range(6):
+        delta = np.zeros(6)
+        delta[i] = step
+        moved = points @ se3_exp(delta)[:3, :3].T + se3_exp(delta)[:3, 3]
+        back = points @ se3_exp(-delta)[:3, :3].T + se3_exp(-delta)[:3, 3]
+        assert np.allclose((moved - back) / (2 * step), twist_jacobian(points)[..., i], atol=1e-6)
+        numeric = (project(moved, K)[0] - project(back, K)[0]) / (2 * step)
+        assert np.allclose(numeric, pose_jacobian(points, K)[..., i], rtol=1e-5, atol=1e-4)
+    assert np.allclose(pose_jacobian(points, K), projection_jacobian(points, K) @ twist_jacobian(points), atol=1e-9)
+
+
 def test_batched_shapes():
     points = np.random.default_rng(1).uniform(0.5, 2, (4, 5, 3))
     uv, z = project(points, K)
     assert uv.shape == (4, 5, 2) and z.shape == (4, 5)
     assert projection_jacobian(points, K).shape == (4, 5, 2, 3)
+    assert twist_jacobian(points).shape == (4, 5, 3, 6) and pose_jacobian(points, K).shape == (4, 5, 2, 6)
     assert backproject(uv, z, K).shape == (4, 5, 3)

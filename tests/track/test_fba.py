@@ -3,14 +3,12 @@
 import numpy as np
 import torch
 
-from stages.common.camera import projection_jacobian
 from stages.common.geometry import se3_exp as se3_exp_np
-from stages.common.lie_torch import hat, se3_exp
+from stages.common.lie_torch import se3_exp
 from stages.track.fba import (
     LMConfig,
     align,
     normal_equations,
-    pose_jacobian,
     prepare,
     residuals_and_jacobian,
     sample,
@@ -112,14 +110,3 @@ def test_factored_normal_equations_match_the_full_jacobian():
     H, g = normal_equations(weight, r, J_uv, J_geo)
     torch.testing.assert_close(H, torch.einsum("n,ndi,ndj->ij", weight, J, J))
     torch.testing.assert_close(g, torch.einsum("n,ndi,nd->i", weight, J, r))
-
-
-def test_closed_form_pose_jacobian_matches_the_chain_rule():
-    """The pixel Jacobian of a left twist, multiplied out, equals ``du/dP [I | -[P]x]``."""
-    rng = torch.Generator().manual_seed(1)
-    points = torch.randn(30, 3, generator=rng, dtype=torch.float64) + torch.tensor([0.0, 0.0, 3.0], dtype=torch.float64)
-    K = torch.tensor([50.0, 60.0, 80.0, 60.0], dtype=torch.float64)
-    chained = projection_jacobian(points, K) @ torch.cat(
-        [torch.eye(3, dtype=torch.float64).expand(30, 3, 3), -hat(points)], -1
-    )
-    torch.testing.assert_close(pose_jacobian(points, K), chained, rtol=1e-12, atol=1e-12)
