@@ -1,12 +1,15 @@
-"""Does the fit keep exact poses, and does it correct perturbed ones? A 16-frame 48x36 walk of 3 m.
+"""Does the fit keep exact poses, and does it correct perturbed ones? A 16-frame 48x36 walk of 3 m by default.
 
-    python benchmarks/fit_known_poses.py [--variants "fast;fast --no-fba-loss"] [--seed 0]
+    python benchmarks/fit_known_poses.py [--variants "fast;fast --no-fba-loss"] [--seed 0] [--frames 16]
+        [--size 48x36] [--distance 3]
 
 The scene's own track (``dpsr depth`` then ``dpsr track --features image``) is copied with its poses replaced
 by the ground truth, brought into the track's units and gauge by Sim(3) (so that the track's depth scale still
 holds): once exact, once with each frame after the first moved by 2 cm and 1 degree (random directions, in the
 ground truth's metres). Each variant of ``dpsr fit`` arguments then starts from both; the table gives the mean
-translation (m) and rotation (degrees) error of the start and of the fit's poses against the exact ones.
+translation (m) and rotation (degrees) error of the start and of the fit's poses against the exact ones, and the
+centres' error after a Sim(3) alignment (what ATE measures: blind to the gauge's scale, which the fit may move),
+over the train frames (the fit refines those; a held-out frame's trajectory pose is chained from them).
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+from evo.core.geometry import umeyama_alignment
 from typer.testing import CliRunner
 
 from dpsr_cli.main import app
@@ -37,22 +41,37 @@ def _invoke(*args: str) -> None:
         raise SystemExit(f"dpsr {' '.join(args)} failed: {result.output}")
 
 
-def _errors(c2w: np.ndarray, exact: np.ndarray, scale: float) -> tuple[float, float]:
+def _errors(c2w: np.ndarray, exact: np.ndarray, scale: float) -> tuple[float, float, float]:
+    """Mean centre error (ground-truth metres), mean rotation error (degrees), mean centre error after Sim(3)."""
     metres = np.linalg.norm(c2w[:, :3, 3] - exact[:, :3, 3], axis=1).mean() / scale
     cos = (np.einsum("nij,nij->n", c2w[:, :3, :3], exact[:, :3, :3]) - 1) / 2
-    return float(metres), float(np.degrees(np.arccos(np.clip(cos, -1, 1))).mean())
+    R, t, s = umeyama_alignment(c2w[:, :3, 3].T, exact[:, :3, 3].T, True)
+    aligned = np.linalg.norm(s * c2w[:, :3, 3] @ R.T + t - exact[:, :3, 3], axis=1).mean() / scale
+    return float(metres), float(np.degrees(np.arccos(np.clip(cos, -1, 1))).mean()), float(aligned)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--variants", default="fast;fast --no-fba-loss", help="';'-separated: preset [fit args]")
     parser.add_argument("--seed", type=int, default=0, help="seed of the perturbation")
+    parser.add_argument("--frames", type=int, default=16)
+    parser.add_argument("--size", default="48x36", help="WxH")
+    parser.add_argument("--distance", type=float, default=3.0, help="metres walked")
     args = parser.parse_args()
+    width, height = (int(v) for v in args.size.split("x"))
     progress.set_enabled(False)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         scene = synth(
-            SynthConfig(frames=16, width=48, height=36, distance=3.0, exposure_drift=0.0, workers=1, seed=4),
+            SynthConfig(
+                frames=args.frames,
+                width=width,
+                height=height,
+                distance=args.distance,
+                exposure_drift=0.0,
+                workers=1,
+                seed=4,
+            ),
             root / "scene",
         )
         _invoke("depth", str(scene), "-o", str(root / "depth.h5"))
@@ -65,7 +84,7 @@ def main() -> None:
             direction = rng.normal(size=(2, 3))
             direction /= np.linalg.norm(direction, axis=1, keepdims=True)
             perturbed[k] = perturbed[k] @ se3_exp(np.r_[0.02 * s * direction[0], np.deg2rad(1.0) * direction[1]])
-        print("| fit | start | start error (m / deg) | after the fit (m / deg) |")
+        print("| fit | start | start error (m / deg / m after Sim(3)) | after the fit (m / deg / m after Sim(3)) |")
         print("|---|---|---|---|")
         for variant in args.variants.split(";"):
             preset, *extra = shlex.split(variant)
@@ -82,9 +101,11 @@ def main() -> None:
                 _invoke("fit", str(scene), *fit_args, "--holdout", "5", "--device", "cpu", *extra, "-o", str(out))
                 with h5py.File(out) as f:
                     fitted = f["poses/c2w"][()]
-                before, after = _errors(start, exact, s), _errors(fitted, exact, s)
+                    train = ~f["fit/test"][()].astype(bool)
+                before, after = _errors(start[train], exact[train], s), _errors(fitted[train], exact[train], s)
                 print(
-                    f"| {variant} | {label} | {before[0]:.4f} / {before[1]:.3f} | {after[0]:.4f} / {after[1]:.3f} |",
+                    f"| {variant} | {label} | {' / '.join(f'{v:.4f}' for v in before)} | "
+                    f"{' / '.join(f'{v:.4f}' for v in after)} |",
                     flush=True,
                 )
 
