@@ -77,7 +77,7 @@ def twist_jacobian(points: Any) -> Any:
 
 def pose_jacobian(points: Any, K: Any) -> Any:
     """``d uv / d delta`` ``[..., 2, 6]`` of camera-frame points for a left twist of their camera:
-    ``projection_jacobian @ twist_jacobian``, multiplied out (it is the inner loop of every tracker)."""
+    ``projection_jacobian @ twist_jacobian``, multiplied out (every LM step of the trackers builds it)."""
     fx, fy, _, _ = _focal_and_centre(K)
     z = _at_least(points[..., 2], MIN_DEPTH)
     a, b, inverse_z = points[..., 0] / z, points[..., 1] / z, 1 / z
