@@ -37,9 +37,9 @@ class FieldTrainingConfig:
         upsample_at: fractions of ``iters`` at which the factors are upsampled (log-spaced voxel counts).
         occupancy_at: fractions of ``iters`` at which the occupancy mask is recomputed.
         photometric_weight, depth_weight: lambda_1 and lambda_2 of the paper.
-        depth_decay: L_d's weight falls exponentially to this fraction of ``depth_weight`` over ``iters``, as the
-            learning rates do (LocalRF weighs its regularisers so): the prior shapes a young field, the images
-            finish it.
+        depth_decay: L_d's weight falls exponentially to this fraction of ``depth_weight`` over ``iters``: the
+            prior shapes a young field, the images finish it (LocalRF weighs its regularisers with the learning
+            rates' decay; this falls faster, as measured in docs/fit.md).
         tv_weight, l1_weight: total-variation and L1 regularisers of the density factors.
         prior_confidence: prior pixels below this confidence neither guide samples nor enter L_d.
         align_every: steps between refits of the per-frame prior alignment.
@@ -59,7 +59,7 @@ class FieldTrainingConfig:
     occupancy_at: tuple[float, ...] = (0.15, 0.3, 0.5)
     photometric_weight: float = 0.25
     depth_weight: float = 0.1
-    depth_decay: float = 0.1
+    depth_decay: float = 0.01
     tv_weight: float = 0.05
     l1_weight: float = 1e-4
     prior_confidence: float = 0.3
