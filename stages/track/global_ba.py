@@ -23,7 +23,7 @@ import scipy.sparse.linalg
 import torch
 
 from ..common import progress
-from ..common.camera import backproject, pose_jacobian, project, projection_jacobian
+from ..common.camera import backproject, project, projection_jacobian, twist_jacobian
 from ..common.frames import FrameSet
 from ..common.geometry import Intrinsics, blend_poses, invert_pose, orthonormalize, se3_exp, so3_log
 
@@ -241,7 +241,8 @@ def usable_tracks(
 def _jacobians(w2c: np.ndarray, P: np.ndarray, tracks: PointTracks, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Residual Jacobians ``[n, 2, 6]`` for a left twist ``(rho, omega)`` of the observing camera's w2c, and
     ``[n, 2, 3]`` for the world point."""
-    return pose_jacobian(P, K), projection_jacobian(P, K) @ w2c[tracks.frame, :3, :3]
+    d_proj = projection_jacobian(P, K)
+    return d_proj @ twist_jacobian(P), d_proj @ w2c[tracks.frame, :3, :3]
 
 
 class _ReducedSystem:
