@@ -51,6 +51,7 @@ FIT_FIELDS: FieldMap = {
     "rays": "train.rays",
     "samples": "sampling.strat",
     "surface_samples": "sampling.surface",
+    "placed_samples": "sampling.placed_strat",
     "final_res": "train.final_res",
     "depth_weight": "train.depth_weight",
     "holdout": "holdout",

@@ -482,6 +482,9 @@ def fit(
     surface_samples: int | None = typer.Option(
         None, help="Samples per ray drawn around the aligned depth prior (0 = no depth-guided sampling)" + PRESET_SET
     ),
+    placed_samples: int | None = typer.Option(
+        None, help="Stratified samples on a ray whose surface is placed (by the prior or the field)" + PRESET_SET
+    ),
     final_res: int | None = typer.Option(None, help="Voxels per axis after the last upsampling" + PRESET_SET + "."),
     depth_weight: float | None = typer.Option(None, help="lambda_2, weight of the normalised depth loss (0 = off)."),
     holdout: int | None = typer.Option(None, help="Hold out every N-th frame, frame 0 included (0 = none)."),
@@ -515,6 +518,7 @@ def fit(
         rays=rays,
         samples=samples,
         surface_samples=surface_samples,
+        placed_samples=placed_samples,
         final_res=final_res,
         depth_weight=0.0 if no_depth_loss else depth_weight,
         holdout=holdout,

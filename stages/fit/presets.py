@@ -30,7 +30,7 @@ PRESETS: dict[str, dict[str, dict[str, object]]] = {
     "default": {},
     "quality": {
         "train": {"iters": 15000, "rays": 4096, "start_res": 64, "final_res": 640},
-        "sampling": {"strat": 96, "surface": 32},
+        "sampling": {"strat": 96, "placed_strat": 32, "surface": 32},
         "incremental": {
             "init_iters": 600,
             "iters_per_frame": 600,

@@ -113,7 +113,8 @@ def read_scene(path: Path, device: str = "cpu") -> Scene:
         ranges = np.array([f["fields"][key].attrs["frame_range"] for key in sorted(f["fields"])], np.int64).reshape(
             -1, 2
         )
-        sampling = SamplingConfig(**json.loads(f.attrs["config"])["sampling"])
+        # A fit written before placed_strat existed shaded every stratified sample: render it as it was trained.
+        sampling = SamplingConfig(**{"placed_strat": 0, **json.loads(f.attrs["config"])["sampling"]})
         K = Intrinsics(*read_array(f, "fit/intrinsics").tolist())
         width, height = int(f["frames/intrinsics"].attrs["width"]), int(f["frames/intrinsics"].attrs["height"])
         c2w = read_array(f, "poses/c2w")

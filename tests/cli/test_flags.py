@@ -115,6 +115,7 @@ COMMANDS = {
             ("--rays", "333", "train.rays", 333),
             ("--samples", "21", "sampling.strat", 21),
             ("--surface-samples", "5", "sampling.surface", 5),
+            ("--placed-samples", "7", "sampling.placed_strat", 7),
             ("--final-res", "40", "train.final_res", 40),
             ("--depth-weight", "0.3", "train.depth_weight", 0.3),
             ("--holdout", "4", "holdout", 4),

@@ -132,6 +132,37 @@ def test_a_camera_at_the_cube_s_face_samples_the_space_ahead_of_it():
     assert int(((t > 0.25) & (t < 1.0)).sum()) >= 12
 
 
+def test_rays_whose_surface_is_placed_take_fewer_stratified_samples_and_the_rest_keep_theirs():
+    field = _field(resolution=33)
+    with torch.no_grad():
+        field.density_planes.zero_()
+        field.density_lines.zero_()
+        field.density_planes[0, 0, 17:, 17:] = 1.0  # a slab at z = 0.5 over one quadrant of the first plane pair
+        z = torch.linspace(-1, 1, 33)
+        field.density_lines[0, 0, :, 0] = 30.0 * torch.exp(-(((z - 0.25) / 0.03) ** 2))
+    # Through the slab (placed by the field's own depth), through empty space, and guided by a given depth.
+    o = torch.tensor([[0.5, 0.5, 0.0], [-0.5, -0.5, 0.0], [-0.5, -0.5, 0.0]])
+    d = torch.tensor([[0.0, 0.0, 1.0]]).repeat(3, 1)
+    guide = torch.tensor([float("nan"), float("nan"), 0.7])
+    spec = SamplingConfig(strat=24, placed_strat=8, surface=4, bf16=False)
+    with torch.no_grad():
+        mixed = render_rays(field, o, d, spec, guide=guide)
+        alone = [render_rays(field, o[i : i + 1], d[i : i + 1], spec, guide=guide[i : i + 1]) for i in range(3)]
+    assert [part["t"].shape[1] for part in alone] == [12, 28, 12] and mixed["t"].shape == (3, 28)
+    assert 0.375 < float(mixed["depth"][0]) < 0.51 and float(mixed["acc"][1]) < 0.1
+    for i, part in enumerate(alone):
+        n = part["t"].shape[1]
+        for name in ("rgb", "depth", "acc"):
+            assert torch.allclose(mixed[name][i], part[name][0])
+        # Padding goes in front, with no weight: sums and the open-ended last sample are the ray's own.
+        assert torch.equal(mixed["t"][i, -n:], part["t"][0]) and not mixed["weights"][i, :-n].any()
+        assert torch.allclose(
+            surface_depth(mixed["weights"][i : i + 1], mixed["t"][i : i + 1]), surface_depth(part["weights"], part["t"])
+        )
+    # Without the option every ray keeps its stratified samples.
+    assert render_rays(field, o, d, SamplingConfig(strat=24, surface=4, bf16=False), guide=guide)["t"].shape == (3, 28)
+
+
 def test_a_depth_only_render_gives_the_full_render_s_depth_and_opacity():
     field = _field(resolution=17, seed=3)
     with torch.no_grad():

@@ -20,6 +20,8 @@ from .rays import camera_rays, pixel_grid, stratified_samples, surface_samples, 
 MIN_UNIFORM_REACH = 0.5
 # Rays a whole-image render shades at once: larger chunks raise peak memory, not speed (benchmarks/results/scale.md).
 RENDER_CHUNK = 2048
+# A ray whose stratified samples already reach this opacity has its surface placed by the field's own depth.
+PLACED_OPACITY = 0.5
 
 
 @dataclass
@@ -28,6 +30,10 @@ class SamplingConfig:
 
     Attributes:
         strat: stratified samples per ray (uniform, then linear in disparity).
+        placed_strat: stratified samples on a ray whose surface is already placed, by the guide depth (the
+            aligned, confident prior) or by the field's own depth where its stratified samples reach
+            :data:`PLACED_OPACITY`: the surface samples carry the surface, fewer stratified ones the rest of the
+            ray (docs/fit.md); 0 (or at least ``strat``) = ``strat``.
         surface: samples per ray drawn around the guide depth (the paper's depth-guided sampling); 0 = off.
         surface_sigma: their standard deviation, relative to the guide depth.
         near: nearest sample, in field units.
@@ -37,6 +43,7 @@ class SamplingConfig:
     """
 
     strat: int = 48
+    placed_strat: int = 16
     surface: int = 16
     surface_sigma: float = 0.1
     near: float = 0.02
@@ -115,30 +122,68 @@ def render_rays(
     mid = unit_box_exit(o_f, d_f).clamp_min(MIN_UNIFORM_REACH * field.radius)
     t = stratified_samples(near, mid, far, spec.strat, training)
     step_scale = d_f.norm(dim=-1)
-    if spec.surface > 0:
-        centre = guide if guide is not None else torch.full_like(near, float("nan"))
-        missing = torch.isnan(centre)
-        if missing.any():
-            centre = centre.clone()
-            centre[missing] = _field_depth(field, o_f[missing], d_f[missing], t[missing], step_scale[missing])
-        t = torch.sort(
-            torch.cat([t, surface_samples(centre, spec.surface_sigma, spec.surface, near, far, training)], -1), -1
-        ).values
-    out = _shade(field, o_f, d_f, t, step_scale, spec, colour)
-    out["t"] = t
-    return out
+    if spec.surface == 0:
+        return _shade(field, o_f, d_f, t, step_scale, spec, colour)
+    centre = guide.clone() if guide is not None else torch.full_like(near, float("nan"))
+    placed = ~torch.isnan(centre)
+    if not placed.all():
+        missing = ~placed
+        centre[missing], placed[missing] = _field_depth(
+            field, o_f[missing], d_f[missing], t[missing], step_scale[missing]
+        )
+    surface = surface_samples(centre, spec.surface_sigma, spec.surface, near, far, training)
+    if not (0 < spec.placed_strat < spec.strat and placed.any()):
+        return _shade(field, o_f, d_f, _sorted(t, surface), step_scale, spec, colour)
+    groups = [placed] if placed.all() else [placed, ~placed]
+    parts = []
+    for rows in groups:
+        few = rows is placed
+        t_rows = stratified_samples(near[rows], mid[rows], far, spec.placed_strat, training) if few else t[rows]
+        parts.append(
+            _shade(field, o_f[rows], d_f[rows], _sorted(t_rows, surface[rows]), step_scale[rows], spec, colour)
+        )
+    return parts[0] if len(parts) == 1 else _merge(parts, groups)
+
+
+def _sorted(*depths: torch.Tensor) -> torch.Tensor:
+    return torch.sort(torch.cat(depths, -1), -1).values
+
+
+def _merge(parts: list[dict[str, torch.Tensor]], rows: list[torch.Tensor]) -> dict[str, torch.Tensor]:
+    """Renders of disjoint ray subsets (``rows``: masks over the batch) back in batch order. Per-sample outputs
+    of the subsets with fewer samples are padded in front (depth ``t``'s first, weight 0), where they change no
+    sum, and the last sample stays each ray's open-ended one."""
+    samples = max(part["t"].shape[1] for part in parts)
+    batch = rows[0].shape[0]
+    merged: dict[str, torch.Tensor] = {}
+    for name in parts[0]:
+        like = parts[0][name]
+        if like.dim() == 2 and name in ("t", "weights"):
+            out = like.new_zeros(batch, samples)
+        else:
+            out = like.new_zeros(batch, *like.shape[1:])
+        for part, mask in zip(parts, rows):
+            value = part[name]
+            if name in ("t", "weights"):
+                pad = samples - value.shape[1]
+                front = value[:, :1].expand(-1, pad) if name == "t" else value.new_zeros(value.shape[0], pad)
+                value = torch.cat([front, value], -1)
+            out = out.index_put((mask.nonzero()[:, 0],), value)
+        merged[name] = out
+    return merged
 
 
 @torch.no_grad()
 def _field_depth(
     field: VMField, o_f: torch.Tensor, d_f: torch.Tensor, t: torch.Tensor, step_scale: torch.Tensor
-) -> torch.Tensor:
-    """Expected depth from density alone (no shading); the weights' normalised mean, or mid-ray if empty."""
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Expected depth from density alone (no shading), the weights' normalised mean, or mid-ray if empty; and
+    whether the ray meets a surface (opacity above :data:`PLACED_OPACITY`)."""
     sigma = _density(field, _coords(field, o_f, d_f, t), t.shape)
     weights = composite(sigma, torch.zeros(*t.shape, 3, device=t.device), t, step_scale)["weights"][:, :-1]
     acc = weights.sum(-1)
     depth = (weights * t[:, :-1]).sum(-1) / acc.clamp_min(1e-6)
-    return torch.where(acc > 0.1, depth, t[:, t.shape[1] // 2])
+    return torch.where(acc > 0.1, depth, t[:, t.shape[1] // 2]), acc > PLACED_OPACITY
 
 
 def _coords(field: VMField, o_f: torch.Tensor, d_f: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
@@ -176,7 +221,7 @@ def _shade(
         if visible.any():
             viewdirs = torch.nn.functional.normalize(d_f, dim=-1)[:, None, :].expand(batch, samples, 3).reshape(-1, 3)
             rgb = rgb.masked_scatter(visible[:, None], field.radiance(coords[visible], viewdirs[visible], spec.bf16))
-    return composite(sigma, rgb.reshape(batch, samples, 3), t, step_scale)
+    return {**composite(sigma, rgb.reshape(batch, samples, 3), t, step_scale), "t": t}
 
 
 @torch.no_grad()
