@@ -1,13 +1,15 @@
 """Time ``dpsr render``'s per-view work on a fit artifact, side by side against another checkout of dpsr.
 
     python benchmarks/render.py demo/out/fit.h5 --baseline /tmp/dpsr-base [--views 10] [--threads 2]
+        [--baseline-fit fit_for_the_baseline.h5]
 
 Each tree renders the same views (the fit's held-out frames first, then train frames) through its own
 ``stages.render.run.read_scene`` and ``render_image``, in its own subprocess, one after the other on the same
 machine, alternating between the trees ``--repeats`` times (timings on a shared machine drift); the first view
 of each run is a warm-up and is not timed. The images of the baseline are the reference: the table gives each
 tree's median seconds per view over its runs (and the fastest run's), its speed-up, and the PSNR of its images
-against the baseline's (identical images score inf).
+against the baseline's (identical images score inf). ``--baseline-fit`` gives the baseline its own copy of the
+artifact (the same fields, with config options the older code does not know removed).
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("fit", type=Path, help="a fit artifact")
     parser.add_argument("--baseline", type=Path, required=True, help="another dpsr checkout (the reference)")
+    parser.add_argument("--baseline-fit", type=Path, help="the artifact the baseline renders (default: fit)")
     parser.add_argument("--views", type=int, default=10, help="views timed")
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1, help="torch intra-op threads")
     parser.add_argument("--repeats", type=int, default=3, help="runs of each tree, alternating")
@@ -78,13 +81,14 @@ def main() -> None:
     here = Path(__file__).resolve().parents[1]
     views = _views(args.fit.resolve(), args.views)
     trees = {"baseline": args.baseline.resolve(), "this tree": here}
+    fits = {"baseline": (args.baseline_fit or args.fit).resolve(), "this tree": args.fit.resolve()}
     timings: dict[str, list[float]] = {name: [] for name in trees}
     images: dict[str, np.ndarray] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.repeats):
             for name, tree in trees.items():
                 out = Path(tmp) / f"{name.replace(' ', '_')}.npy"
-                result = _render(tree, args.fit.resolve(), views, out, args.threads)
+                result = _render(tree, fits[name], views, out, args.threads)
                 timings[name].append(result["s_per_view"])
                 images[name] = np.load(out)
                 size = result["size"]
