@@ -112,8 +112,12 @@ def render_rays(
         colour: shade the samples; without, ``rgb`` is black and depth, opacity and weights are unchanged
             (they come from density alone).
 
+    A ray whose surface is placed, by ``guide`` or by the density-only pass reaching :data:`PLACED_OPACITY`,
+    takes ``spec.placed_strat`` stratified samples; the others take ``spec.strat``.
+
     Returns:
-        :func:`composite`'s outputs, plus ``t [B, S]``.
+        :func:`composite`'s outputs, plus ``t [B, S]`` (rays with fewer samples are padded in front, at zero
+        weight).
     """
     o_f = field.to_field(origins)
     d_f = dirs / field.radius
@@ -158,10 +162,7 @@ def _merge(parts: list[dict[str, torch.Tensor]], rows: list[torch.Tensor]) -> di
     merged: dict[str, torch.Tensor] = {}
     for name in parts[0]:
         like = parts[0][name]
-        if like.dim() == 2 and name in ("t", "weights"):
-            out = like.new_zeros(batch, samples)
-        else:
-            out = like.new_zeros(batch, *like.shape[1:])
+        out = like.new_zeros(batch, samples) if name in ("t", "weights") else like.new_zeros(batch, *like.shape[1:])
         for part, mask in zip(parts, rows):
             value = part[name]
             if name in ("t", "weights"):
