@@ -138,15 +138,13 @@ def render_rays(
     surface = surface_samples(centre, spec.surface_sigma, spec.surface, near, far, training)
     if not (0 < spec.placed_strat < spec.strat and placed.any()):
         return _shade(field, o_f, d_f, _sorted(t, surface), step_scale, spec, colour)
-    groups = [placed] if placed.all() else [placed, ~placed]
-    parts = []
-    for rows in groups:
-        few = rows is placed
-        t_rows = stratified_samples(near[rows], mid[rows], far, spec.placed_strat, training) if few else t[rows]
-        parts.append(
-            _shade(field, o_f[rows], d_f[rows], _sorted(t_rows, surface[rows]), step_scale[rows], spec, colour)
-        )
-    return parts[0] if len(parts) == 1 else _merge(parts, groups)
+    t_placed = stratified_samples(near[placed], mid[placed], far, spec.placed_strat, training)
+    out = _shade(field, o_f[placed], d_f[placed], _sorted(t_placed, surface[placed]), step_scale[placed], spec, colour)
+    if placed.all():
+        return out
+    rest = ~placed
+    rest_out = _shade(field, o_f[rest], d_f[rest], _sorted(t[rest], surface[rest]), step_scale[rest], spec, colour)
+    return _merge([out, rest_out], [placed, rest])
 
 
 def _sorted(*depths: torch.Tensor) -> torch.Tensor:
@@ -159,17 +157,19 @@ def _merge(parts: list[dict[str, torch.Tensor]], rows: list[torch.Tensor]) -> di
     sum, and the last sample stays each ray's open-ended one."""
     samples = max(part["t"].shape[1] for part in parts)
     batch = rows[0].shape[0]
+    indices = [mask.nonzero()[:, 0] for mask in rows]
     merged: dict[str, torch.Tensor] = {}
     for name in parts[0]:
+        per_sample = name in ("t", "weights")
         like = parts[0][name]
-        out = like.new_zeros(batch, samples) if name in ("t", "weights") else like.new_zeros(batch, *like.shape[1:])
-        for part, mask in zip(parts, rows):
+        out = like.new_zeros(batch, samples) if per_sample else like.new_zeros(batch, *like.shape[1:])
+        for part, index in zip(parts, indices):
             value = part[name]
-            if name in ("t", "weights"):
+            if per_sample:
                 pad = samples - value.shape[1]
                 front = value[:, :1].expand(-1, pad) if name == "t" else value.new_zeros(value.shape[0], pad)
                 value = torch.cat([front, value], -1)
-            out = out.index_put((mask.nonzero()[:, 0],), value)
+            out = out.index_put((index,), value)
         merged[name] = out
     return merged
 
