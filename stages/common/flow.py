@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from .camera import backproject, in_front, project
-from .geometry import Intrinsics, pixel_centres
+from .geometry import Intrinsics, pixel_centres, vector_norm
 
 DIS_PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -89,7 +89,7 @@ def forward_backward_error(uv: np.ndarray, forward: np.ndarray, backward: np.nda
         borderValue=(1e6, 1e6),
     )
     inside = (target[..., 0] > 0) & (target[..., 0] < w) & (target[..., 1] > 0) & (target[..., 1] < h)
-    return np.linalg.norm(forward + back, axis=-1), inside
+    return vector_norm(forward + back), inside
 
 
 def normalised_rays(uv: np.ndarray, K: Intrinsics) -> np.ndarray:
@@ -116,5 +116,5 @@ def triangulate_along_rays(
     z = -(a * b).sum(-1) / np.maximum((a * a).sum(-1), 1e-12)
     point_b = rot * z[..., None] + t.astype(np.float32)
     proj, z_b = project(point_b, K)
-    error = np.where(in_front(z_b), np.linalg.norm(proj - target_uv, axis=-1), np.inf)
+    error = np.where(in_front(z_b), vector_norm(proj - target_uv), np.inf)
     return z, error

@@ -281,6 +281,12 @@ def cam_from_world_to_c2w(cam_from_world: np.ndarray) -> np.ndarray:
     return invert_pose(T)
 
 
+def vector_norm(v: np.ndarray) -> np.ndarray:
+    """Euclidean length over the last axis: ``np.linalg.norm(v, axis=-1)`` value for value, without its slow reduction
+    over a short axis (several times faster on per-pixel 2-vectors)."""
+    return np.sqrt(sum(v[..., k] ** 2 for k in range(v.shape[-1])))
+
+
 def pixel_centres(width: int, height: int) -> np.ndarray:
     """Continuous coordinates of every pixel centre, ``[H, W, 2]`` as (u, v)."""
     u, v = np.meshgrid(np.arange(width) + 0.5, np.arange(height) + 0.5)

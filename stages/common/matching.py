@@ -63,6 +63,45 @@ def best_rotation(p1: np.ndarray, p2: np.ndarray, K: np.ndarray, rounds: int = 3
     return R
 
 
+# A closed-form count decides between the essential matrix's candidates when its winner has this many points in
+# front and this many times the runner-up's; on 3,718 pairs of TUM fr1/rpy and fr2/desk no such winner differed
+# from recoverPose's (docs/depth.md).
+DECISIVE_POINTS = 30
+DECISIVE_RATIO = 3.0
+
+
+def pose_from_essential(
+    E: np.ndarray, p1: np.ndarray, p2: np.ndarray, K: np.ndarray, inliers: np.ndarray, far: float = 50.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation and unit translation (``x2 ~ R x1 + t``) of essential matrix ``E`` that puts the most inlier
+    matches (OpenCV pixels ``p1``, ``p2``) in front of both cameras and nearer than ``far`` baselines: OpenCV's
+    ``recoverPose``.
+
+    Each point is triangulated in closed form along its first ray, for all four candidates at once, instead of by
+    one SVD per point per candidate (which cost more than estimating ``E``). Where that count is not decisive (a
+    pair with little parallax, whose points lie near infinity), the answer is ``recoverPose``'s own.
+    """
+    R1, R2, t = cv2.decomposeEssentialMat(E)
+    Kinv = np.linalg.inv(K)
+    keep = np.asarray(inliers).reshape(-1).astype(bool)
+    x1 = np.c_[p1[keep], np.ones(keep.sum())] @ Kinv.T
+    x2 = np.c_[p2[keep], np.ones(keep.sum())] @ Kinv.T
+    candidates = ((R1, t[:, 0]), (R2, t[:, 0]), (R1, -t[:, 0]), (R2, -t[:, 0]))
+    counts = []
+    for R, t_k in candidates:
+        # z1 R x1 + t ~ x2: least squares on (z1 R x1 + t) x x2 = 0.
+        a = np.cross(x1 @ R.T, x2)
+        b = np.cross(np.broadcast_to(t_k, x2.shape), x2)
+        z1 = -(a * b).sum(-1) / np.maximum((a * a).sum(-1), 1e-300)
+        z2 = z1 * (x1 @ R[2]) + t_k[2]
+        counts.append(int(((z1 > 0) & (z1 < far) & (z2 > 0) & (z2 < far)).sum()))
+    best, second = sorted(counts, reverse=True)[:2]
+    if best >= DECISIVE_POINTS and best >= DECISIVE_RATIO * second:
+        return candidates[int(np.argmax(counts))]
+    _, R, t, _ = cv2.recoverPose(E, p1, p2, K, mask=np.asarray(inliers).copy())
+    return R, t[:, 0]
+
+
 def homography_inliers(p1: np.ndarray, p2: np.ndarray, threshold_px: float = 3.0) -> np.ndarray | None:
     """Which matches a RANSAC homography keeps (a rotation, or a plane, explains them); ``None`` when fewer
     than 20 do."""

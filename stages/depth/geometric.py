@@ -30,7 +30,6 @@ farthest neighbour its depth came from (``offset``).
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import cv2
@@ -39,8 +38,8 @@ import numpy as np
 from ..common.camera import project
 from ..common.flow import DenseFlow, forward_backward_error, normalised_rays, triangulate_along_rays
 from ..common.frames import FrameSet
-from ..common.geometry import pixel_centres
-from ..common.matching import OrbMatcher, best_rotation, homography_inliers
+from ..common.geometry import pixel_centres, vector_norm
+from ..common.matching import OrbMatcher, best_rotation, homography_inliers, pose_from_essential
 
 GOOD_PARALLAX_PX = 4.0  # parallax beyond which more does not help a neighbour's score
 MIN_SUPPORT = 0.5  # a view must agree with the reference on this share of their common pixels
@@ -122,12 +121,20 @@ def _fuse(inv_views: np.ndarray, weights: np.ndarray) -> tuple[np.ndarray, np.nd
     and so its weight, and would otherwise pull the reference to itself and reject the views that are right.
 
     Returns the fused inverse depth, the kept views' total weight and which view pixels were kept."""
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # pixels no view sees: all-NaN slices
-        first = np.nan_to_num(np.nanmedian(np.where(weights > 0, inv_views, np.nan), axis=0))
+    first = np.nan_to_num(nanmedian_first_axis(np.where(weights > 0, inv_views, np.nan)))
     keep = np.abs(inv_views - first) < AGREEMENT * np.maximum(first, 1e-6)
     total = (weights * keep).sum(0)
     return (inv_views * weights * keep).sum(0) / np.maximum(total, 1e-12), total, keep
+
+
+def nanmedian_first_axis(x: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(x, axis=0)`` value for value (NaN where every entry is NaN, without its warning), by one sort:
+    numpy's own takes a masked-array path on a short axis that cost seconds per sequence."""
+    ordered = np.sort(x, axis=0)  # NaNs sort last
+    count = (~np.isnan(x)).sum(0)
+    low = np.take_along_axis(ordered, (np.maximum(count - 1, 0) // 2)[None], 0)[0]
+    high = np.take_along_axis(ordered, (count // 2)[None], 0)[0]
+    return (low + high) / 2  # NaN + NaN where no entry is finite
 
 
 def _confidence(total_weight: np.ndarray) -> np.ndarray:
@@ -266,8 +273,7 @@ class GeometricDepth:
         )
         if E is None or E.shape != (3, 3) or mask is None or mask.mean() < 0.3:
             return None
-        _, R, t, _ = cv2.recoverPose(E, p1, p2, Kcv, mask=mask.copy())
-        t = t[:, 0]
+        R, t = pose_from_essential(E, p1, p2, Kcv, mask)
         # A pair that a rotation alone explains (most pixels within ROTATION_EXPLAINS_PX) has no usable parallax:
         # it is skipped instead of triangulated. Otherwise parallax is the flow the pose's rotation leaves.
         R_only = best_rotation(p1, p2, Kcv)
@@ -356,7 +362,7 @@ class GeometricDepth:
         """Per pixel, the distance between its flow target and where rotation ``R`` alone would move it."""
         K = self.K
         uv, _ = project(self._rays @ R.T.astype(np.float32), K)
-        return np.linalg.norm(target - uv, axis=-1)
+        return vector_norm(target - uv)
 
     @staticmethod
     def _support(view: TwoView, views: list[TwoView]) -> float:

@@ -22,6 +22,7 @@ from stages.common.geometry import (
     so3_exp,
     so3_log,
     transform_points,
+    vector_norm,
 )
 
 
@@ -166,3 +167,10 @@ def test_so3_log_and_quaternions_of_a_batch_equal_those_of_each_matrix():
         assert np.array_equal(batch_log[k], so3_log(R[k])) and np.array_equal(batch_quat[k], rotmat_to_quat(R[k]))
     assert np.allclose(so3_exp(batch_log), R, atol=1e-9)  # the log round-trips, near pi included
     assert np.allclose(quat_to_rotmat(batch_quat), R, atol=1e-9)
+
+
+def test_vector_norm_is_numpys_norm_over_the_last_axis():
+    rng = np.random.default_rng(0)
+    for shape in [(7, 2), (5, 4, 3), (9, 1)]:
+        v = rng.normal(size=shape).astype(np.float32)
+        np.testing.assert_array_equal(vector_norm(v), np.linalg.norm(v, axis=-1))

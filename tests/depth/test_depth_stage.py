@@ -11,7 +11,7 @@ from stages.common.datasets import load_ground_truth
 from stages.common.frames import FrameOptions, load_frames
 from stages.common.geometry import Intrinsics
 from stages.depth import vit
-from stages.depth.geometric import GeometricConfig, GeometricDepth, fill_holes
+from stages.depth.geometric import GeometricConfig, GeometricDepth, fill_holes, nanmedian_first_axis
 from stages.depth.run import CARRY_CANDIDATES, DepthConfig, run
 from stages.evaluate.depth import evaluate_depth, inverse_to_depth
 from stages.synth.raycast import Renderer
@@ -29,6 +29,20 @@ def abs_rel(frames, inv_depths, scene):
     return evaluate_depth("x", frames.names, preds, [gt.depth_m(k) for k in range(len(frames))], "median").mean(
         "abs_rel"
     )
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_fusions_median_is_numpys_nanmedian(dtype):
+    rng = np.random.default_rng(0)
+    for views in range(1, 7):
+        x = rng.normal(size=(views, 20, 30)).astype(dtype)
+        x[rng.random(x.shape) < 0.5] = np.nan
+        x[:, 0, 0] = np.nan  # a pixel no view sees
+        with np.errstate(invalid="ignore"), pytest.warns(RuntimeWarning):
+            expected = np.nanmedian(x, axis=0)
+        got = nanmedian_first_axis(x)
+        assert got.dtype == expected.dtype
+        np.testing.assert_array_equal(got, expected)
 
 
 def test_geometric_prior_beats_constant_depth(tiny_scene):
