@@ -96,6 +96,38 @@ def test_a_field_gives_the_same_density_radiance_and_pose_gradient_with_either_k
     assert g0[0].abs().max() > 1e-2  # the pose gradient is really exercised
 
 
+@pytest.mark.parametrize("masked", [False, True])
+def test_fused_ray_samples_match_the_torch_path(masked):
+    """Points along rays, through contraction (far samples), the occupancy mask and the density, in one pass."""
+    torch.manual_seed(0)
+    field = VMField(FieldConfig(density_rank=4, app_rank=4, hidden=16), 15, np.zeros(3), 1.0, torch.Generator())
+    with torch.no_grad():
+        field.density_planes.add_(1.0)
+        field.density_lines.add_(1.0)
+        # Softplus's linear branch (above 20) and its exponential one both occur.
+        field.density_planes[0, :, :4] += 10.0
+    if masked:
+        field.occupancy = torch.rand(16, 16, 16, generator=torch.Generator().manual_seed(1)) > 0.4
+    g = torch.Generator().manual_seed(2)
+    origins = torch.rand(300, 3, generator=g) * 1.6 - 0.8
+    dirs = torch.nn.functional.normalize(torch.randn(300, 3, generator=g), dim=-1)
+    depths = torch.sort(torch.rand(300, 24, generator=g) * 30, -1).values  # most leave the cube: contraction
+    results = {}
+    for kernel in ("torch", "fused"):
+        vm_kernel.use(kernel)
+        with torch.no_grad():
+            results[kernel] = field.ray_samples(origins, dirs, depths)
+    (c0, s0), (c1, s1) = results["torch"], results["fused"]
+    torch.testing.assert_close(c1, c0, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(s1, s0, atol=1e-5, rtol=1e-5)
+    assert (s0 > 20 * field.spec.density_scale).any() and (s0[s0 > 0] < 10 * field.spec.density_scale).any()
+    assert masked == bool((s0 == 0).any())
+    # With gradients the torch path runs, so poses and factors still learn through it.
+    vm_kernel.use("fused")
+    _, sigma = field.ray_samples(origins.requires_grad_(), dirs, depths)
+    assert sigma.requires_grad
+
+
 def _encoding_inputs(count: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     features = 4 * torch.randn(count, 7, generator=g)

@@ -251,6 +251,32 @@ class VMField(nn.Module):
         idx = ((coords + 1) / 2 * m).long().clamp(0, m - 1)
         return self.occupancy[idx[:, 2], idx[:, 1], idx[:, 0]]
 
+    def ray_samples(self, o_f: torch.Tensor, d_f: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Factor coordinates ``[B*S, 3]`` and density ``[B, S]`` (zero in cells the occupancy mask rules out) of
+        the samples at depths ``t [B, S]`` along field-frame rays ``o_f + t d_f``.
+
+        Without gradients, on the CPU, the fused kernel runs the whole chain in one pass (the renderer's and the
+        density-only pass's hot path); otherwise it is the torch path below, the reference.
+        """
+        if not torch.is_grad_enabled() and vm_kernel.fused_applies(self.density_planes, o_f, d_f, t):
+            sigma, coords = vm_kernel.fused_ray_density(
+                self.density_planes,
+                self.density_lines,
+                self.occupancy,
+                o_f,
+                d_f,
+                t,
+                self.spec.density_shift,
+                self.spec.density_scale,
+            )
+            return coords, sigma
+        coords = self.grid_coords(o_f[:, None, :] + t[..., None] * d_f[:, None, :]).reshape(-1, 3)
+        occupied = self.occupied(coords)
+        sigma = torch.zeros(coords.shape[0], device=coords.device)
+        if occupied.any():
+            sigma = sigma.masked_scatter(occupied, self.density(coords[occupied]))
+        return coords, sigma.reshape(t.shape)
+
     def density(self, coords: torch.Tensor) -> torch.Tensor:
         """Volume density (per field unit) at factor coordinates ``[N, 3]``."""
         if vm_kernel.fused_applies(self.density_planes, coords):

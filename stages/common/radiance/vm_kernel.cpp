@@ -10,6 +10,10 @@
 // Layouts: planes [3, H, W, R] (the channels-last memory of the field's [3, R, n, n] parameter), lines [3, L, R],
 // coords [N, 3] in [-1, 1], output [N, 3R] with column m * R + r.
 //
+// The density along rays (no gradients: the renderer, and the density-only pass that places surface samples) runs
+// the whole chain of field.py per sample in one pass: the point o + t d of each ray (field frame), its contraction
+// and factor coordinates, the occupancy mask's cell, and softplus(sum of the density products + shift) * scale.
+//
 // The encoding writes [a, sin(2^k a), cos(2^k a), b, sin(2^k b), cos(2^k b)] per point (field._EncodedInputs's
 // layout) straight in the shader's precision, float32 or bfloat16. One polynomial sin / cos per value, then the
 // double-angle recurrence for the higher frequencies; the backward recomputes them from the inputs.
@@ -181,6 +185,85 @@ std::vector<torch::Tensor> backward(const torch::Tensor& grad_out, const torch::
     }
   });
   return {grad_planes.sum(0), grad_lines.sum(0), grad_coords};
+}
+
+// field.contract(x) / 2 (L-inf contraction, then halved into [-1, 1]).
+inline void factor_coords(const float* x, float* out) {
+  const float norm = std::max(std::max(std::abs(x[0]), std::abs(x[1])), std::max(std::abs(x[2]), 1e-9f));
+  for (int k = 0; k < 3; ++k) out[k] = (norm <= 1.f ? x[k] : (2.f - 1.f / norm) * x[k] / norm) / 2.f;
+}
+
+std::vector<torch::Tensor> ray_density(const torch::Tensor& planes, const torch::Tensor& lines,
+                                       const torch::Tensor& occupancy, const torch::Tensor& origins,
+                                       const torch::Tensor& dirs, const torch::Tensor& depths, double shift,
+                                       double scale) {
+  const int64_t B = depths.size(0), S = depths.size(1);
+  auto probe = torch::zeros({1, 3}, depths.options());
+  check_inputs(planes, lines, probe);
+  TORCH_CHECK(origins.is_contiguous() && dirs.is_contiguous() && depths.is_contiguous() && depths.dim() == 2,
+              "origins, dirs [B, 3] and depths [B, S] must be contiguous");
+  TORCH_CHECK(origins.scalar_type() == torch::kFloat && dirs.scalar_type() == torch::kFloat &&
+                  depths.scalar_type() == torch::kFloat,
+              "float32 rays only");
+  TORCH_CHECK(origins.size(0) == B && dirs.size(0) == B && origins.size(1) == 3 && dirs.size(1) == 3, "bad rays");
+  const bool masked = occupancy.numel() > 0;
+  TORCH_CHECK(!masked || (occupancy.scalar_type() == torch::kBool && occupancy.dim() == 3 && occupancy.is_contiguous()),
+              "occupancy must be a contiguous bool [M, M, M]");
+  const int64_t M = masked ? occupancy.size(0) : 0;
+  const int64_t H = planes.size(1), W = planes.size(2), R = planes.size(3), L = lines.size(1);
+  auto sigma = torch::empty({B, S}, depths.options());
+  auto coords = torch::empty({B * S, 3}, depths.options());
+  const float* P = planes.data_ptr<float>();
+  const float* Ln = lines.data_ptr<float>();
+  const bool* occ = masked ? occupancy.data_ptr<bool>() : nullptr;
+  const float* O = origins.data_ptr<float>();
+  const float* D = dirs.data_ptr<float>();
+  const float* T = depths.data_ptr<float>();
+  float* out_sigma = sigma.data_ptr<float>();
+  float* out_coords = coords.data_ptr<float>();
+  const float shift_f = static_cast<float>(shift), scale_f = static_cast<float>(scale);
+  at::parallel_for(0, B, 16, [&](int64_t begin, int64_t end) {
+    for (int64_t b = begin; b < end; ++b) {
+      for (int64_t s = 0; s < S; ++s) {
+        const int64_t i = b * S + s;
+        const float t = T[i];
+        const float x[3] = {O[3 * b] + t * D[3 * b], O[3 * b + 1] + t * D[3 * b + 1], O[3 * b + 2] + t * D[3 * b + 2]};
+        float* c = out_coords + 3 * i;
+        factor_coords(x, c);
+        if (masked) {
+          int64_t cell[3];
+          for (int k = 0; k < 3; ++k) {
+            cell[k] = std::min<int64_t>(std::max<int64_t>(static_cast<int64_t>((c[k] + 1.f) / 2.f * M), 0), M - 1);
+          }
+          if (!occ[(cell[2] * M + cell[1]) * M + cell[0]]) {
+            out_sigma[i] = 0.f;
+            continue;
+          }
+        }
+        float feature = 0.f;
+        for (int m = 0; m < 3; ++m) {
+          const Axis ax = axis(c[PLANE_X[m]], W), ay = axis(c[PLANE_Y[m]], H), az = axis(c[LINE_Z[m]], L);
+          const float w00 = (1 - ax.t) * (1 - ay.t) * ax.in0 * ay.in0, w01 = ax.t * (1 - ay.t) * ax.in1 * ay.in0;
+          const float w10 = (1 - ax.t) * ay.t * ax.in0 * ay.in1, w11 = ax.t * ay.t * ax.in1 * ay.in1;
+          const float v0 = (1 - az.t) * az.in0, v1 = az.t * az.in1;
+          const float* plane = P + m * H * W * R;
+          const float* p00 = plane + (ay.i0 * W + ax.i0) * R;
+          const float* p01 = plane + (ay.i0 * W + ax.i1) * R;
+          const float* p10 = plane + (ay.i1 * W + ax.i0) * R;
+          const float* p11 = plane + (ay.i1 * W + ax.i1) * R;
+          const float* l0 = Ln + (m * L + az.i0) * R;
+          const float* l1 = Ln + (m * L + az.i1) * R;
+#pragma omp simd reduction(+ : feature)
+          for (int64_t r = 0; r < R; ++r) {
+            feature += (w00 * p00[r] + w01 * p01[r] + w10 * p10[r] + w11 * p11[r]) * (v0 * l0[r] + v1 * l1[r]);
+          }
+        }
+        const float z = feature + shift_f;  // torch's softplus: linear above 20
+        out_sigma[i] = (z > 20.f ? z : std::log1p(std::exp(z))) * scale_f;
+      }
+    }
+  });
+  return {sigma, coords};
 }
 
 // sin and cos of x: Cody-Waite reduction by pi/2, then Cephes' single-precision polynomials on [-pi/4, pi/4].
@@ -378,6 +461,7 @@ std::vector<torch::Tensor> encode_backward(const torch::Tensor& grad, const torc
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, module) {
   module.def("forward", &forward, "VM features [N, 3R] at coords [N, 3]");
   module.def("backward", &backward, "Gradients of the VM features: planes, lines and (optionally) coords");
+  module.def("ray_density", &ray_density, "Density [B, S] and factor coords [B*S, 3] of samples along rays");
   module.def("encode", &encode, "The shader input [a, sin, cos, b, sin, cos] at 2^k, k < a_pe / b_pe, zero-padded");
   module.def("encode_backward", &encode_backward, "Gradients of the encoding with respect to a and b");
 }

@@ -1,5 +1,6 @@
-"""The field's fused CPU kernels: the VM factor lookup at points (reference: ``grid_sample``) and the shader's
-input encoding (reference: ``field._EncodedInputs``).
+"""The field's fused CPU kernels: the VM factor lookup at points (reference: ``grid_sample``), the density along rays
+without gradients (reference: the torch path of ``VMField.ray_samples``) and the shader's input encoding
+(reference: ``field._EncodedInputs``).
 
 The fused kernels (``vm_kernel.cpp``) are one torch C++ extension compiled on first use (``make install`` builds
 it ahead) for this CPU (``-march=native``) into torch's extension cache, keyed by its source and the CPU.
@@ -107,6 +108,31 @@ def fused_vm_features(planes: torch.Tensor, lines: torch.Tensor, coords: torch.T
     if load() is None:
         raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
     return _FusedVMFeatures.apply(planes, lines, coords)
+
+
+@torch.no_grad()
+def fused_ray_density(
+    field_planes: torch.Tensor,
+    field_lines: torch.Tensor,
+    occupancy: torch.Tensor | None,
+    origins: torch.Tensor,
+    dirs: torch.Tensor,
+    depths: torch.Tensor,
+    shift: float,
+    scale: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Density ``[B, S]`` and factor coordinates ``[B*S, 3]`` of the samples at ``depths [B, S]`` along field-frame
+    rays ``origins + t dirs`` (no gradients): ``VMField.density`` at ``VMField.grid_coords`` of the points, 0 in
+    cells ``occupancy`` (``[M, M, M]`` bool, or None) rules out, by the fused kernel (which must load)."""
+    if load() is None:
+        raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
+    planes_hwr = field_planes.permute(0, 2, 3, 1).contiguous()
+    lines_lr = field_lines[..., 0].transpose(1, 2).contiguous()
+    mask = torch.empty(0, dtype=torch.bool) if occupancy is None else occupancy.contiguous()
+    sigma, coords = _module.ray_density(
+        planes_hwr, lines_lr, mask, origins.contiguous(), dirs.contiguous(), depths.contiguous(), shift, scale
+    )
+    return sigma, coords
 
 
 class _FusedEncoding(torch.autograd.Function):

@@ -180,25 +180,11 @@ def _field_depth(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Expected depth from density alone (no shading), the weights' normalised mean, or mid-ray if empty; and
     whether the ray meets a surface (opacity above :data:`PLACED_OPACITY`)."""
-    sigma = _density(field, _coords(field, o_f, d_f, t), t.shape)
+    sigma = field.ray_samples(o_f, d_f, t)[1]
     weights = composite(sigma, torch.zeros(*t.shape, 3, device=t.device), t, step_scale)["weights"][:, :-1]
     acc = weights.sum(-1)
     depth = (weights * t[:, :-1]).sum(-1) / acc.clamp_min(1e-6)
     return torch.where(acc > 0.1, depth, t[:, t.shape[1] // 2]), acc > PLACED_OPACITY
-
-
-def _coords(field: VMField, o_f: torch.Tensor, d_f: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """Factor coordinates ``[B*S, 3]`` of the samples at depths ``t [B, S]``."""
-    return field.grid_coords(o_f[:, None, :] + t[..., None] * d_f[:, None, :]).reshape(-1, 3)
-
-
-def _density(field: VMField, coords: torch.Tensor, shape: torch.Size) -> torch.Tensor:
-    """Density at ``coords``, zero in cells the occupancy mask rules out, reshaped to ``shape``."""
-    occupied = field.occupied(coords)
-    sigma = torch.zeros(coords.shape[0], device=coords.device)
-    if occupied.any():
-        sigma = sigma.masked_scatter(occupied, field.density(coords[occupied]))
-    return sigma.reshape(shape)
 
 
 def _shade(
@@ -211,8 +197,7 @@ def _shade(
     colour: bool,
 ) -> dict[str, torch.Tensor]:
     batch, samples = t.shape
-    coords = _coords(field, o_f, d_f, t)
-    sigma = _density(field, coords, t.shape)
+    coords, sigma = field.ray_samples(o_f, d_f, t)
     rgb = torch.zeros(batch * samples, 3, device=t.device)
     if colour:
         # Shade only samples whose weight can show; the weights come from density alone.
