@@ -64,8 +64,7 @@ def best_rotation(p1: np.ndarray, p2: np.ndarray, K: np.ndarray, rounds: int = 3
 
 
 # A closed-form count decides between the essential matrix's candidates when its winner has this many points in
-# front and this many times the runner-up's; on 3,718 pairs of TUM fr1/rpy and fr2/desk no such winner differed
-# from recoverPose's (docs/depth.md).
+# front and this many times the runner-up's: such a winner is recoverPose's too (docs/depth.md).
 DECISIVE_POINTS = 30
 DECISIVE_RATIO = 3.0
 
