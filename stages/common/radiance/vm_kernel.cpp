@@ -60,15 +60,48 @@ inline void axpy(float* __restrict__ y, float a, const float* __restrict__ x, in
   for (int64_t r = 0; r < n; ++r) y[r] += a * x[r];
 }
 
-void check_inputs(const torch::Tensor& planes, const torch::Tensor& lines, const torch::Tensor& coords) {
-  TORCH_CHECK(planes.device().is_cpu() && lines.device().is_cpu() && coords.device().is_cpu(), "CPU tensors only");
-  TORCH_CHECK(planes.scalar_type() == torch::kFloat && lines.scalar_type() == torch::kFloat &&
-                  coords.scalar_type() == torch::kFloat,
-              "float32 tensors only");
+void check_factors(const torch::Tensor& planes, const torch::Tensor& lines) {
+  TORCH_CHECK(planes.device().is_cpu() && lines.device().is_cpu(), "CPU tensors only");
+  TORCH_CHECK(planes.scalar_type() == torch::kFloat && lines.scalar_type() == torch::kFloat, "float32 tensors only");
   TORCH_CHECK(planes.dim() == 4 && planes.size(0) == 3 && planes.is_contiguous(), "planes must be [3, H, W, R]");
   TORCH_CHECK(lines.dim() == 3 && lines.size(0) == 3 && lines.is_contiguous(), "lines must be [3, L, R]");
   TORCH_CHECK(lines.size(2) == planes.size(3), "planes and lines differ in rank");
+}
+
+void check_inputs(const torch::Tensor& planes, const torch::Tensor& lines, const torch::Tensor& coords) {
+  check_factors(planes, lines);
+  TORCH_CHECK(coords.device().is_cpu() && coords.scalar_type() == torch::kFloat, "float32 CPU coords only");
   TORCH_CHECK(coords.dim() == 2 && coords.size(1) == 3 && coords.is_contiguous(), "coords must be [N, 3]");
+}
+
+// Pair m's four plane corners and two line ends around point x, with their interpolation weights.
+struct Corners {
+  float w00, w01, w10, w11, v0, v1;
+  const float *p00, *p01, *p10, *p11, *l0, *l1;
+};
+
+inline Corners corners(const float* x, int m, const float* P, const float* Ln, int64_t H, int64_t W, int64_t L,
+                       int64_t R) {
+  const Axis ax = axis(x[PLANE_X[m]], W), ay = axis(x[PLANE_Y[m]], H), az = axis(x[LINE_Z[m]], L);
+  const float* plane = P + m * H * W * R;
+  return {(1 - ax.t) * (1 - ay.t) * ax.in0 * ay.in0,
+          ax.t * (1 - ay.t) * ax.in1 * ay.in0,
+          (1 - ax.t) * ay.t * ax.in0 * ay.in1,
+          ax.t * ay.t * ax.in1 * ay.in1,
+          (1 - az.t) * az.in0,
+          az.t * az.in1,
+          plane + (ay.i0 * W + ax.i0) * R,
+          plane + (ay.i0 * W + ax.i1) * R,
+          plane + (ay.i1 * W + ax.i0) * R,
+          plane + (ay.i1 * W + ax.i1) * R,
+          Ln + (m * L + az.i0) * R,
+          Ln + (m * L + az.i1) * R};
+}
+
+// The plane value times the line value of rank r at the corners' point.
+inline float product(const Corners& c, int64_t r) {
+  const float on_plane = c.w00 * c.p00[r] + c.w01 * c.p01[r] + c.w10 * c.p10[r] + c.w11 * c.p11[r];
+  return on_plane * (c.v0 * c.l0[r] + c.v1 * c.l1[r]);
 }
 
 torch::Tensor forward(const torch::Tensor& planes, const torch::Tensor& lines, const torch::Tensor& coords) {
@@ -84,22 +117,10 @@ torch::Tensor forward(const torch::Tensor& planes, const torch::Tensor& lines, c
     for (int64_t i = begin; i < end; ++i) {
       const float* x = X + 3 * i;
       for (int m = 0; m < 3; ++m) {
-        const Axis ax = axis(x[PLANE_X[m]], W), ay = axis(x[PLANE_Y[m]], H), az = axis(x[LINE_Z[m]], L);
-        const float w00 = (1 - ax.t) * (1 - ay.t) * ax.in0 * ay.in0, w01 = ax.t * (1 - ay.t) * ax.in1 * ay.in0;
-        const float w10 = (1 - ax.t) * ay.t * ax.in0 * ay.in1, w11 = ax.t * ay.t * ax.in1 * ay.in1;
-        const float v0 = (1 - az.t) * az.in0, v1 = az.t * az.in1;
-        const float* plane = P + m * H * W * R;
-        const float* p00 = plane + (ay.i0 * W + ax.i0) * R;
-        const float* p01 = plane + (ay.i0 * W + ax.i1) * R;
-        const float* p10 = plane + (ay.i1 * W + ax.i0) * R;
-        const float* p11 = plane + (ay.i1 * W + ax.i1) * R;
-        const float* l0 = Ln + (m * L + az.i0) * R;
-        const float* l1 = Ln + (m * L + az.i1) * R;
+        const Corners c = corners(x, m, P, Ln, H, W, L, R);
         float* o = O + i * 3 * R + m * R;
 #pragma omp simd
-        for (int64_t r = 0; r < R; ++r) {
-          o[r] = (w00 * p00[r] + w01 * p01[r] + w10 * p10[r] + w11 * p11[r]) * (v0 * l0[r] + v1 * l1[r]);
-        }
+        for (int64_t r = 0; r < R; ++r) o[r] = product(c, r);
       }
     }
   });
@@ -197,11 +218,10 @@ std::vector<torch::Tensor> ray_density(const torch::Tensor& planes, const torch:
                                        const torch::Tensor& occupancy, const torch::Tensor& origins,
                                        const torch::Tensor& dirs, const torch::Tensor& depths, double shift,
                                        double scale) {
-  const int64_t B = depths.size(0), S = depths.size(1);
-  auto probe = torch::zeros({1, 3}, depths.options());
-  check_inputs(planes, lines, probe);
+  check_factors(planes, lines);
   TORCH_CHECK(origins.is_contiguous() && dirs.is_contiguous() && depths.is_contiguous() && depths.dim() == 2,
               "origins, dirs [B, 3] and depths [B, S] must be contiguous");
+  const int64_t B = depths.size(0), S = depths.size(1);
   TORCH_CHECK(origins.scalar_type() == torch::kFloat && dirs.scalar_type() == torch::kFloat &&
                   depths.scalar_type() == torch::kFloat,
               "float32 rays only");
@@ -242,21 +262,9 @@ std::vector<torch::Tensor> ray_density(const torch::Tensor& planes, const torch:
         }
         float feature = 0.f;
         for (int m = 0; m < 3; ++m) {
-          const Axis ax = axis(c[PLANE_X[m]], W), ay = axis(c[PLANE_Y[m]], H), az = axis(c[LINE_Z[m]], L);
-          const float w00 = (1 - ax.t) * (1 - ay.t) * ax.in0 * ay.in0, w01 = ax.t * (1 - ay.t) * ax.in1 * ay.in0;
-          const float w10 = (1 - ax.t) * ay.t * ax.in0 * ay.in1, w11 = ax.t * ay.t * ax.in1 * ay.in1;
-          const float v0 = (1 - az.t) * az.in0, v1 = az.t * az.in1;
-          const float* plane = P + m * H * W * R;
-          const float* p00 = plane + (ay.i0 * W + ax.i0) * R;
-          const float* p01 = plane + (ay.i0 * W + ax.i1) * R;
-          const float* p10 = plane + (ay.i1 * W + ax.i0) * R;
-          const float* p11 = plane + (ay.i1 * W + ax.i1) * R;
-          const float* l0 = Ln + (m * L + az.i0) * R;
-          const float* l1 = Ln + (m * L + az.i1) * R;
+          const Corners pair = corners(c, m, P, Ln, H, W, L, R);
 #pragma omp simd reduction(+ : feature)
-          for (int64_t r = 0; r < R; ++r) {
-            feature += (w00 * p00[r] + w01 * p01[r] + w10 * p10[r] + w11 * p11[r]) * (v0 * l0[r] + v1 * l1[r]);
-          }
+          for (int64_t r = 0; r < R; ++r) feature += product(pair, r);
         }
         const float z = feature + shift_f;  // torch's softplus: linear above 20
         out_sigma[i] = (z > 20.f ? z : std::log1p(std::exp(z))) * scale_f;
