@@ -339,16 +339,19 @@ class IncrementalFit:
             p.requires_grad_(self.spec.refine_poses)
         fixed = torch.from_numpy(self.frozen | self.test).to(self.device)
         pose_opt = self._pose_opt
+        # The losses reach the window's frames and their flow neighbours on either side.
+        span = (min(window) - 1, max(window) + 2)
         for _ in range(count):
             scale = self.spec.pose_lr_decay ** min(trainer.step_count / max(self._life, 1), 1.0)
             pose_opt.param_groups[0]["lr"] = self.spec.lr_translation * scale
             pose_opt.param_groups[1]["lr"] = self.spec.lr_rotation * scale
             pose_opt.zero_grad(set_to_none=True)
-            trainer.step(
-                train_frames,
-                extra_loss=lambda batch, outputs, loss: self._joint_loss(batch, outputs, loss, window),
-                recent=[k for k in recent if not self.test[k]],
-            )
+            with self.poses.evaluated_once(*span):
+                trainer.step(
+                    train_frames,
+                    extra_loss=lambda batch, outputs, loss: self._joint_loss(batch, outputs, loss, window),
+                    recent=[k for k in recent if not self.test[k]],
+                )
             for p in self._frame_parameters():
                 if p.grad is not None:
                     p.grad[fixed] = 0

@@ -8,6 +8,8 @@ from the field's own rendered depth as it goes.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -108,8 +110,27 @@ class PoseSet(torch.nn.Module):
         self.register_buffer("base", torch.as_tensor(np.asarray(c2w), dtype=torch.float32).clone())
         self.rho = torch.nn.Parameter(torch.zeros(len(c2w), 3))
         self.omega = torch.nn.Parameter(torch.zeros(len(c2w), 3))
+        self._span: tuple[int, torch.Tensor] | None = None
+
+    @contextlib.contextmanager
+    def evaluated_once(self, first: int, stop: int) -> Iterator[None]:
+        """Within, the poses of frames ``first .. stop - 1`` come from one exponential (and one backward) over
+        that span, instead of one per call: an optimiser step makes half a dozen calls, each a few dozen tiny
+        ops. Leave before the twists change."""
+        first, stop = max(first, 0), min(stop, len(self.base))
+        span = self.base[first:stop] @ se3_exp(torch.cat([self.rho[first:stop], self.omega[first:stop]], -1))
+        self._span = (first, span)
+        try:
+            yield
+        finally:
+            self._span = None
 
     def forward(self, index: torch.Tensor) -> torch.Tensor:
+        if self._span is not None:
+            first, span = self._span
+            local = index - first
+            if bool(((local >= 0) & (local < len(span))).all()):
+                return span[local]
         # A batch names each of its few frames once per ray: take each frame's exponential once.
         frames, of_frame = torch.unique(index, return_inverse=True)
         return (self.base[frames] @ se3_exp(torch.cat([self.rho[frames], self.omega[frames]], -1)))[of_frame]
