@@ -288,20 +288,20 @@ class IncrementalFit:
         gen = torch.Generator().manual_seed(len(pairs))
         pix = torch.randint(0, self.width * self.height, (self.spec.fba_points,), generator=gen).to(self.device)
         uv = torch.stack([pix % self.width, pix // self.width], -1).float() + 0.5
-        points = []
-        for k in pairs:
-            depth = torch.full((len(pix),), self.scene_depth, device=self.device)
-            if k - 1 in self.store.prior:
-                inv = self.alignment.aligned_inverse(
-                    torch.full((len(pix),), k - 1, device=self.device), self.store.prior[k - 1][pix]
-                )
-                depth = torch.where(inv > 0, 1 / inv.clamp_min(1e-9), depth)
-            points.append(backproject(uv, depth, self.Kt))
+        depth = torch.full((len(pairs), len(pix)), self.scene_depth, device=self.device)
+        with_prior = [row for row, k in enumerate(pairs) if k - 1 in self.store.prior]
+        if with_prior:
+            frames = torch.tensor([pairs[row] - 1 for row in with_prior], device=self.device)
+            prior = torch.stack([self.store.prior[int(k)][pix] for k in frames])
+            inv = self.alignment.aligned_inverse(frames.repeat_interleave(len(pix)), prior.reshape(-1))
+            inv = inv.reshape(prior.shape)
+            depth[with_prior] = torch.where(inv > 0, 1 / inv.clamp_min(1e-9), depth[with_prior])
+        points = backproject(uv.expand(len(pairs), -1, -1), depth, self.Kt)
         index = torch.tensor(pairs, device=self.device)
         refined = torch.linalg.inv(self.poses(index)) @ self.poses(index - 1)
         tracked = torch.as_tensor(self.relative[pairs], dtype=torch.float32, device=self.device)
         rotation_only = torch.from_numpy(self.track_state[pairs] == ROTATION_ONLY).to(self.device)
-        term = fba_consistency_loss(self.Kt, torch.stack(points), refined, tracked, rotation_only)
+        term = fba_consistency_loss(self.Kt, points, refined, tracked, rotation_only)
         losses["fba"] = float(term.detach())
         return term
 

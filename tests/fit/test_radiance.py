@@ -10,6 +10,7 @@ from stages.common.radiance.field import (
     VMField,
     contract,
     dense_volume,
+    dilate,
     resolution_schedule,
     vm_features,
     vm_features_separate,
@@ -207,6 +208,14 @@ def test_occupancy_does_not_depend_on_the_slabs_it_is_computed_in():
     mask = field.occupancy.clone()
     sliced = field.update_occupancy(cells=24, threshold=0.9, min_share=0.0, chunk=1)  # one z slice at a time
     assert 0.05 < whole < 0.95 and sliced == whole and torch.equal(field.occupancy, mask)
+
+
+def test_occupancy_dilation_is_a_3x3x3_max_pool():
+    generator = torch.Generator().manual_seed(4)
+    for shape, share in [((20, 17, 9), 0.02), ((6, 5, 4), 0.3), ((1, 3, 2), 0.5), ((1, 1, 1), 1.0)]:
+        mask = torch.rand(shape, generator=generator) < share
+        pooled = F.max_pool3d(mask.float()[None, None], 3, stride=1, padding=1)[0, 0] > 0
+        assert torch.equal(dilate(mask), pooled)
 
 
 def test_field_round_trips_through_hdf5(tmp_path):

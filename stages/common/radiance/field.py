@@ -325,7 +325,7 @@ class VMField(nn.Module):
         device = self.centre.device
         ax = (torch.arange(cells, device=device, dtype=torch.float32) + 0.5) / cells * 2 - 1
         yy, xx = torch.meshgrid(ax, ax, indexing="ij")
-        keep = torch.empty(cells, cells, cells, device=device)
+        keep = torch.empty(cells, cells, cells, dtype=torch.bool, device=device)
         slab = max(1, chunk // (cells * cells))
         for z0 in range(0, cells, slab):
             zs = ax[z0 : z0 + slab]
@@ -337,7 +337,7 @@ class VMField(nn.Module):
             stretch = torch.where(radius > 1, 1 / (2 - radius).clamp_min(1e-2).square(), torch.ones_like(radius))
             alpha = 1 - torch.exp(-sigma * (4.0 / cells) * stretch)
             keep[z0 : z0 + slab] = (alpha > threshold).reshape(shape)
-        occupancy = F.max_pool3d(keep[None, None], 3, stride=1, padding=1)[0, 0] > 0
+        occupancy = dilate(keep)
         share = float(occupancy.float().mean())
         if share >= min_share:
             self.occupancy = occupancy
@@ -389,6 +389,19 @@ class VMField(nn.Module):
         if "occupancy" in group:
             field.occupancy = torch.from_numpy(group["occupancy"][()])
         return field.to(device)
+
+
+def dilate(mask: torch.Tensor) -> torch.Tensor:
+    """A boolean volume dilated by one cell along each axis and diagonal (a 3x3x3 box, as a max pool of size 3
+    and padding 1): one shifted OR per side and axis, where ``max_pool3d`` took 70-110 ms at 128^3 on the CPU."""
+    out = mask
+    for dim in range(mask.dim()):
+        grown = out.clone()
+        n = out.shape[dim]
+        grown.narrow(dim, 1, n - 1).logical_or_(out.narrow(dim, 0, n - 1))
+        grown.narrow(dim, 0, n - 1).logical_or_(out.narrow(dim, 1, n - 1))
+        out = grown
+    return out
 
 
 def _walk(group: h5py.Group) -> list[str]:
