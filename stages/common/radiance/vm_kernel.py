@@ -3,7 +3,8 @@ without gradients (reference: the torch path of ``VMField.ray_samples``) and the
 (reference: ``field._EncodedInputs``).
 
 The fused kernels (``vm_kernel.cpp``) are one torch C++ extension compiled on first use (``make install`` builds
-it ahead) for this CPU (``-march=native``) into torch's extension cache, keyed by its source and the CPU.
+it ahead) for this CPU (``-march=native``) into torch's extension cache, keyed by its source, where it lies and the
+CPU.
 ``--kernel`` chooses: ``torch`` is the reference path, ``fused`` requires the kernels, ``auto`` uses them for
 float32 CPU tensors when it builds and falls back to the reference otherwise (with one warning). CUDA tensors
 always take the reference path.
@@ -49,7 +50,10 @@ def load() -> ModuleType | None:
     try:
         from torch.utils import cpp_extension
 
-        digest = hashlib.sha1(_SOURCE.read_bytes() + _cpu_signature()).hexdigest()[:12]
+        # The source's path is in the key too: torch's build files name it, so two checkouts sharing one build
+        # would rebuild it (about 40 s) each time the other had been used.
+        key = _SOURCE.read_bytes() + str(_SOURCE.resolve()).encode() + _cpu_signature()
+        digest = hashlib.sha1(key).hexdigest()[:12]
         log.info("loading the fused VM kernel (compiled once per source version, about a minute)")
         _module = cpp_extension.load(
             name=f"dpsr_vm_kernel_{digest}",
