@@ -291,9 +291,10 @@ class IncrementalFit:
         depth = torch.full((len(pairs), len(pix)), self.scene_depth, device=self.device)
         with_prior = [row for row, k in enumerate(pairs) if k - 1 in self.store.prior]
         if with_prior:
-            frames = torch.tensor([pairs[row] - 1 for row in with_prior], device=self.device)
-            prior = torch.stack([self.store.prior[int(k)][pix] for k in frames])
-            inv = self.alignment.aligned_inverse(frames.repeat_interleave(len(pix)), prior.reshape(-1))
+            previous = [pairs[row] - 1 for row in with_prior]
+            prior = torch.stack([self.store.prior[k][pix] for k in previous])
+            frames = torch.tensor(previous, device=self.device).repeat_interleave(len(pix))
+            inv = self.alignment.aligned_inverse(frames, prior.reshape(-1))
             inv = inv.reshape(prior.shape)
             depth[with_prior] = torch.where(inv > 0, 1 / inv.clamp_min(1e-9), depth[with_prior])
         points = backproject(uv.expand(len(pairs), -1, -1), depth, self.Kt)

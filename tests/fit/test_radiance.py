@@ -5,6 +5,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from stages.common.radiance import vm_kernel
 from stages.common.radiance.field import (
     FieldConfig,
     VMField,
@@ -162,6 +163,29 @@ def test_rays_whose_surface_is_placed_take_fewer_stratified_samples_and_the_rest
         )
     # Without the option every ray keeps its stratified samples.
     assert render_rays(field, o, d, SamplingConfig(strat=24, surface=4, bf16=False), guide=guide)["t"].shape == (3, 28)
+
+
+def test_a_render_without_gradients_composites_as_training_does():
+    # Rendering reuses the density-only weights for the colour; training composites again for its gradients.
+    field = _field(resolution=33, seed=5)
+    with torch.no_grad():
+        field.density_planes[0, 0, 17:, 17:] += 1.0  # a slab at z = 0.5 over one quadrant, in a faint cloud
+        z = torch.linspace(-1, 1, 33)
+        field.density_lines[0, 0, :, 0] += 30.0 * torch.exp(-(((z - 0.25) / 0.03) ** 2))
+    g = torch.Generator().manual_seed(6)
+    o = torch.cat([torch.rand(64, 2, generator=g) * 1.6 - 0.8, torch.zeros(64, 1)], -1)
+    d = torch.nn.functional.normalize(torch.randn(64, 3, generator=g) * 0.2 + torch.tensor([0.0, 0.0, 1.0]), dim=-1)
+    spec = SamplingConfig(strat=24, placed_strat=8, surface=4, bf16=False)
+    vm_kernel.use("torch")  # the fused density runs only without gradients; compare like with like
+    try:
+        with torch.no_grad():
+            rendered = render_rays(field, o, d, spec)
+        trained = render_rays(field, o, d, spec)
+    finally:
+        vm_kernel.use("auto")
+    assert trained["rgb"].requires_grad and (rendered["acc"] > 0.5).any() and (rendered["rgb"] > 0).any()
+    for name in ("rgb", "depth", "acc", "weights", "t"):
+        torch.testing.assert_close(rendered[name], trained[name].detach(), rtol=0, atol=0)
 
 
 def test_a_depth_only_render_gives_the_full_render_s_depth_and_opacity():
