@@ -166,7 +166,7 @@ def test_rays_whose_surface_is_placed_take_fewer_stratified_samples_and_the_rest
 
 
 def test_a_render_without_gradients_composites_as_training_does():
-    # Rendering reuses the density-only weights for the colour; training composites again for its gradients.
+    # The renderer's samples, weights and colours are the training's, gradients aside.
     field = _field(resolution=33, seed=5)
     with torch.no_grad():
         field.density_planes[0, 0, 17:, 17:] += 1.0  # a slab at z = 0.5 over one quadrant, in a faint cloud

@@ -199,20 +199,15 @@ def _shade(
     batch, samples = t.shape
     coords, sigma = field.ray_samples(o_f, d_f, t)
     rgb = torch.zeros(batch * samples, 3, device=t.device)
-    if not colour:
-        return {**composite(sigma, rgb.reshape(batch, samples, 3), t, step_scale), "t": t}
-    # Shade only samples whose weight can show; the weights come from density alone.
-    with torch.no_grad():
-        unshaded = composite(sigma, rgb.reshape(batch, samples, 3), t, step_scale)
-    visible = (unshaded["weights"] > spec.weight_threshold).reshape(-1)
-    if visible.any():
-        viewdirs = torch.nn.functional.normalize(d_f, dim=-1)[:, None, :].expand(batch, samples, 3).reshape(-1, 3)
-        rgb = rgb.masked_scatter(visible[:, None], field.radiance(coords[visible], viewdirs[visible], spec.bf16))
-    rgb = rgb.reshape(batch, samples, 3)
-    if torch.is_grad_enabled():  # training: composite again, for the gradients through the weights
-        return {**composite(sigma, rgb, t, step_scale), "t": t}
-    # Rendering: the weights are the ones already composited; only the colour is new (composite's own sum).
-    return {**unshaded, "rgb": (unshaded["weights"][..., None] * rgb).sum(-2), "t": t}
+    if colour:
+        # Shade only samples whose weight can show; the weights come from density alone.
+        with torch.no_grad():
+            w = composite(sigma, rgb.reshape(batch, samples, 3), t, step_scale)["weights"]
+        visible = (w > spec.weight_threshold).reshape(-1)
+        if visible.any():
+            viewdirs = torch.nn.functional.normalize(d_f, dim=-1)[:, None, :].expand(batch, samples, 3).reshape(-1, 3)
+            rgb = rgb.masked_scatter(visible[:, None], field.radiance(coords[visible], viewdirs[visible], spec.bf16))
+    return {**composite(sigma, rgb.reshape(batch, samples, 3), t, step_scale), "t": t}
 
 
 @torch.no_grad()
