@@ -118,8 +118,7 @@ class PoseSet(torch.nn.Module):
         that span, instead of one per call: an optimiser step makes half a dozen calls, each a few dozen tiny
         ops. Leave before the twists change."""
         first, stop = max(first, 0), min(stop, len(self.base))
-        span = self.base[first:stop] @ se3_exp(torch.cat([self.rho[first:stop], self.omega[first:stop]], -1))
-        self._span = (first, span)
+        self._span = (first, self._composed(slice(first, stop)))
         try:
             yield
         finally:
@@ -133,7 +132,11 @@ class PoseSet(torch.nn.Module):
                 return span[local]
         # A batch names each of its few frames once per ray: take each frame's exponential once.
         frames, of_frame = torch.unique(index, return_inverse=True)
-        return (self.base[frames] @ se3_exp(torch.cat([self.rho[frames], self.omega[frames]], -1)))[of_frame]
+        return self._composed(frames)[of_frame]
+
+    def _composed(self, frames: torch.Tensor | slice) -> torch.Tensor:
+        """``base_k exp([rho_k, omega_k])`` of ``frames``."""
+        return self.base[frames] @ se3_exp(torch.cat([self.rho[frames], self.omega[frames]], -1))
 
     def freeze(self) -> PoseSet:
         self.rho.requires_grad_(False)

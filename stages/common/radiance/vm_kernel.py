@@ -84,12 +84,16 @@ def fused_applies(*tensors: torch.Tensor) -> bool:
     return load() is not None
 
 
+def _kernel_layout(planes: torch.Tensor, lines: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The field's factors ``[3, R, n, n]`` and ``[3, R, n, 1]`` as the kernels read them, ``[3, n, n, R]`` and
+    ``[3, n, R]`` (detached). Channels-last planes are already ``[3, n, n, R]`` in memory: their permute is free."""
+    return planes.detach().permute(0, 2, 3, 1).contiguous(), lines.detach()[..., 0].transpose(1, 2).contiguous()
+
+
 class _FusedVMFeatures(torch.autograd.Function):
     @staticmethod
     def forward(ctx, planes: torch.Tensor, lines: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
-        # [3, R, n, n] channels-last is [3, n, n, R] in memory: the permute is free for the field's parameters.
-        planes_hwr = planes.detach().permute(0, 2, 3, 1).contiguous()
-        lines_lr = lines.detach()[..., 0].transpose(1, 2).contiguous()
+        planes_hwr, lines_lr = _kernel_layout(planes, lines)
         coords = coords.detach().contiguous()
         ctx.save_for_backward(planes_hwr, lines_lr, coords)
         return _module.forward(planes_hwr, lines_lr, coords)
@@ -130,8 +134,7 @@ def fused_ray_density(
     cells ``occupancy`` (``[M, M, M]`` bool, or None) rules out, by the fused kernel (which must load)."""
     if load() is None:
         raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
-    planes_hwr = field_planes.permute(0, 2, 3, 1).contiguous()
-    lines_lr = field_lines[..., 0].transpose(1, 2).contiguous()
+    planes_hwr, lines_lr = _kernel_layout(field_planes, field_lines)
     mask = torch.empty(0, dtype=torch.bool) if occupancy is None else occupancy.contiguous()
     sigma, coords = _module.ray_density(
         planes_hwr, lines_lr, mask, origins.contiguous(), dirs.contiguous(), depths.contiguous(), shift, scale
