@@ -1,5 +1,6 @@
-"""The fused CPU kernels against their references: the VM lookup (two ``grid_sample`` calls and a product) and the
-shader's input encoding (``field._EncodedInputs``)."""
+"""The fused CPU kernels against their references: the VM lookup (two ``grid_sample`` calls and a product), the
+density and compositing along rays, and the shader's input (``field._EncodedInputs``, and the appearance lookup and
+basis before it)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import torch
 from stages.common.errors import DpsrInputError
 from stages.common.radiance import vm_kernel
 from stages.common.radiance.field import MLP_ROWS, FieldConfig, Shader, VMField, _EncodedInputs, vm_features
+from stages.common.radiance.volume import composite
 
 pytestmark = pytest.mark.skipif(shutil.which("g++") is None, reason="no C++ compiler to build the fused kernel")
 
@@ -143,7 +145,7 @@ def _assert_same_input_gradients(got, want, inputs, upstream):
         torch.testing.assert_close(g, w, atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize(("feature_pe", "view_pe"), [(2, 2), (0, 3), (4, 0)])
+@pytest.mark.parametrize(("feature_pe", "view_pe"), [(2, 2), (0, 3), (4, 0), (1, 2)])
 def test_fused_encoding_matches_the_reference_in_value_and_gradient(feature_pe, view_pe):
     features, dirs = _encoding_inputs(1000, seed=feature_pe + 10 * view_pe)
     expected = _EncodedInputs.apply(features, dirs, feature_pe, view_pe, None)
@@ -191,17 +193,64 @@ def test_the_shader_pads_its_bfloat16_batches_without_changing_them(kernel):
     torch.testing.assert_close(grad_padded, grad_direct, atol=2e-3, rtol=1e-2)
 
 
+def test_fused_compositing_matches_the_torch_path():
+    g = torch.Generator().manual_seed(11)
+    sigma = torch.rand(200, 20, generator=g) * 5
+    sigma[sigma < 1.5] = 0.0  # empty stretches
+    sigma[:10] *= 1e4  # rays that turn opaque at once
+    sigma[100:] *= 0.02  # and faint ones that stay mostly clear
+    t = torch.sort(torch.rand(200, 20, generator=g) * 8 + 0.1, -1).values
+    step_scale = torch.rand(200, generator=g) + 0.5
+    rgb = torch.rand(200, 20, 3, generator=g)
+    for colour in (rgb, None):
+        results = {}
+        for kernel in ("torch", "fused"):
+            vm_kernel.use(kernel)
+            with torch.no_grad():
+                results[kernel] = composite(sigma, colour, t, step_scale)
+        for name in ("rgb", "depth", "acc", "weights"):
+            torch.testing.assert_close(results["fused"][name], results["torch"][name], atol=1e-5, rtol=1e-6)
+    assert (results["torch"]["acc"] > 0.99).any() and (results["torch"]["acc"] < 0.5).any()
+
+
+@pytest.mark.parametrize("bf16", [False, True])
+def test_the_shader_input_in_one_pass_matches_the_separate_steps(bf16):
+    """Without gradients the appearance lookup, the basis and the encoding are one kernel; with gradients (or with
+    the torch kernel) they are separate steps, which it must match: to round-off in float32, and in bfloat16 to
+    the separate fused steps' rounding (the torch lookup's own round-off can move a bfloat16 rounding)."""
+    torch.manual_seed(0)
+    field = VMField(FieldConfig(app_rank=6, app_dim=9, hidden=16), 21, np.zeros(3), 1.0, torch.Generator())
+    with torch.no_grad():
+        for p in field.parameters():
+            p.normal_(0.0, 0.5)
+    coords = _points(700, seed=12).detach()  # beyond the cube and on its faces too
+    dirs = torch.nn.functional.normalize(torch.randn(len(coords), 3), dim=-1)
+    with torch.no_grad():
+        one_pass = field.radiance(coords, dirs, bf16)
+        vm_kernel.use("torch")
+        reference = field.radiance(coords, dirs, bf16)
+        vm_kernel.use("auto")
+    separate = field.radiance(coords, dirs, bf16).detach()  # gradients on: the separate fused steps
+    torch.testing.assert_close(one_pass, separate, atol=1e-6 if not bf16 else 2e-3, rtol=0)
+    torch.testing.assert_close(one_pass, reference, atol=1e-5 if not bf16 else 2e-2, rtol=0)
+    assert one_pass.std() > 0.05  # the colours really vary
+
+
 def test_torch_kernel_is_the_reference_path(monkeypatch):
     def fail(*args):
         raise AssertionError("the fused kernel ran")
 
-    monkeypatch.setattr(vm_kernel, "fused_vm_features", fail)
-    monkeypatch.setattr(vm_kernel, "fused_encoding", fail)
+    for name in ("fused_vm_features", "fused_encoding", "fused_shader_input", "fused_ray_density", "fused_composite"):
+        monkeypatch.setattr(vm_kernel, name, fail)
     vm_kernel.use("torch")
     field = VMField(FieldConfig(density_rank=2, app_rank=2, hidden=8), 5, np.zeros(3), 1.0)
     coords = torch.rand(10, 3) * 2 - 1
-    field.radiance(coords, torch.nn.functional.normalize(torch.randn(10, 3), dim=-1))
-    field.density(coords)
+    for gradients in (True, False):
+        with torch.set_grad_enabled(gradients):
+            field.radiance(coords, torch.nn.functional.normalize(torch.randn(10, 3), dim=-1))
+            field.density(coords)
+            _, sigma = field.ray_samples(torch.zeros(2, 3), torch.ones(2, 3), torch.rand(2, 4))
+            composite(sigma, None, torch.rand(2, 4), torch.ones(2))
 
 
 def test_a_kernel_that_does_not_build_falls_back_or_refuses_in_one_line(monkeypatch, tmp_path, caplog):

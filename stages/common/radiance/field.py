@@ -138,14 +138,26 @@ class Shader(nn.Module):
         nn.init.constant_(self.mlp[-1].bias, 0.0)
 
     def forward(self, features: torch.Tensor, viewdirs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
-        if not (bf16 and features.device.type == "cpu"):
-            return torch.sigmoid(self.mlp(self._encode(features, viewdirs, False, len(features))))
-        # oneDNN compiles a bfloat16 matmul for each new shape, which costs more than the product itself when
-        # every batch shades a different number of samples: rows padded to a multiple of MLP_ROWS reuse them.
-        rows = -(-len(features) // MLP_ROWS) * MLP_ROWS
-        x = self._encode(features, viewdirs, True, rows)
+        in_bf16 = self.runs_in_bf16(features, bf16)
+        x = self._encode(features, viewdirs, in_bf16, self.padded_rows(len(features), in_bf16))
+        return self.shade_encoded(x, len(features), in_bf16)
+
+    @staticmethod
+    def runs_in_bf16(features: torch.Tensor, bf16: bool) -> bool:
+        return bf16 and features.device.type == "cpu"
+
+    @staticmethod
+    def padded_rows(points: int, bf16: bool) -> int:
+        """Rows of the MLP's input: oneDNN compiles a bfloat16 matmul for each new shape, which costs more than the
+        product itself when every batch shades a different number of samples; a multiple of MLP_ROWS reuses them."""
+        return -(-points // MLP_ROWS) * MLP_ROWS if bf16 else points
+
+    def shade_encoded(self, x: torch.Tensor, points: int, bf16: bool) -> torch.Tensor:
+        """RGB of the first ``points`` rows of an encoded input ``x`` (:meth:`_encode`'s)."""
+        if not bf16:
+            return torch.sigmoid(self.mlp(x))
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            return torch.sigmoid(self.mlp(x)[: len(features)].float())
+            return torch.sigmoid(self.mlp(x)[:points].float())
 
     def _encode(self, features: torch.Tensor, viewdirs: torch.Tensor, bf16: bool, rows: int) -> torch.Tensor:
         """The MLP's input, written once, straight in its precision (the cast autocast would make), zero-padded
@@ -286,7 +298,25 @@ class VMField(nn.Module):
         return F.softplus(feat + self.spec.density_shift) * self.spec.density_scale
 
     def radiance(self, coords: torch.Tensor, viewdirs: torch.Tensor, bf16: bool = False) -> torch.Tensor:
-        """RGB in [0, 1] at factor coordinates ``[N, 3]`` seen along unit ``viewdirs [N, 3]``."""
+        """RGB in [0, 1] at factor coordinates ``[N, 3]`` seen along unit ``viewdirs [N, 3]``.
+
+        Without gradients, on the CPU, the appearance lookup, the basis and the shader's encoding are one pass of
+        the fused kernel (:func:`.vm_kernel.fused_shader_input`); the path below is its reference.
+        """
+        if not torch.is_grad_enabled() and vm_kernel.fused_applies(self.app_planes, coords, viewdirs):
+            in_bf16 = Shader.runs_in_bf16(coords, bf16)
+            x = vm_kernel.fused_shader_input(
+                self.app_planes,
+                self.app_lines,
+                coords,
+                self.basis.weight,
+                viewdirs,
+                self.spec.feature_pe,
+                self.spec.view_pe,
+                in_bf16,
+                Shader.padded_rows(len(coords), in_bf16),
+            )
+            return self.shader.shade_encoded(x, len(coords), in_bf16)
         if vm_kernel.fused_applies(self.app_planes, coords):
             feat = vm_kernel.fused_vm_features(self.app_planes, self.app_lines, coords)
         else:

@@ -14,15 +14,19 @@
 // the whole chain of field.py per sample in one pass: the point o + t d of each ray (field frame), its contraction
 // and factor coordinates, the occupancy mask's cell, and softplus(sum of the density products + shift) * scale.
 //
+// The compositing of samples along rays (no gradients) is volume.composite's in one pass per ray.
+//
 // The encoding writes [a, sin(2^k a), cos(2^k a), b, sin(2^k b), cos(2^k b)] per point (field._EncodedInputs's
 // layout) straight in the shader's precision, float32 or bfloat16. One polynomial sin / cos per value, then the
-// double-angle recurrence for the higher frequencies; the backward recomputes them from the inputs.
+// double-angle recurrence for the higher frequencies; the backward recomputes them from the inputs. Without
+// gradients, the appearance features, the basis matrix and the encoding are one pass (shader_input).
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
 
 #include <cmath>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -274,10 +278,72 @@ std::vector<torch::Tensor> ray_density(const torch::Tensor& planes, const torch:
   return {sigma, coords};
 }
 
+// Alpha compositing without gradients, volume.composite's arithmetic per ray: delta_s the distance to the next
+// sample (1e10 after the last) times the ray's step scale, alpha_s = 1 - exp(-sigma_s delta_s), transmittance
+// T_s = prod_{j<s} (1 - alpha_j + 1e-10), weight w_s = alpha_s T_s; then sum_s w_s rgb_s (when rgb is given),
+// the depth sum_s w_s t_s + (1 - sum_s w_s) t_last and the opacity before the last sample.
+std::vector<torch::Tensor> composite(const torch::Tensor& sigma, const torch::Tensor& depths,
+                                     const torch::Tensor& step_scale, const torch::Tensor& rgb) {
+  TORCH_CHECK(sigma.is_contiguous() && depths.is_contiguous() && step_scale.is_contiguous() && sigma.dim() == 2 &&
+                  sigma.sizes() == depths.sizes() && step_scale.dim() == 1 && step_scale.size(0) == sigma.size(0),
+              "sigma, depths [B, S] and step_scale [B] must be contiguous");
+  TORCH_CHECK(sigma.scalar_type() == torch::kFloat && depths.scalar_type() == torch::kFloat &&
+                  step_scale.scalar_type() == torch::kFloat,
+              "float32 only");
+  const int64_t B = sigma.size(0), S = sigma.size(1);
+  const bool coloured = rgb.numel() > 0;
+  TORCH_CHECK(!coloured || (rgb.is_contiguous() && rgb.scalar_type() == torch::kFloat && rgb.dim() == 3 &&
+                            rgb.size(0) == B && rgb.size(1) == S && rgb.size(2) == 3),
+              "rgb must be a contiguous float32 [B, S, 3]");
+  auto weights = torch::empty({B, S}, sigma.options());
+  auto colour = torch::zeros({B, 3}, sigma.options());
+  auto depth = torch::empty({B}, sigma.options());
+  auto acc = torch::empty({B}, sigma.options());
+  const float* sig = sigma.data_ptr<float>();
+  const float* T = depths.data_ptr<float>();
+  const float* scale = step_scale.data_ptr<float>();
+  const float* C = coloured ? rgb.data_ptr<float>() : nullptr;
+  float* W = weights.data_ptr<float>();
+  float* out_rgb = colour.data_ptr<float>();
+  float* out_depth = depth.data_ptr<float>();
+  float* out_acc = acc.data_ptr<float>();
+  at::parallel_for(0, B, 64, [&](int64_t begin, int64_t end) {
+    for (int64_t b = begin; b < end; ++b) {
+      const float* sb = sig + b * S;
+      const float* tb = T + b * S;
+      float* wb = W + b * S;
+      float transmittance = 1.f, before_last = 0.f, total = 0.f, weighted_depth = 0.f;
+      float r = 0.f, g = 0.f, bl = 0.f;
+      for (int64_t s = 0; s < S; ++s) {
+        const float delta = (s + 1 < S ? tb[s + 1] - tb[s] : 1e10f) * scale[b];
+        const float alpha = 1.f - std::exp(-sb[s] * delta);
+        const float w = alpha * transmittance;
+        wb[s] = w;
+        transmittance *= 1.f - alpha + 1e-10f;
+        total += w;
+        if (s + 1 < S) before_last += w;
+        weighted_depth += w * tb[s];
+        if (coloured) {
+          const float* c = C + 3 * (b * S + s);
+          r += w * c[0];
+          g += w * c[1];
+          bl += w * c[2];
+        }
+      }
+      out_rgb[3 * b] = r;
+      out_rgb[3 * b + 1] = g;
+      out_rgb[3 * b + 2] = bl;
+      out_depth[b] = weighted_depth + (1.f - total) * tb[S - 1];
+      out_acc[b] = before_last;
+    }
+  });
+  return {weights, colour, depth, acc};
+}
+
 // sin and cos of x: Cody-Waite reduction by pi/2, then Cephes' single-precision polynomials on [-pi/4, pi/4].
 // Branch-free, so loops over it vectorise; within 2e-7 of libm for |x| < 1e4 (larger values are fixed up by
 // the caller with std::sin / std::cos).
-inline void sincos_poly(float x, float& s, float& c) {
+__attribute__((always_inline)) inline void sincos_poly(float x, float& s, float& c) {
   const float j = std::nearbyint(x * 0.636619772367581343f);  // floor() would not vectorise
   float r = x - j * 1.5703125f;
   r = r - j * 4.837512969970703125e-4f;
@@ -297,8 +363,8 @@ constexpr float EXACT_RANGE = 1e4f;
 
 // sin(2^k x) and cos(2^k x) for k < f of `count` contiguous values, at sines[v * f + k] (likewise cosines): a
 // point's block of channels and frequencies is then contiguous, in the encoding's own column order.
-void sincos_frequencies(const float* __restrict__ x, int64_t count, int64_t f, float* __restrict__ sines,
-                        float* __restrict__ cosines) {
+void sincos_frequencies_any(const float* __restrict__ x, int64_t count, int64_t f, float* __restrict__ sines,
+                            float* __restrict__ cosines) {
   if (f == 0) return;
   int64_t outside = 0;  // values beyond the polynomials' range, NaN included
 #pragma omp simd reduction(+ : outside)
@@ -322,6 +388,42 @@ void sincos_frequencies(const float* __restrict__ x, int64_t count, int64_t f, f
   }
 }
 
+// The same for a frequency count known at compile time, with every value in the polynomials' range: the
+// recurrence stays in registers and the F interleaved stores vectorise (strided stores and reloads, one lane at a
+// time, were most of the encoding's time).
+template <int F>
+void sincos_frequencies_fixed(const float* __restrict__ x, int64_t count, float* __restrict__ sines,
+                              float* __restrict__ cosines) {
+#pragma omp simd
+  for (int64_t v = 0; v < count; ++v) {
+    float s, c;
+    sincos_poly(x[v], s, c);
+    sines[v * F] = s;
+    cosines[v * F] = c;
+    for (int k = 1; k < F; ++k) {
+      const float s_next = 2.f * s * c, c_next = (c - s) * (c + s);
+      s = s_next;
+      c = c_next;
+      sines[v * F + k] = s;
+      cosines[v * F + k] = c;
+    }
+  }
+}
+
+void sincos_frequencies(const float* __restrict__ x, int64_t count, int64_t f, float* __restrict__ sines,
+                        float* __restrict__ cosines) {
+  if (f == 0) return;
+  int64_t outside = 0;  // NaN included
+#pragma omp simd reduction(+ : outside)
+  for (int64_t v = 0; v < count; ++v) outside += std::abs(x[v]) < EXACT_RANGE ? 0 : 1;
+  const bool in_range = outside == 0;
+  if (in_range && f == 1) return sincos_frequencies_fixed<1>(x, count, sines, cosines);
+  if (in_range && f == 2) return sincos_frequencies_fixed<2>(x, count, sines, cosines);
+  if (in_range && f == 3) return sincos_frequencies_fixed<3>(x, count, sines, cosines);
+  if (in_range && f == 4) return sincos_frequencies_fixed<4>(x, count, sines, cosines);
+  sincos_frequencies_any(x, count, f, sines, cosines);
+}
+
 constexpr int64_t ENCODE_ROWS = 64;  // points per block: their sines and cosines stay in cache
 
 int64_t encoded_width(int64_t c, int64_t f) { return c * (1 + 2 * f); }
@@ -341,10 +443,6 @@ inline float from_bfloat16_bits(uint16_t bits) {
   return value;
 }
 
-inline void store(float* __restrict__ out, const float* __restrict__ in, int64_t n) {
-  if (n > 0) std::memcpy(out, in, n * sizeof(float));  // with no frequencies `in` is an empty buffer's null
-}
-
 inline void store(c10::BFloat16* __restrict__ out, const float* __restrict__ in, int64_t n) {
   auto* bits = reinterpret_cast<uint16_t*>(out);
 #pragma omp simd
@@ -354,23 +452,43 @@ inline void store(c10::BFloat16* __restrict__ out, const float* __restrict__ in,
 inline float load(const float* in, int64_t v) { return in[v]; }
 inline float load(const c10::BFloat16* in, int64_t v) { return from_bfloat16_bits(reinterpret_cast<const uint16_t*>(in)[v]); }
 
-// One input block (c channels, f frequencies) of rows [begin, end) into the output columns from `col`.
+inline float* put(float* __restrict__ row, const float* __restrict__ in, int64_t n) {
+  if (n > 0) std::memcpy(row, in, n * sizeof(float));  // with no frequencies `in` is an empty buffer's null
+  return row + n;
+}
+
+// Rows [begin, end) of the encoding of a (ca channels, a_pe frequencies) and b (cb, b_pe), whose pointers hold
+// those rows. The rows are put together in float32, in `out` itself or, for bfloat16, in scratch that is then
+// converted in one contiguous pass: six short converting stores per row cost more than the sines and cosines.
 template <typename T>
-void encode_block(const float* in, int64_t c, int64_t f, int64_t begin, int64_t end, T* out, int64_t width,
-                  int64_t col, std::vector<float>& scratch) {
-  const int64_t count = (end - begin) * c;
-  scratch.resize(2 * f * count);
-  float* sines = scratch.data();
-  float* cosines = sines + f * count;
-  const float* x = in + begin * c;
-  sincos_frequencies(x, count, f, sines, cosines);
-  for (int64_t i = begin; i < end; ++i) {
-    T* row = out + i * width + col;
-    const int64_t v0 = (i - begin) * c;
-    store(row, x + v0, c);
-    store(row + c, sines + v0 * f, c * f);
-    store(row + c + c * f, cosines + v0 * f, c * f);
+void encode_rows(const float* a, int64_t ca, int64_t a_pe, const float* b, int64_t cb, int64_t b_pe, int64_t begin,
+                 int64_t end, T* out, std::vector<float>& scratch) {
+  constexpr bool in_float = std::is_same<T, float>::value;
+  const int64_t n = end - begin, width = encoded_width(ca, a_pe) + encoded_width(cb, b_pe);
+  const int64_t na = n * ca * a_pe, nb = n * cb * b_pe;
+  scratch.resize(2 * na + 2 * nb + (in_float ? 0 : n * width));
+  float* a_sin = scratch.data();
+  float* a_cos = a_sin + na;
+  float* b_sin = a_cos + na;
+  float* b_cos = b_sin + nb;
+  float* rows;
+  if constexpr (in_float) {
+    rows = out + begin * width;
+  } else {
+    rows = b_cos + nb;
   }
+  sincos_frequencies(a, n * ca, a_pe, a_sin, a_cos);
+  sincos_frequencies(b, n * cb, b_pe, b_sin, b_cos);
+  for (int64_t i = 0; i < n; ++i) {
+    float* row = rows + i * width;
+    row = put(row, a + i * ca, ca);
+    row = put(row, a_sin + i * ca * a_pe, ca * a_pe);
+    row = put(row, a_cos + i * ca * a_pe, ca * a_pe);
+    row = put(row, b + i * cb, cb);
+    row = put(row, b_sin + i * cb * b_pe, cb * b_pe);
+    put(row, b_cos + i * cb * b_pe, cb * b_pe);
+  }
+  if constexpr (!in_float) store(out + begin * width, rows, n * width);
 }
 
 template <typename T>
@@ -422,8 +540,78 @@ torch::Tensor encode(const torch::Tensor& a, const torch::Tensor& b, int64_t a_p
       std::vector<float> scratch;
       for (int64_t r = begin; r < end; r += ENCODE_ROWS) {
         const int64_t stop = std::min(end, r + ENCODE_ROWS);
-        encode_block(a.data_ptr<float>(), ca, a_pe, r, stop, O, width, 0, scratch);
-        encode_block(b.data_ptr<float>(), cb, b_pe, r, stop, O, width, encoded_width(ca, a_pe), scratch);
+        encode_rows(a.data_ptr<float>() + r * ca, ca, a_pe, b.data_ptr<float>() + r * cb, cb, b_pe, r, stop, O,
+                    scratch);
+      }
+    });
+  };
+  if (bfloat16) {
+    run(out.data_ptr<c10::BFloat16>());
+  } else {
+    run(out.data_ptr<float>());
+  }
+  return out;
+}
+
+constexpr int64_t BASIS_LANES = 32;  // basis outputs held in registers (zero-padded); wider bases take the plain loop
+
+// The shader's input at points without gradients, field.VMField.radiance's chain up to its MLP in one pass per block
+// of ENCODE_ROWS points, which stays in cache: the appearance VM features [3R], the basis matrix's product
+// (basis_t [3R, D], the transposed weight), then encode's layout of it and the view directions. The features and
+// the basis output are never written out: on a CPU with little memory bandwidth, their round trips cost more than
+// the arithmetic.
+torch::Tensor shader_input(const torch::Tensor& planes, const torch::Tensor& lines, const torch::Tensor& coords,
+                           const torch::Tensor& basis_t, const torch::Tensor& viewdirs, int64_t a_pe, int64_t b_pe,
+                           bool bfloat16, int64_t rows) {
+  check_inputs(planes, lines, coords);
+  const int64_t H = planes.size(1), W = planes.size(2), R = planes.size(3), L = lines.size(1);
+  const int64_t N = coords.size(0), K = 3 * R;
+  TORCH_CHECK(basis_t.scalar_type() == torch::kFloat && basis_t.dim() == 2 && basis_t.size(0) == K &&
+                  basis_t.is_contiguous(),
+              "basis_t must be a contiguous float32 [3R, D]");
+  const int64_t D = basis_t.size(1);
+  check_encode_inputs(coords, viewdirs, a_pe, b_pe);
+  TORCH_CHECK(rows >= N, "rows must be at least the number of points");
+  const int64_t cb = viewdirs.size(1);
+  const int64_t width = encoded_width(D, a_pe) + encoded_width(cb, b_pe);
+  auto out = torch::empty({rows, width}, coords.options().dtype(bfloat16 ? torch::kBFloat16 : torch::kFloat));
+  out.narrow(0, N, rows - N).zero_();
+  const float* P = planes.data_ptr<float>();
+  const float* Ln = lines.data_ptr<float>();
+  const float* X = coords.data_ptr<float>();
+  const float* Bt = basis_t.data_ptr<float>();
+  const float* V = viewdirs.data_ptr<float>();
+  std::vector<float> padded_basis(D <= BASIS_LANES ? K * BASIS_LANES : 0, 0.f);
+  for (int64_t k = 0; D <= BASIS_LANES && k < K; ++k) std::copy(Bt + k * D, Bt + (k + 1) * D, &padded_basis[k * BASIS_LANES]);
+  const auto run = [&](auto* O) {
+    at::parallel_for(0, N, ENCODE_ROWS, [&](int64_t begin, int64_t end) {
+      std::vector<float> scratch, features(K), basis_out(ENCODE_ROWS * D);
+      for (int64_t r = begin; r < end; r += ENCODE_ROWS) {
+        const int64_t stop = std::min(end, r + ENCODE_ROWS);
+        for (int64_t i = r; i < stop; ++i) {
+          const float* x = X + 3 * i;
+          for (int m = 0; m < 3; ++m) {
+            const Corners c = corners(x, m, P, Ln, H, W, L, R);
+            float* f = features.data() + m * R;
+#pragma omp simd
+            for (int64_t k = 0; k < R; ++k) f[k] = product(c, k);
+          }
+          float* y = basis_out.data() + (i - r) * D;
+          if (D <= BASIS_LANES) {
+            float acc[BASIS_LANES] = {};  // a fixed width the compiler keeps in vector registers
+            for (int64_t k = 0; k < K; ++k) {
+              const float fk = features[k];
+              const float* b = padded_basis.data() + k * BASIS_LANES;
+#pragma omp simd
+              for (int64_t d = 0; d < BASIS_LANES; ++d) acc[d] += fk * b[d];
+            }
+            std::copy(acc, acc + D, y);
+          } else {
+            std::fill(y, y + D, 0.f);
+            for (int64_t k = 0; k < K; ++k) axpy(y, features[k], Bt + k * D, D);
+          }
+        }
+        encode_rows(basis_out.data(), D, a_pe, V + r * cb, cb, b_pe, r, stop, O, scratch);
       }
     });
   };
@@ -470,6 +658,8 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, module) {
   module.def("forward", &forward, "VM features [N, 3R] at coords [N, 3]");
   module.def("backward", &backward, "Gradients of the VM features: planes, lines and (optionally) coords");
   module.def("ray_density", &ray_density, "Density [B, S] and factor coords [B*S, 3] of samples along rays");
+  module.def("composite", &composite, "Weights [B, S], rgb [B, 3], depth [B] and opacity [B] of rays (no gradients)");
   module.def("encode", &encode, "The shader input [a, sin, cos, b, sin, cos] at 2^k, k < a_pe / b_pe, zero-padded");
+  module.def("shader_input", &shader_input, "The shader's input at points: VM features, basis, encoding (no gradients)");
   module.def("encode_backward", &encode_backward, "Gradients of the encoding with respect to a and b");
 }

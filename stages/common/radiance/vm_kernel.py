@@ -1,6 +1,7 @@
 """The field's fused CPU kernels: the VM factor lookup at points (reference: ``grid_sample``), the density along rays
-without gradients (reference: the torch path of ``VMField.ray_samples``) and the shader's input encoding
-(reference: ``field._EncodedInputs``).
+and their compositing without gradients (references: the torch paths of ``VMField.ray_samples`` and
+``volume.composite``) and the shader's input encoding (reference: ``field._EncodedInputs``), which, without
+gradients, also takes in the appearance lookup and the basis matrix.
 
 The fused kernels (``vm_kernel.cpp``) are one torch C++ extension compiled on first use (``make install`` builds
 it ahead) for this CPU (``-march=native``) into torch's extension cache, keyed by its source, where it lies and the
@@ -140,6 +141,52 @@ def fused_ray_density(
         planes_hwr, lines_lr, mask, origins.contiguous(), dirs.contiguous(), depths.contiguous(), shift, scale
     )
     return sigma, coords
+
+
+@torch.no_grad()
+def fused_composite(
+    sigma: torch.Tensor, rgb: torch.Tensor | None, depths: torch.Tensor, step_scale: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``volume.composite`` of ``[B, S]`` samples without gradients, one pass per ray by the fused kernel (which must
+    load): weights ``[B, S]``, rgb ``[B, 3]`` (black without ``rgb``), depth ``[B]`` and opacity ``[B]``."""
+    if load() is None:
+        raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
+    colour = torch.empty(0) if rgb is None else rgb.contiguous()
+    weights, out_rgb, depth, acc = _module.composite(
+        sigma.contiguous(), depths.contiguous(), step_scale.contiguous(), colour
+    )
+    return weights, out_rgb, depth, acc
+
+
+@torch.no_grad()
+def fused_shader_input(
+    planes: torch.Tensor,
+    lines: torch.Tensor,
+    coords: torch.Tensor,
+    basis_weight: torch.Tensor,
+    viewdirs: torch.Tensor,
+    a_pe: int,
+    b_pe: int,
+    bfloat16: bool,
+    rows: int,
+) -> torch.Tensor:
+    """The shader's input at ``coords [N, 3]`` without gradients, by the fused kernel (which must load): the VM
+    features of ``planes``/``lines``, times ``basis_weight [D, 3R]``, encoded with ``viewdirs [N, 3]`` as
+    :func:`fused_encoding` does (``rows`` >= N, zero-padded)."""
+    if load() is None:
+        raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
+    planes_hwr, lines_lr = _kernel_layout(planes, lines)
+    return _module.shader_input(
+        planes_hwr,
+        lines_lr,
+        coords.contiguous(),
+        basis_weight.detach().t().contiguous(),
+        viewdirs.contiguous(),
+        a_pe,
+        b_pe,
+        bfloat16,
+        rows,
+    )
 
 
 class _FusedEncoding(torch.autograd.Function):

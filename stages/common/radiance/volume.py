@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
+from . import vm_kernel
 from .field import VMField
 from .rays import camera_rays, pixel_grid, stratified_samples, surface_samples, unit_box_exit
 
@@ -53,18 +54,24 @@ class SamplingConfig:
 
 
 def composite(
-    sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, step_scale: torch.Tensor
+    sigma: torch.Tensor, rgb: torch.Tensor | None, t: torch.Tensor, step_scale: torch.Tensor
 ) -> dict[str, torch.Tensor]:
-    """Alpha-composite samples ``[B, S]`` (``rgb [B, S, 3]``) at sorted depths ``t``.
+    """Alpha-composite samples ``[B, S]`` (``rgb [B, S, 3]``; None: black) at sorted depths ``t``.
 
     ``step_scale [B]`` converts a depth step into a distance in field units (``|d| / radius``). The last
-    sample's interval is open-ended, so a ray that reaches it ends there.
+    sample's interval is open-ended, so a ray that reaches it ends there. Without gradients, on the CPU, the
+    fused kernel composites each ray in one pass; the torch code below is its reference.
 
     Returns:
         ``rgb [B, 3]``, ``depth [B]`` (z-depth, world units; unreached transmittance counts at the last
         sample), ``acc [B]`` (opacity reached before the last sample: 1 where the ray met a surface),
         ``weights [B, S]``.
     """
+    if not torch.is_grad_enabled() and vm_kernel.fused_applies(sigma, t, step_scale):
+        weights, colour, depth, acc = vm_kernel.fused_composite(sigma, rgb, t, step_scale)
+        return {"rgb": colour, "depth": depth, "acc": acc, "weights": weights}
+    if rgb is None:
+        rgb = torch.zeros(*t.shape, 3, device=t.device)
     delta = torch.cat([t[:, 1:] - t[:, :-1], torch.full_like(t[:, :1], 1e10)], -1) * step_scale[:, None]
     alpha = 1 - torch.exp(-sigma * delta)
     transmittance = torch.cumprod(torch.cat([torch.ones_like(alpha[:, :1]), 1 - alpha[:, :-1] + 1e-10], -1), -1)
@@ -181,7 +188,7 @@ def _field_depth(
     """Expected depth from density alone (no shading), the weights' normalised mean, or mid-ray if empty; and
     whether the ray meets a surface (opacity above :data:`PLACED_OPACITY`)."""
     sigma = field.ray_samples(o_f, d_f, t)[1]
-    weights = composite(sigma, torch.zeros(*t.shape, 3, device=t.device), t, step_scale)["weights"][:, :-1]
+    weights = composite(sigma, None, t, step_scale)["weights"][:, :-1]
     acc = weights.sum(-1)
     depth = (weights * t[:, :-1]).sum(-1) / acc.clamp_min(1e-6)
     return torch.where(acc > 0.1, depth, t[:, t.shape[1] // 2]), acc > PLACED_OPACITY
@@ -202,11 +209,11 @@ def _shade(
     if colour:
         # Shade only samples whose weight can show; the weights come from density alone.
         with torch.no_grad():
-            w = composite(sigma, rgb.reshape(batch, samples, 3), t, step_scale)["weights"]
-        visible = (w > spec.weight_threshold).reshape(-1)
-        if visible.any():
-            viewdirs = torch.nn.functional.normalize(d_f, dim=-1)[:, None, :].expand(batch, samples, 3).reshape(-1, 3)
-            rgb = rgb.masked_scatter(visible[:, None], field.radiance(coords[visible], viewdirs[visible], spec.bf16))
+            w = composite(sigma, None, t, step_scale)["weights"]
+        visible = (w > spec.weight_threshold).reshape(-1).nonzero()[:, 0]
+        if len(visible):
+            viewdirs = torch.nn.functional.normalize(d_f, dim=-1)[visible // samples]
+            rgb = rgb.index_put((visible,), field.radiance(coords[visible], viewdirs, spec.bf16))
     return {**composite(sigma, rgb.reshape(batch, samples, 3), t, step_scale), "t": t}
 
 
