@@ -3,8 +3,9 @@
 A preset fixes the optimisation schedule, the ray budget and the grid resolution; explicit CLI options
 override it. ``default`` is the dataclasses' own defaults, sized so that 40 frames at 128x96 fit in about
 ten minutes on 2 CPU cores. ``fast`` is what CI and ``make demo`` use: roughly a tenth of the work per
-frame. ``quality`` is the paper's schedule (600 iterations per frame, a 64^3 grid growing to 640^3), with
-4096 rays per step; it is meant for a GPU.
+frame, with four times the factors' learning rate (at TensoRF's 0.02 so short a schedule underfits; docs/fit.md).
+``quality`` is the paper's schedule (600 iterations per frame, a 64^3 grid growing to 640^3), with 4096 rays per
+step; it is meant for a GPU.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from .run import FitConfig
 
 PRESETS: dict[str, dict[str, dict[str, object]]] = {
     "fast": {
-        "train": {"iters": 300, "rays": 512, "final_res": 96},
+        "train": {"iters": 300, "rays": 512, "final_res": 96, "lr_factors": 0.08},
         "sampling": {"strat": 32, "surface": 8},
         "incremental": {
             "init_iters": 60,
