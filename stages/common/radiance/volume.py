@@ -67,7 +67,7 @@ def composite(
         sample), ``acc [B]`` (opacity reached before the last sample: 1 where the ray met a surface),
         ``weights [B, S]``.
     """
-    if not torch.is_grad_enabled() and vm_kernel.fused_applies(sigma, t, step_scale):
+    if not torch.is_grad_enabled() and vm_kernel.fused_applies(sigma, t, step_scale, *([] if rgb is None else [rgb])):
         weights, colour, depth, acc = vm_kernel.fused_composite(sigma, rgb, t, step_scale)
         return {"rgb": colour, "depth": depth, "acc": acc, "weights": weights}
     if rgb is None:
