@@ -389,8 +389,7 @@ void sincos_frequencies_any(const float* __restrict__ x, int64_t count, int64_t 
 }
 
 // The same for a frequency count known at compile time, with every value in the polynomials' range: the
-// recurrence stays in registers and the F interleaved stores vectorise (strided stores and reloads, one lane at a
-// time, were most of the encoding's time).
+// recurrence stays in registers instead of reloading the previous frequency from its strided slot.
 template <int F>
 void sincos_frequencies_fixed(const float* __restrict__ x, int64_t count, float* __restrict__ sines,
                               float* __restrict__ cosines) {
