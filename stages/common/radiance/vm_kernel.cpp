@@ -108,6 +108,17 @@ inline float product(const Corners& c, int64_t r) {
   return on_plane * (c.v0 * c.l0[r] + c.v1 * c.l1[r]);
 }
 
+// The 3R VM products at point x (column m * R + r), as the forward pass and the shader's input both need them.
+inline void point_features(const float* x, const float* P, const float* Ln, int64_t H, int64_t W, int64_t L,
+                           int64_t R, float* __restrict__ out) {
+  for (int m = 0; m < 3; ++m) {
+    const Corners c = corners(x, m, P, Ln, H, W, L, R);
+    float* o = out + m * R;
+#pragma omp simd
+    for (int64_t r = 0; r < R; ++r) o[r] = product(c, r);
+  }
+}
+
 torch::Tensor forward(const torch::Tensor& planes, const torch::Tensor& lines, const torch::Tensor& coords) {
   check_inputs(planes, lines, coords);
   const int64_t H = planes.size(1), W = planes.size(2), R = planes.size(3), L = lines.size(1);
@@ -118,15 +129,7 @@ torch::Tensor forward(const torch::Tensor& planes, const torch::Tensor& lines, c
   const float* X = coords.data_ptr<float>();
   float* O = out.data_ptr<float>();
   at::parallel_for(0, N, 256, [&](int64_t begin, int64_t end) {
-    for (int64_t i = begin; i < end; ++i) {
-      const float* x = X + 3 * i;
-      for (int m = 0; m < 3; ++m) {
-        const Corners c = corners(x, m, P, Ln, H, W, L, R);
-        float* o = O + i * 3 * R + m * R;
-#pragma omp simd
-        for (int64_t r = 0; r < R; ++r) o[r] = product(c, r);
-      }
-    }
+    for (int64_t i = begin; i < end; ++i) point_features(X + 3 * i, P, Ln, H, W, L, R, O + i * 3 * R);
   });
   return out;
 }
@@ -296,7 +299,7 @@ std::vector<torch::Tensor> composite(const torch::Tensor& sigma, const torch::Te
                             rgb.size(0) == B && rgb.size(1) == S && rgb.size(2) == 3),
               "rgb must be a contiguous float32 [B, S, 3]");
   auto weights = torch::empty({B, S}, sigma.options());
-  auto colour = torch::zeros({B, 3}, sigma.options());
+  auto colour = torch::empty({B, 3}, sigma.options());  // every entry is written
   auto depth = torch::empty({B}, sigma.options());
   auto acc = torch::empty({B}, sigma.options());
   const float* sig = sigma.data_ptr<float>();
@@ -588,13 +591,7 @@ torch::Tensor shader_input(const torch::Tensor& planes, const torch::Tensor& lin
       for (int64_t r = begin; r < end; r += ENCODE_ROWS) {
         const int64_t stop = std::min(end, r + ENCODE_ROWS);
         for (int64_t i = r; i < stop; ++i) {
-          const float* x = X + 3 * i;
-          for (int m = 0; m < 3; ++m) {
-            const Corners c = corners(x, m, P, Ln, H, W, L, R);
-            float* f = features.data() + m * R;
-#pragma omp simd
-            for (int64_t k = 0; k < R; ++k) f[k] = product(c, k);
-          }
+          point_features(X + 3 * i, P, Ln, H, W, L, R, features.data());
           float* y = basis_out.data() + (i - r) * D;
           if (D <= BASIS_LANES) {
             float acc[BASIS_LANES] = {};  // a fixed width the compiler keeps in vector registers
