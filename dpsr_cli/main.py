@@ -319,6 +319,9 @@ def depth(
     max_side: int | None = typer.Option(None, help=MAX_SIDE_HELP),
     intrinsics: str | None = typer.Option(None, help=INTRINSICS_HELP),
     fov: float | None = typer.Option(None, help=FOV_HELP),
+    workers: int | None = typer.Option(
+        None, help="geometric: processes (0 = one per core); the artifact is the same for any number."
+    ),
 ) -> None:
     """Compute a relative inverse-depth prior and its confidence for every frame."""
     from stages.depth.run import DepthConfig, run
@@ -334,7 +337,7 @@ def depth(
     )
     config = override(DepthConfig(), DEPTH_FIELDS, values)
     config.frames = _frame_options(config.frames, size, max_side, intrinsics, fov)
-    typer.echo(str(run(config, frames, out, overwrite=bool(overwrite))))
+    typer.echo(str(run(config, frames, out, overwrite=bool(overwrite), workers=workers or 0)))
 
 
 def _track_defaults():

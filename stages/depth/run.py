@@ -12,11 +12,17 @@ resumes there, and a finished run with the same options on the same frames is no
 from __future__ import annotations
 
 import logging
+import multiprocessing
 import os
 import time
+from collections import deque
+from collections.abc import Iterator
+from concurrent.futures import Future, ProcessPoolExecutor
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ..common import progress
@@ -42,6 +48,9 @@ SCHEMA_VERSION = 1
 WEIGHTS_ENV = "DPSR_WEIGHTS_DIR"
 GEOMETRIC = "geometric"
 CARRY_CANDIDATES = 4  # recent measured frames a frame without parallax may take its depth from
+# A worker predicts runs of consecutive frames, which share its cache of flows and features; at a run's edges
+# some of that work is done twice, so runs are as long as the balance between workers allows.
+MIN_RUN_FRAMES, MAX_RUN_FRAMES = 4, 32
 # Written per frame, checksummed.
 FRAME_DATASETS = ("inv_depth", "confidence", "low_parallax", "neighbour_offset", "propagated_from")
 
@@ -105,14 +114,21 @@ def _check(config: DepthConfig) -> None:
         resolve_device(config.device)  # refused here, before any work, when it cannot be had
 
 
-def run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool = False) -> Path:
-    """Compute the depth prior of the frames in ``frames_path`` into ``out``; return ``out``."""
+def run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool = False, workers: int = 0) -> Path:
+    """Compute the depth prior of the frames in ``frames_path`` into ``out``; return ``out``.
+
+    Args:
+        workers: processes computing the geometric prior (0: one per available core). The prior of a frame
+            depends on the frames alone, so the artifact is the same for any number.
+    """
     _check(config)
+    if workers < 0:
+        raise DpsrInputError(f"--workers must be 0 (one per core) or more, got {workers}")
     with reserved(Path(out)):
-        return _run(config, frames_path, Path(out), overwrite)
+        return _run(config, frames_path, Path(out), overwrite, workers or len(os.sched_getaffinity(0)))
 
 
-def _run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool) -> Path:
+def _run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool, workers: int) -> Path:
     frames = config.frames.load(frames_path)
     inputs: list[InputRef] = []
     weights_sha = ""
@@ -171,7 +187,7 @@ def _run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool) -> 
         if resumed:
             log.info("resuming %s: %d of %d frames left", out.name, len(todo), n)
         if config.model == GEOMETRIC:
-            _geometric(config, frames, g, todo)
+            _geometric(config, frames, g, todo, workers)
         else:
             _network(config, frames, g, todo, *network)
         g.attrs["wall_s"] = float(g.attrs.get("wall_s", 0.0)) + time.perf_counter() - start
@@ -208,17 +224,17 @@ def _store(g, k: int, inv: np.ndarray, conf: np.ndarray, low_parallax: bool, off
     )
 
 
-def _geometric(config: DepthConfig, frames: FrameSet, g, todo: np.ndarray) -> None:
+def _geometric(config: DepthConfig, frames: FrameSet, g, todo: np.ndarray, workers: int) -> None:
     cfg = config.geometric
-    prior = GeometricDepth(frames, cfg)
+    prior = GeometricDepth(frames, cfg)  # carries depth into frames without parallax, in order
     g.attrs["input_size"] = (frames.height, frames.width)
     reach = max((*cfg.search_offsets, cfg.max_offset))
     # The frames that measured their own depth most recently (on resume: among the frames already done).
     done = np.flatnonzero(g["done"][()] & ~g["low_parallax"][()])
     measured = [int(j) for j in done[done < todo[0]][-CARRY_CANDIDATES:]] if len(todo) else []
     flagged = searched = carried = 0
-    for k in progress.track(todo.tolist(), "geometric depth"):
-        inv, conf, low, offset = prior.predict(k)
+    predictions = _predictions(frames, cfg, todo.tolist(), workers)
+    for k, inv, conf, low, offset in progress.track(predictions, "geometric depth", total=len(todo)):
         searched += offset > cfg.max_offset
         source = -1
         if not low:
@@ -249,6 +265,66 @@ def _geometric(config: DepthConfig, frames: FrameSet, g, todo: np.ndarray) -> No
             carried,
             flagged - carried,
         )
+
+
+Prediction = tuple[int, np.ndarray, np.ndarray, bool, int]  # frame, inverse depth, confidence, low parallax, offset
+
+
+def _predictions(frames: FrameSet, cfg: GeometricConfig, todo: list[int], workers: int) -> Iterator[Prediction]:
+    """The geometric prior of each frame in ``todo``, in order, from ``workers`` processes when there are enough
+    frames to share (consecutive runs of frames, a bounded number of runs ahead of the one being stored)."""
+    run_frames = min(MAX_RUN_FRAMES, -(-len(todo) // (2 * workers)))
+    if workers == 1 or run_frames < MIN_RUN_FRAMES:
+        prior = GeometricDepth(frames, cfg)
+        yield from ((k, *prior.predict(k)) for k in todo)
+        return
+    runs = [todo[i : i + run_frames] for i in range(0, len(todo), run_frames)]
+    with _single_threaded_children():
+        # spawn, not fork: a forked child would inherit OpenCV's and OpenBLAS's thread pools mid-state.
+        pool = ProcessPoolExecutor(
+            workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker, initargs=(frames, cfg)
+        )
+        try:
+            pending: deque[Future] = deque()
+            for frames_of_run in runs:
+                pending.append(pool.submit(_predict_run, frames_of_run))
+                if len(pending) > 2 * workers:
+                    yield from pending.popleft().result()
+            while pending:
+                yield from pending.popleft().result()
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+
+@contextmanager
+def _single_threaded_children():
+    """Child processes started meanwhile run OpenBLAS and OpenMP on one thread each: one process per core is
+    the parallelism, and their libraries' own threads would only compete for the same cores."""
+    names = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+    saved = {name: os.environ.get(name) for name in names}
+    os.environ.update(dict.fromkeys(names, "1"))
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
+_worker_prior: GeometricDepth | None = None  # a worker process's own prior, with its own caches
+
+
+def _start_worker(frames: FrameSet, cfg: GeometricConfig) -> None:
+    global _worker_prior
+    cv2.setNumThreads(1)  # one process per core; OpenCV's own threads measured slower here, not faster
+    _worker_prior = GeometricDepth(frames, cfg)
+
+
+def _predict_run(todo: list[int]) -> list[Prediction]:
+    assert _worker_prior is not None
+    return [(k, *_worker_prior.predict(k)) for k in todo]
 
 
 def _load_network(config: DepthConfig, weights: Path):

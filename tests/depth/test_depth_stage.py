@@ -8,11 +8,13 @@ from typer.testing import CliRunner
 from dpsr_cli.main import app
 from stages.common.artifacts import open_artifact
 from stages.common.datasets import load_ground_truth
+from stages.common.errors import DpsrInputError
 from stages.common.frames import FrameOptions, load_frames
 from stages.common.geometry import Intrinsics
+from stages.depth import run as depth_stage
 from stages.depth import vit
 from stages.depth.geometric import GeometricConfig, GeometricDepth, fill_holes, nanmedian_first_axis
-from stages.depth.run import CARRY_CANDIDATES, DepthConfig, run
+from stages.depth.run import CARRY_CANDIDATES, FRAME_DATASETS, DepthConfig, run
 from stages.evaluate.depth import evaluate_depth, inverse_to_depth
 from stages.synth.raycast import Renderer
 from stages.synth.scenes import build_scene
@@ -241,6 +243,27 @@ def test_artifact_no_op_resume_and_overwrite(tiny_scene, tmp_path, monkeypatch):
     assert calls == [] and out.stat().st_mtime_ns == before  # up to date: a no-op
     run(config, tiny_scene, out, overwrite=True)
     assert len(calls) == 12
+
+
+def test_worker_processes_write_the_same_artifact_as_one_process(tiny_scene, tmp_path, monkeypatch):
+    """Two processes share the frames out in runs of 3 consecutive frames (each run's edges recompute flows its
+    neighbours also computed): every stored dataset is bit-identical to a single process's."""
+    monkeypatch.setattr(depth_stage, "MIN_RUN_FRAMES", 2)
+    calls = []
+    original = GeometricDepth.predict
+    monkeypatch.setattr(GeometricDepth, "predict", lambda self, k: calls.append(k) or original(self, k))
+    stored = {}
+    for workers in (1, 2):
+        calls.clear()
+        out = run(DepthConfig(frames=FrameOptions()), tiny_scene, tmp_path / f"workers{workers}.h5", workers=workers)
+        # The spawned workers import the module afresh, without this test's spy: none of the calls are here.
+        assert len(calls) == (12 if workers == 1 else 0)
+        with open_artifact(out, "depth") as (f, _):
+            stored[workers] = {name: f["depth"][name][()] for name in FRAME_DATASETS}
+    for name in FRAME_DATASETS:
+        assert np.array_equal(stored[1][name], stored[2][name]), name
+    with pytest.raises(DpsrInputError, match="--workers"):
+        run(DepthConfig(frames=FrameOptions()), tiny_scene, tmp_path / "refused.h5", workers=-1)
 
 
 def test_network_model_through_the_stage(tiny_scene, tmp_path, monkeypatch):
