@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import random
 
 import numpy as np
@@ -23,6 +24,16 @@ def resolve_device(name: str, required: bool = True) -> str:
     if name == "cuda" and required and not torch.cuda.is_available():
         raise DpsrInputError("--device cuda was asked for, but torch sees no CUDA device")
     return name
+
+
+@functools.cache
+def cpu_computes_bf16() -> bool:
+    """Whether this CPU does bfloat16 arithmetic in hardware (AVX512-BF16 or AMX tiles). Elsewhere torch
+    emulates it, far slower than float32, so optional bfloat16 work on the CPU runs in float32 there."""
+    import torch
+
+    checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(getattr(torch.cpu, name, lambda: False)() for name in checks)
 
 
 def seed_everything(seed: int) -> np.random.Generator:

@@ -36,7 +36,7 @@ from ..common.artifacts import (
     resumable_artifact,
     write_frame,
 )
-from ..common.device import resolve_device
+from ..common.device import cpu_computes_bf16, resolve_device
 from ..common.errors import ArtifactError, DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
 from .geometric import GeometricConfig, GeometricDepth
@@ -65,7 +65,7 @@ class DepthConfig:
         frames: how frames are loaded.
         device: ``auto``, ``cpu`` or ``cuda``.
         batch_size: frames per network forward pass.
-        bf16: run the network under bfloat16 autocast (faster on CPU).
+        bf16: run the network under bfloat16 autocast (faster on a CPU with bfloat16 in hardware).
         input_size: network input's shorter side in pixels (default: the model's own, 384 or 518).
         geometric: options of the geometric prior.
     """
@@ -111,7 +111,9 @@ def _check(config: DepthConfig) -> None:
         if resolve_device(config.device, required=False) == "cuda" and config.device == "cuda":
             log.warning("--device cuda has no effect on the geometric prior, which runs on the CPU")
     else:
-        resolve_device(config.device)  # refused here, before any work, when it cannot be had
+        device = resolve_device(config.device)  # refused here, before any work, when it cannot be had
+        if config.bf16 and device == "cpu" and not cpu_computes_bf16():
+            log.warning("--bf16: this CPU has no bfloat16 arithmetic in hardware; emulated, it is slower than float32")
 
 
 def run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool = False, workers: int = 0) -> Path:

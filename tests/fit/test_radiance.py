@@ -279,3 +279,22 @@ def test_the_shader_input_equals_the_concatenated_encodings_in_value_and_gradien
         want = torch.autograd.grad(expected, (features, dirs), upstream, retain_graph=True)
         for a, b in zip(got, want):
             torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)
+
+
+def test_bf16_shading_runs_only_where_the_cpu_computes_bfloat16(monkeypatch):
+    """Emulated bfloat16 is far slower than float32: without it in hardware the shader runs in float32."""
+    import stages.common.radiance.volume as volume
+
+    field = _field(resolution=17, seed=4)
+    generator = torch.Generator().manual_seed(5)
+    o, d = torch.zeros(64, 3), F.normalize(torch.randn(64, 3, generator=generator) + torch.tensor([0, 0, 2.0]), dim=-1)
+    with torch.no_grad():
+        field.density_lines.add_(2.0)  # dense enough that most samples are shaded
+        fp32 = render_rays(field, o, d, SamplingConfig(strat=32, surface=0, bf16=False))["rgb"]
+        rendered = {}
+        for native in (False, True):
+            monkeypatch.setattr(volume, "cpu_computes_bf16", lambda native=native: native)
+            rendered[native] = render_rays(field, o, d, SamplingConfig(strat=32, surface=0, bf16=True))["rgb"]
+    assert torch.equal(rendered[False], fp32)
+    assert not torch.equal(rendered[True], fp32)
+    torch.testing.assert_close(rendered[True], fp32, atol=2e-2, rtol=0)

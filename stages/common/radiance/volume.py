@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..device import cpu_computes_bf16
 from . import vm_kernel
 from .field import VMField
 from .rays import camera_rays, pixel_grid, stratified_samples, surface_samples, unit_box_exit
@@ -40,7 +41,7 @@ class SamplingConfig:
         near: nearest sample, in field units.
         far: farthest sample, in field units (contraction maps it close to the cube's face).
         weight_threshold: samples with a compositing weight below this are not shaded (TensoRF's app mask).
-        bf16: run the shader MLP in bfloat16 on CPU.
+        bf16: run the shader MLP in bfloat16 on a CPU that computes it in hardware (float32 elsewhere).
     """
 
     strat: int = 48
@@ -213,7 +214,8 @@ def _shade(
         visible = (w > spec.weight_threshold).reshape(-1).nonzero()[:, 0]
         if len(visible):
             viewdirs = torch.nn.functional.normalize(d_f, dim=-1)[visible // samples]
-            rgb = rgb.index_put((visible,), field.radiance(coords[visible], viewdirs, spec.bf16))
+            bf16 = spec.bf16 and cpu_computes_bf16()
+            rgb = rgb.index_put((visible,), field.radiance(coords[visible], viewdirs, bf16))
     return {**composite(sigma, rgb.reshape(batch, samples, 3), t, step_scale), "t": t}
 
 
