@@ -139,6 +139,7 @@ def _root(
     _state["verbose"] = verbose
     _state["quiet"] = quiet
     _setup_logging(verbose, quiet)
+    progress.handle_interrupts()
 
 
 def _synth_defaults():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import os
 import random
 
 import numpy as np
@@ -24,6 +25,13 @@ def resolve_device(name: str, required: bool = True) -> str:
     if name == "cuda" and required and not torch.cuda.is_available():
         raise DpsrInputError("--device cuda was asked for, but torch sees no CUDA device")
     return name
+
+
+def available_cores() -> int:
+    """The cores this process may run on (its affinity mask where the system has one, as in a container)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
 
 
 @functools.cache

@@ -1,12 +1,15 @@
 """One progress helper for every stage.
 
 On a terminal it draws a rich progress bar on stderr; otherwise (a Makefile, CI, a log file) it prints a
-plain line every tenth of the way. ``dpsr --quiet`` turns both off.
+plain line every tenth of the way. ``dpsr --quiet`` turns both off. Each step of a progress loop is also
+where a Ctrl-C that Python dropped is honoured (:func:`interrupt`).
 """
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 import time
 from collections.abc import Iterable, Iterator
 from typing import TypeVar
@@ -14,6 +17,54 @@ from typing import TypeVar
 T = TypeVar("T")
 
 _enabled = True
+_interrupted = False  # a Ctrl-C came: honoured at the next progress step, should its first raise be swallowed
+
+
+def interrupt(signum: int, frame: object) -> None:
+    """SIGINT handler (the CLI installs it): KeyboardInterrupt now, and again at the next step of any progress
+    loop, because Python drops an exception raised while a finaliser or weakref callback runs (one Ctrl-C in
+    seven was lost so in `dpsr depth`, whose main process mostly waits on its workers)."""
+    global _interrupted
+    _interrupted = True
+    raise KeyboardInterrupt
+
+
+def clear_interrupt() -> None:
+    global _interrupted
+    _interrupted = False
+
+
+def handle_interrupts() -> None:
+    """Install :func:`interrupt` for SIGINT (in the main thread, unless the caller ignores Ctrl-C), and keep
+    Python from printing a traceback for the KeyboardInterrupt a finaliser drops (it is honoured later)."""
+    global _other_unraisable
+    clear_interrupt()
+    in_main_thread = threading.current_thread() is threading.main_thread()  # only it may set signal handlers
+    if in_main_thread and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, interrupt)
+    if sys.unraisablehook is not _unraisable:
+        _other_unraisable, sys.unraisablehook = sys.unraisablehook, _unraisable
+
+
+_other_unraisable = sys.unraisablehook
+
+
+def _unraisable(unraisable) -> None:
+    if not issubclass(unraisable.exc_type, KeyboardInterrupt):
+        _other_unraisable(unraisable)
+
+
+def _honouring_interrupts(items: Iterable[T]) -> Iterator[T]:
+    iterator = iter(items)
+    try:
+        for item in iterator:
+            if _interrupted:
+                raise KeyboardInterrupt
+            yield item
+    finally:
+        close = getattr(iterator, "close", None)
+        if close is not None:
+            close()  # now, not when the traceback is freed: a generator's own cleanup (a worker pool) runs first
 
 
 def set_enabled(enabled: bool) -> None:
@@ -26,6 +77,7 @@ def track(items: Iterable[T], description: str, total: int | None = None) -> Ite
     """Yield ``items`` while reporting progress on stderr."""
     if total is None:
         total = len(items) if hasattr(items, "__len__") else None  # type: ignore[arg-type]
+    items = _honouring_interrupts(items)
     if not _enabled:
         yield from items
         return

@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import multiprocessing
 import os
+import signal
 import time
 from collections import deque
 from collections.abc import Iterator
@@ -36,7 +37,7 @@ from ..common.artifacts import (
     resumable_artifact,
     write_frame,
 )
-from ..common.device import cpu_computes_bf16, resolve_device
+from ..common.device import available_cores, cpu_computes_bf16, resolve_device
 from ..common.errors import ArtifactError, DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
 from .geometric import GeometricConfig, GeometricDepth
@@ -127,7 +128,7 @@ def run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool = Fal
     if workers < 0:
         raise DpsrInputError(f"--workers must be 0 (one per core) or more, got {workers}")
     with reserved(Path(out)):
-        return _run(config, frames_path, Path(out), overwrite, workers or len(os.sched_getaffinity(0)))
+        return _run(config, frames_path, Path(out), overwrite, workers or available_cores())
 
 
 def _run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool, workers: int) -> Path:
@@ -281,11 +282,11 @@ def _predictions(frames: FrameSet, cfg: GeometricConfig, todo: list[int], worker
         yield from ((k, *prior.predict(k)) for k in todo)
         return
     runs = [todo[i : i + run_frames] for i in range(0, len(todo), run_frames)]
+    # spawn, not fork: a forked child would inherit OpenCV's and OpenBLAS's thread pools mid-state.
+    context = multiprocessing.get_context("spawn")
+    stop = context.Event()  # set when the stored frames end early (an error, Ctrl-C): workers stop between frames
     with _single_threaded_children():
-        # spawn, not fork: a forked child would inherit OpenCV's and OpenBLAS's thread pools mid-state.
-        pool = ProcessPoolExecutor(
-            workers, mp_context=multiprocessing.get_context("spawn"), initializer=_start_worker, initargs=(frames, cfg)
-        )
+        pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_start_worker, initargs=(frames, cfg, stop))
         try:
             pending: deque[Future] = deque()
             for frames_of_run in runs:
@@ -295,6 +296,7 @@ def _predictions(frames: FrameSet, cfg: GeometricConfig, todo: list[int], worker
             while pending:
                 yield from pending.popleft().result()
         finally:
+            stop.set()
             pool.shutdown(wait=True, cancel_futures=True)
 
 
@@ -316,17 +318,26 @@ def _single_threaded_children():
 
 
 _worker_prior: GeometricDepth | None = None  # a worker process's own prior, with its own caches
+_worker_stop = None  # the main process's stop event
 
 
-def _start_worker(frames: FrameSet, cfg: GeometricConfig) -> None:
-    global _worker_prior
+def _start_worker(frames: FrameSet, cfg: GeometricConfig, stop) -> None:
+    global _worker_prior, _worker_stop
+    # Ctrl-C reaches the whole process group: the main process answers it (one line, exit 130) and stops the
+    # pool; a worker's own KeyboardInterrupt would only print a traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     cv2.setNumThreads(1)  # one process per core; OpenCV's own threads measured slower here, not faster
-    _worker_prior = GeometricDepth(frames, cfg)
+    _worker_prior, _worker_stop = GeometricDepth(frames, cfg), stop
 
 
 def _predict_run(todo: list[int]) -> list[Prediction]:
-    assert _worker_prior is not None
-    return [(k, *_worker_prior.predict(k)) for k in todo]
+    assert _worker_prior is not None and _worker_stop is not None
+    predictions = []
+    for k in todo:
+        if _worker_stop.is_set():  # nothing more of this run will be stored
+            break
+        predictions.append((k, *_worker_prior.predict(k)))
+    return predictions
 
 
 def _load_network(config: DepthConfig, weights: Path):

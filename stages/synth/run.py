@@ -24,6 +24,7 @@ import numpy as np
 from ..common import progress
 from ..common.artifacts import config_to_json
 from ..common.datasets import write_intrinsics_json, write_transforms_json, write_tum_trajectory
+from ..common.device import available_cores
 from ..common.errors import DpsrInputError
 from ..common.geometry import Calibration, Intrinsics
 from .raycast import Renderer
@@ -154,7 +155,7 @@ def run(config: SynthConfig, out: Path, overwrite: bool = False) -> Path:
     names = [f"{k:06d}" for k in range(config.frames)]
     renderer = Renderer(scene, config.supersample)
     jobs = [(k, poses[k], K, config.width, config.height, float(exposure[k])) for k in range(config.frames)]
-    workers = config.workers or os.cpu_count() or 1
+    workers = config.workers or available_cores()
     try:
         if workers > 1:
             with ProcessPoolExecutor(workers, initializer=_init_worker, initargs=(renderer,)) as pool:

@@ -184,6 +184,29 @@ def test_kill_9_of_depth_then_rerun_is_bit_identical(scene, clean_depth, tmp_pat
     _same_depth(out, clean_depth)
 
 
+def test_ctrl_c_of_depth_in_worker_processes_is_one_line_then_resumes_bit_identical(scene, clean_depth, tmp_path):
+    """Ctrl-C reaches the whole process group: the main process answers it in one line (exit 130) and stops
+    its workers between frames; they print nothing, and the rerun resumes to the clean artifact."""
+    out = tmp_path / "d.h5"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "dpsr_cli", "depth", str(scene), "-o", str(out), "--workers", "2"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # its own process group, as a terminal's foreground job
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),  # a background job inherits it ignored
+    )
+    _wait_for_line(process, "geometric depth:")
+    os.killpg(process.pid, signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    assert "interrupted" in stderr and "Traceback" not in stderr and "KeyboardInterrupt" not in stderr
+    assert not out.exists() and out.with_name(out.name + ".tmp").exists()
+    result = runner.invoke(app, ["depth", str(scene), "-o", str(out)])
+    assert result.exit_code == 0 and "resuming" in result.stderr
+    _same_depth(out, clean_depth)
+
+
 def test_kill_9_of_fit_mid_field_then_resume_matches(scene, clean_depth, tmp_path):
     track = tmp_path / "track.h5"
     assert (
