@@ -22,8 +22,8 @@ _interrupted = False  # a Ctrl-C came: honoured at the next progress step, shoul
 
 def interrupt(signum: int, frame: object) -> None:
     """SIGINT handler (the CLI installs it): KeyboardInterrupt now, and again at the next step of any progress
-    loop, because Python drops an exception raised while a finaliser or weakref callback runs (one Ctrl-C in
-    seven was lost so in `dpsr depth`, whose main process mostly waits on its workers)."""
+    loop, because Python drops an exception raised while a finaliser or weakref callback runs (as often
+    happens while `dpsr depth`'s main process waits on its workers; docs/reliability.md)."""
     global _interrupted
     _interrupted = True
     raise KeyboardInterrupt
