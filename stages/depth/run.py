@@ -236,7 +236,7 @@ def _geometric(config: DepthConfig, frames: FrameSet, g, todo: np.ndarray, worke
     done = np.flatnonzero(g["done"][()] & ~g["low_parallax"][()])
     measured = [int(j) for j in done[done < todo[0]][-CARRY_CANDIDATES:]] if len(todo) else []
     flagged = searched = carried = 0
-    predictions = _predictions(frames, cfg, todo.tolist(), workers)
+    predictions = _predictions(prior, todo.tolist(), workers)
     for k, inv, conf, low, offset in progress.track(predictions, "geometric depth", total=len(todo)):
         searched += offset > cfg.max_offset
         source = -1
@@ -273,12 +273,13 @@ def _geometric(config: DepthConfig, frames: FrameSet, g, todo: np.ndarray, worke
 Prediction = tuple[int, np.ndarray, np.ndarray, bool, int]  # frame, inverse depth, confidence, low parallax, offset
 
 
-def _predictions(frames: FrameSet, cfg: GeometricConfig, todo: list[int], workers: int) -> Iterator[Prediction]:
-    """The geometric prior of each frame in ``todo``, in order, from ``workers`` processes when there are enough
-    frames to share (consecutive runs of frames, a bounded number of runs ahead of the one being stored)."""
+def _predictions(prior: GeometricDepth, todo: list[int], workers: int) -> Iterator[Prediction]:
+    """The geometric prior of each frame in ``todo``, in order: from ``prior`` itself (whose flow cache the
+    carried depth then shares), or from ``workers`` processes when there are enough frames to share (consecutive
+    runs of frames, a bounded number of runs ahead of the one being stored)."""
+    frames, cfg = prior.frames, prior.config
     run_frames = min(MAX_RUN_FRAMES, -(-len(todo) // (2 * workers)))
     if workers == 1 or run_frames < MIN_RUN_FRAMES:
-        prior = GeometricDepth(frames, cfg)
         yield from ((k, *prior.predict(k)) for k in todo)
         return
     runs = [todo[i : i + run_frames] for i in range(0, len(todo), run_frames)]
