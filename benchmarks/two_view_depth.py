@@ -26,8 +26,6 @@ from stages.common.geometry import invert_pose, pixel_centres
 from stages.common.matching import pose_from_essential
 from stages.evaluate.readers import read_poses
 
-POSES = ("essential matrix", "track rotation + linear epipole", "GT rotation + linear epipole", "GT pose")
-
 
 def relative(c2w: np.ndarray, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
     """``(R, t)`` mapping camera ``i`` points into camera ``j``."""
@@ -93,10 +91,9 @@ def main() -> None:
 
     print(
         "| pair | parallax (px) | t-dir error: E / track R / GT R (deg) | rotation error: E / track (deg) | "
-        + " / ".join(f"Abs Rel: {name}" for name in POSES)
-        + " |"
+        "Abs Rel: E / track R + linear t / GT R + linear t / GT pose |"
     )
-    print("|---|---|---|---|" + "---|" * len(POSES))
+    print("|---|---|---|---|---|")
     rows = []
     for i in range(args.first, len(frames), args.every):
         for j in (i + k for k in offsets if i + k < len(frames)):
