@@ -22,8 +22,9 @@ import numpy as np
 from stages.common.datasets import load_ground_truth
 from stages.common.flow import DenseFlow, forward_backward_error, normalised_rays, triangulate_along_rays
 from stages.common.frames import FrameOptions
-from stages.common.geometry import invert_pose, pixel_centres
+from stages.common.geometry import invert_pose, pixel_centres, so3_log
 from stages.common.matching import pose_from_essential
+from stages.evaluate.depth import depth_errors
 from stages.evaluate.readers import read_poses
 
 
@@ -54,7 +55,8 @@ def angle(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def rotation_angle(A: np.ndarray, B: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(A.T @ B) - 1) / 2, -1.0, 1.0))))
+    """Degrees of the rotation between ``A`` and ``B``."""
+    return float(np.degrees(np.linalg.norm(so3_log(A.T @ B))))
 
 
 def abs_rel(depth: np.ndarray, truth: np.ndarray) -> float:
@@ -64,7 +66,7 @@ def abs_rel(depth: np.ndarray, truth: np.ndarray) -> float:
     if valid.sum() < 100:
         return float("nan")
     scale = np.median(truth[valid]) / np.median(depth[valid])
-    return float(np.mean(np.abs(depth[valid] * scale - truth[valid]) / truth[valid]))
+    return depth_errors(depth[valid] * scale, truth[valid])["abs_rel"]
 
 
 def main() -> None:
