@@ -1,12 +1,13 @@
 """How good two-view depth from optical flow can be on a sequence, by the pose each pair is triangulated with.
 
-For pairs of frames (every ``--every``-th frame against the frames ``--offsets`` later), the flow the geometric
-prior uses (DIS, pre-warped by the rotation's homography), its forward-backward-consistent textured pixels, and
-four poses for the pair: the essential matrix (the prior's own, USAC_ACCURATE at 0.5 px), the track's rotation
-with the translation direction fitted linearly to the flow (the epipole, reweighted least squares), the
-ground-truth rotation with that linear translation, and the ground-truth pose. Each pose triangulates the same
-pixels (reprojection under 1.5 px kept), scored against the ground-truth depth (median scaling). Prints the
-translation-direction and rotation errors of the pair poses and the depth Abs Rel, per pair and summarised.
+For pairs of frames (every ``--every``-th frame against the frames ``--offsets`` later), DIS flow as the geometric
+prior runs it, pre-warped by the homography of the track's rotation, on its forward-backward-consistent pixels of
+above-median gradient, and four poses for the pair: the essential matrix (the prior's own, USAC_ACCURATE at
+0.5 px), the track's rotation with the translation direction fitted linearly to the flow (the epipole,
+reweighted least squares), the ground-truth rotation with that linear translation, and the ground-truth pose.
+Each pose triangulates the same pixels (reprojection under 1.5 px kept), scored against the ground-truth depth
+(median scaling). Prints the translation-direction and rotation errors of the pair poses and the depth Abs Rel,
+per pair and summarised.
 Ground truth only scores; nothing here feeds a stage.
 Run: `.venv/bin/python benchmarks/two_view_depth.py FRAMES --track track.h5 [--every 20] [--offsets 8,12,18]`.
 """
