@@ -104,10 +104,11 @@ def main() -> None:
                 continue
             R_track, _ = relative(track_c2w, i, j)
             homography = K.matrix() @ R_track @ np.linalg.inv(K.matrix())
-            a, b = flow.prepare(frames.read(i)), flow.prepare(frames.read(j))
+            rgb_i = frames.read(i)
+            a, b = flow.prepare(rgb_i), flow.prepare(frames.read(j))
             fwd, bwd = flow.warped(a, b, homography), flow.warped(b, a, np.linalg.inv(homography))
             fb_error, inside = forward_backward_error(uv, fwd, bwd)
-            gray = cv2.cvtColor(frames.read(i), cv2.COLOR_RGB2GRAY).astype(np.float32)
+            gray = cv2.cvtColor(rgb_i, cv2.COLOR_RGB2GRAY).astype(np.float32)
             gradient = np.hypot(cv2.Sobel(gray, cv2.CV_32F, 1, 0), cv2.Sobel(gray, cv2.CV_32F, 0, 1))
             keep = ((fb_error < 0.5) & inside & (gradient > np.median(gradient))).reshape(-1)
             p1 = uv.reshape(-1, 2)[keep]

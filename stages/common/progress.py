@@ -18,6 +18,7 @@ T = TypeVar("T")
 
 _enabled = True
 _interrupted = False  # a Ctrl-C came: honoured at the next progress step, should its first raise be swallowed
+_other_unraisable = sys.unraisablehook  # the hook :func:`handle_interrupts` passes everything else to
 
 
 def interrupt(signum: int, frame: object) -> None:
@@ -44,9 +45,6 @@ def handle_interrupts() -> None:
         signal.signal(signal.SIGINT, interrupt)
     if sys.unraisablehook is not _unraisable:
         _other_unraisable, sys.unraisablehook = sys.unraisablehook, _unraisable
-
-
-_other_unraisable = sys.unraisablehook
 
 
 def _unraisable(unraisable) -> None:
