@@ -51,6 +51,12 @@ log = logging.getLogger("dpsr")
 SAME_START_PX = 0.5  # starts closer than this (pixels) end in the same minimum at the finest level
 TRANSLATION_DECAY = 0.9  # per frame posed without depth, the motion model's translation shrinks by this
 COMPARABLE_INLIERS = 0.05  # inlier share below which a solve is not ranked on shared points, having too few
+# From this turn a frame, a start from ORB matches joins the motion model's: a turn that speeds up leaves both
+# motion-model starts degrees off, and the coarse level pulls them into wrong basins (measured: docs/track.md).
+FAST_TURN_DEG = 3.0
+# A pair whose turn the jump test flags is kept when ORB matches, an independent measurement, give its rotation
+# to within this (degrees): a turn that keeps speeding up outruns the test's history of slower pairs.
+FEATURE_AGREEMENT_DEG = 1.0
 RELOCALISE_KEYFRAMES = 3  # keyframes a lost frame is tried against, newest first
 FramePrior = np.ndarray | FrameReader  # [N, H, W], indexed by frame
 
@@ -244,6 +250,7 @@ class Tracker:
         self._exponent_estimates: list[float] = []
         self._scale = np.tile([1.0, 0.0], (len(frames), 1))  # alpha, beta of each frame's prior
         self._matcher = OrbMatcher()
+        self._last_feature_start: tuple[tuple | None, np.ndarray | None] = (None, None)
         self._keypoints: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
 
     def image(self, k: int) -> np.ndarray:
@@ -346,15 +353,24 @@ class Tracker:
         else:
             finest_only = replace(lm, iterations=(0,) * (len(lm.iterations) - 1) + lm.iterations[-1:])
             best = self._align(anchor, b, starts[first - len(results)], finest_only)
-        for fallback in (lambda: np.eye(4), lambda: self._feature_start(anchor, b)):
+        # A start from matches is solved at the finer levels: the coarse level can pull even a start within a
+        # degree into a wrong basin in a fast turn (docs/track.md). In a fast turn it is always tried.
+        fallbacks = [(lambda: np.eye(4), lm), (lambda: self._feature_start(anchor, b), fine_only)]
+        if motion(velocity)[1] >= FAST_TURN_DEG:
+            best = self._better(anchor, b, best, *fallbacks.pop())
+        for start, levels in fallbacks:
             if self._good(best) and best.inlier_ratio > 0.5:
                 break
-            T0 = fallback()
-            if T0 is None:
-                continue
-            other = self._align(anchor, b, T0, lm)
-            best = other if self._preferred(anchor, b, other, best) else best
+            best = self._better(anchor, b, best, start, levels)
         return best
+
+    def _better(self, anchor: _Anchor, b: int, best: AlignResult, start, levels: LMConfig) -> AlignResult:
+        """``best``, or the solve from ``start()`` (a pose, or ``None`` for no start) where that is preferred."""
+        T0 = start()
+        if T0 is None:
+            return best
+        other = self._align(anchor, b, T0, levels)
+        return other if self._preferred(anchor, b, other, best) else best
 
     def _preferred(self, anchor: _Anchor, b: int, other: AlignResult, best: AlignResult) -> bool:
         """Whether ``other`` beats ``best``: by their finest-level costs on the points both keep in view, unless
@@ -372,10 +388,33 @@ class Tracker:
             self._keypoints[k] = self._matcher.detect(gray)
         return self._keypoints[k]
 
+    def _turn_confirmed(
+        self,
+        anchor: _Anchor,
+        b: int,
+        T_ab: np.ndarray,
+        steps: list[tuple[float, float]],
+        median_depth: float,
+        stale: int,
+    ) -> bool:
+        """Whether a pair the jump test flagged only turned faster than the recent pairs, by a rotation that ORB
+        matches confirm to within :data:`FEATURE_AGREEMENT_DEG`."""
+        translation = T_ab.copy()
+        translation[:3, :3] = np.eye(3)
+        if anchor.has_depth and motion_jumps(translation, steps, median_depth, self.config, stale=stale):
+            return False
+        T0 = self._feature_start(anchor, b)
+        return T0 is not None and motion(T0 @ invert_pose(_rotation_part(T_ab)))[1] <= FEATURE_AGREEMENT_DEG
+
     def _feature_start(self, anchor: _Anchor, b: int) -> np.ndarray | None:
         """A start for aligning the anchor into b from ORB matches: PnP (RANSAC) on the anchor's aligned prior
         where it is confident, else the rotation that the matches' homography inliers give; ``None`` without
-        enough matches."""
+        enough matches. The last answer is kept: a pair asks twice in a fast turn."""
+        if self._last_feature_start[0] != (anchor.index, b, anchor.has_depth):
+            self._last_feature_start = ((anchor.index, b, anchor.has_depth), self._match_start(anchor, b))
+        return self._last_feature_start[1]
+
+    def _match_start(self, anchor: _Anchor, b: int) -> np.ndarray | None:
         matched = self._matcher.match(self._orb(anchor.index), self._orb(b))
         if matched is None:
             return None
@@ -500,7 +539,10 @@ class Tracker:
                 best = self._solve_pair(prev, b, guess, lm, fine_only, accelerated)
                 T_ab = _as_pose(best.T)
                 stale = b - last_step
-                ok = self._good(best) and not motion_jumps(T_ab, steps, median_depth, cfg, not prev.has_depth, stale)
+                ok = self._good(best) and (
+                    not motion_jumps(T_ab, steps, median_depth, cfg, not prev.has_depth, stale)
+                    or self._turn_confirmed(prev, b, T_ab, steps, median_depth, stale)
+                )
                 if ok and prev.has_depth:
                     T_ab = self._refine_on_map(prev, keys, r.c2w, b, T_ab, best, steps, fine_only, stale)
                     located = (prev, T_ab)
@@ -509,7 +551,7 @@ class Tracker:
                     T_ab[:3, 3] = guess[:3, 3]
                     located = self._locate_on_keyframe(keys, r.c2w, a, b, T_ab, steps, median_depth, fine_only)
             if located is None and (best is None or not ok):
-                located = self._relocalise(keys, r.c2w, a, b, guess, lm)
+                located = self._relocalise(keys, r.c2w, a, b, guess, lm, fine_only)
                 ok = located is not None
                 T_ab = guess
             if located is not None:
@@ -620,17 +662,25 @@ class Tracker:
         return None
 
     def _relocalise(
-        self, keys: list[_Anchor], c2w: np.ndarray, a: int, b: int, guess: np.ndarray, lm: LMConfig
+        self,
+        keys: list[_Anchor],
+        c2w: np.ndarray,
+        a: int,
+        b: int,
+        guess: np.ndarray,
+        lm: LMConfig,
+        fine_only: LMConfig,
     ) -> tuple[_Anchor, np.ndarray] | None:
         """After a failed pair: the recent keyframes, newest first, aligned into b from the motion model's pose
-        and from ORB matches; the first that converges locates b."""
+        and from ORB matches (at the finer levels, as in :meth:`_solve_pair`); the first that converges locates
+        b."""
         predicted = invert_pose(c2w[a] @ invert_pose(guess))  # b's world-to-camera
         for key in reversed(keys[-RELOCALISE_KEYFRAMES:]):
             from_model = predicted @ c2w[key.index]
             for T0 in (from_model, self._feature_start(key, b)):
                 if T0 is None:
                     continue
-                found = self._align(key, b, T0, lm)
+                found = self._align(key, b, T0, lm if T0 is from_model else fine_only)
                 if not (self._good(found) and found.inlier_ratio >= 0.5):
                     continue
                 T = _as_pose(found.T)

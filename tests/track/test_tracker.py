@@ -11,6 +11,7 @@ import torch
 
 from stages.common.datasets import load_ground_truth
 from stages.common.frames import load_frames
+from stages.common.geometry import motion
 from stages.track.fba import AlignResult, LMConfig
 from stages.track.features import load_unet
 from stages.track.tracker import FBAConfig, Tracker, _robust_slope, motion_jumps
@@ -219,15 +220,17 @@ def test_a_relocalisation_that_slides_far_from_the_motion_model_is_refused(tiny_
     def solving_to(T: np.ndarray):
         return lambda anchor, b, T0, config: AlignResult(torch.tensor(T, dtype=torch.float32), 0.001, 0.01, 10, 0.9, [])
 
+    lm = LMConfig()
+    fine_only = LMConfig(iterations=(0,) + tuple(lm.iterations[1:]))
     tracker._feature_start = lambda anchor, b: None
     tracker._align = solving_to(far)
-    assert tracker._relocalise([key], c2w, 1, 2, np.eye(4), LMConfig()) is None
+    assert tracker._relocalise([key], c2w, 1, 2, np.eye(4), lm, fine_only) is None
     tracker._align = solving_to(near)
-    located = tracker._relocalise([key], c2w, 1, 2, np.eye(4), LMConfig())
+    located = tracker._relocalise([key], c2w, 1, 2, np.eye(4), lm, fine_only)
     assert located is not None and np.allclose(located[1], near, atol=1e-6)
     tracker._feature_start = lambda anchor, b: far
     tracker._align = solving_to(far)
-    located = tracker._relocalise([key], c2w, 1, 2, np.eye(4), LMConfig())
+    located = tracker._relocalise([key], c2w, 1, 2, np.eye(4), lm, fine_only)
     assert located is not None and np.allclose(located[1], far, atol=1e-6)
 
 
@@ -247,3 +250,57 @@ def test_the_jump_test_widens_with_the_frames_since_its_history():
     assert not motion_jumps(turn(9.0), history, 1.0, config, stale=14)
     assert motion_jumps(turn(60.0), history, 1.0, config, stale=14)
     assert not motion_jumps(turn(1.0), history, 1.0, config)
+
+
+def _turn(degrees: float, forward: float = 0.02) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.array([0.0, np.radians(degrees), 0.0]))[0]
+    T[2, 3] = forward
+    return T
+
+
+def test_in_a_fast_turn_the_start_from_matches_is_always_solved_at_the_finer_levels(tiny_scene):
+    """Turning 6 degrees a frame, the ORB start joins the motion model's even though they converged cleanly,
+    and is solved without the coarse level; it wins where it ends cheaper. Turning slowly it is not tried."""
+    frames = load_frames(tiny_scene)
+    inv = np.ones((len(frames), frames.height, frames.width), np.float32)
+    tracker = Tracker(frames, inv, np.ones_like(inv), load_unet(), FBAConfig())
+    lm = LMConfig()
+    fine_only = LMConfig(iterations=(0,) + tuple(lm.iterations[1:]))
+    anchor = SimpleNamespace(median_depth=2.0, has_depth=True, index=0)
+    from_matches = _turn(6.5)
+    tracker._feature_start = lambda anchor, b: from_matches
+    tried: list[tuple[bool, bool]] = []  # (from the matches, coarse level run)
+
+    def align(anchor, b, T0, config):
+        matched = np.allclose(T0, from_matches)
+        tried.append((matched, config.iterations[0] > 0))
+        T = _turn(6.4 if matched else 6.1)
+        return AlignResult(torch.tensor(T, dtype=torch.float32), 0.001 if matched else 0.002, 0.01, 10, 0.9, [])
+
+    tracker._align = align
+    # On the shared points, a pose costs its distance from the true turn, 6.4 degrees.
+    tracker._shared_costs = lambda anchor, b, poses: np.array([abs(motion(T.double().numpy())[1] - 6.4) for T in poses])
+    best = tracker._solve_pair(anchor, 1, _turn(6.0), lm, fine_only)
+    assert tried == [(False, True), (False, False), (True, False)]
+    assert motion(best.T.double().numpy())[1] == pytest.approx(6.4, abs=1e-3)
+    tried.clear()
+    tracker._solve_pair(anchor, 1, _turn(1.0), lm, fine_only)
+    assert tried == [(False, True), (False, False)]
+
+
+def test_a_flagged_turn_is_kept_where_the_matches_confirm_its_rotation(tiny_scene):
+    """A turn that speeds up past the jump test's history of slow pairs is kept when the ORB start gives the same
+    rotation (within a degree), not when it gives another, nor when the translation jumped as well."""
+    frames = load_frames(tiny_scene)
+    inv = np.ones((len(frames), frames.height, frames.width), np.float32)
+    tracker = Tracker(frames, inv, np.ones_like(inv), load_unet(), FBAConfig())
+    anchor = SimpleNamespace(median_depth=1.0, has_depth=True, index=0)
+    history = [(0.02, 2.0)] * 5
+    solved = _turn(10.0)
+    assert motion_jumps(solved, history, 1.0, tracker.config)
+    for matched, kept in ((_turn(10.6, 0.0), True), (_turn(13.0), False), (None, False)):
+        tracker._feature_start = lambda anchor, b, T=matched: T
+        assert tracker._turn_confirmed(anchor, 1, solved, history, 1.0, 1) is kept
+    tracker._feature_start = lambda anchor, b: _turn(10.0)
+    assert not tracker._turn_confirmed(anchor, 1, _turn(10.0, forward=0.5), history, 1.0, 1)
