@@ -17,8 +17,9 @@ Views: held-out PSNR / SSIM / LPIPS (every 10th frame; `dpsr render` + `dpsr eva
 refined depth. On the corridor a last table compares the full method's peak RSS on the first 50 frames and on
 all of them.
 
-Run: `.venv/bin/python benchmarks/ablation.py [--preset fast|default] [--frames 150] [--tum PATH] [--rows ...]`.
-It prints markdown and writes it to benchmarks/results/ablation_<preset>.md.
+Run: `.venv/bin/python benchmarks/ablation.py [--preset fast|default] [--frames 150] [--tum PATH ...] [--rows ...]
+[--work DIR]`. `--frames 0` skips the corridor; `--tum` takes one or more TUM folders; `--work` keeps every
+artifact there. It prints markdown and writes it to benchmarks/results/ablation_<preset>.md.
 """
 
 from __future__ import annotations
@@ -180,10 +181,14 @@ def table(name: str, tracks: dict, rows: dict[str, dict | str], prior_abs_rel: f
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="fast", choices=("fast", "default", "quality"))
-    parser.add_argument("--frames", type=int, default=150, help="corridor frames (0.2 m apart)")
+    parser.add_argument("--frames", type=int, default=150, help="corridor frames (0.2 m apart; 0 skips it)")
     parser.add_argument(
-        "--tum", default=str(ROOT.parent / "shared" / "data" / "tum_fr2_desk"), help="a TUM RGB-D folder ('' to skip)"
+        "--tum",
+        nargs="*",
+        default=[str(ROOT.parent / "shared" / "data" / "tum_fr2_desk")],
+        help="TUM RGB-D folders (none to skip)",
     )
+    parser.add_argument("--work", type=Path, default=None, help="keep the artifacts in this folder [a temporary one]")
     parser.add_argument("--rows", nargs="+", default=list(ROWS), choices=ROWS)
     parser.add_argument("--no-memory", action="store_true", help="skip the 50-frame peak-RSS comparison")
     parser.add_argument(
@@ -202,43 +207,50 @@ def main() -> None:
     ]
     print("\n".join(header), flush=True)
     lines = list(header)
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = args.work or Path(scratch)
+        tmp.mkdir(parents=True, exist_ok=True)
         datasets = []
         scene = tmp / "corridor"
-        run(
-            [
-                "synth",
-                scene,
-                "--frames",
-                args.frames,
-                "--size",
-                "320x240",
-                "--distance",
-                0.2 * args.frames,
-                "--seed",
-                "0",
-            ]
-        )
-        datasets.append(
-            Dataset(
-                f"Synthetic corridor: {args.frames} frames, {0.2 * args.frames:.0f} m, fit at 96x72",
-                scene,
-                tmp / "c",
-                "96x72",
-                args.preset,
+        if args.frames > 0:
+            run(
+                [
+                    "synth",
+                    scene,
+                    "--frames",
+                    args.frames,
+                    "--size",
+                    "320x240",
+                    "--distance",
+                    0.2 * args.frames,
+                    "--seed",
+                    "0",
+                ]
             )
-        )
-        if args.tum and Path(args.tum).is_dir():
-            tum = Path(args.tum)
             datasets.append(
                 Dataset(
-                    f"TUM {tum.name} (real, undistorted on load), fit at 128x96", tum, tmp / "t", "128x96", args.preset
+                    f"Synthetic corridor: {args.frames} frames, {0.2 * args.frames:.0f} m, fit at 96x72",
+                    scene,
+                    tmp / "c",
+                    "96x72",
+                    args.preset,
+                )
+            )
+        for tum in map(Path, args.tum):
+            if not tum.is_dir():
+                raise SystemExit(f"error: {tum} is not a folder")
+            datasets.append(
+                Dataset(
+                    f"TUM {tum.name} (real, undistorted on load), fit at 128x96",
+                    tum,
+                    tmp / f"t_{tum.name}",
+                    "128x96",
+                    args.preset,
                 )
             )
         full_cost = None
         for data in datasets:
-            data.work.mkdir()
+            data.work.mkdir(exist_ok=True)
             tracks = data.prepare()
             rows: dict[str, dict | str] = {}
             for row in args.rows:
@@ -252,7 +264,7 @@ def main() -> None:
                 except RuntimeError as exc:
                     rows[row] = f"failed: {exc}"
                 print(f"  {data.name}: {row} done", file=sys.stderr, flush=True)
-            if data is datasets[0] and isinstance(rows.get("Full"), dict):
+            if data is datasets[0] and args.frames > 0 and isinstance(rows.get("Full"), dict):
                 full_cost = rows["Full"]
             block = table(data.name, tracks, rows, data.prior_abs_rel)
             print("\n".join(block), flush=True)
@@ -260,7 +272,7 @@ def main() -> None:
         if full_cost is not None and not args.no_memory and args.frames > 50:
             short = subset(scene, 50, tmp / "short")
             data = Dataset("short", short, tmp / "s", "96x72", args.preset)
-            data.work.mkdir()
+            data.work.mkdir(exist_ok=True)
             run(["depth", short, "-o", data.work / "depth.h5"])
             run(["track", short, "--depth", data.work / "depth.h5", "-o", data.work / "track.h5"])
             wall50, rss50 = run(["fit", short, *data.fit_args("Full"), "-o", data.work / "fit.h5"])
