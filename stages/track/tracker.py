@@ -3,17 +3,18 @@
 For each new frame b (previous frame a, last keyframe k):
 
 1. a's confident, gradient-rich points are aligned into b by LM from several starts (constant velocity, coarse
-   to fine and at the finer levels only; constant acceleration; the identity), ranked by their finest-level
-   cost on the points all of them keep in view.
+   to fine and at the finer levels only; constant acceleration; the identity; ORB matches, at the finer levels,
+   where those fail or in a fast turn), ranked by their finest-level cost on the points all of them keep in view.
 2. The pose is refined against a local map: a's points and the last ``map_keyframes`` keyframes' points.
 3. b's depth prior is fitted to the scale a's points predict (``inv = alpha * prior ** exponent + beta``).
    A prior whose shape disagrees with the map (log-log slope below ``shape_gate``) is not used: a's points
    are carried on instead (``prior_carried``).
 4. At each new keyframe a windowed bundle adjustment (:mod:`.window`) refines the recent keyframes' poses,
    depth scales and the prior's shape; the frames between keyframes take a blend of their corrections.
-5. A pair whose cost did not drop, with too few inliers, or whose motion jumps is flagged and falls back to
-   constant velocity; frames without usable depth are solved for rotation alone (rotation-only), and frames
-   that cannot be aligned at all are relocalised against recent keyframes or marked lost.
+5. A pair whose cost did not drop, with too few inliers, or whose motion jumps (unless ORB matches confirm a
+   turn that sped up) is flagged and falls back to constant velocity; frames without usable depth are solved for
+   rotation alone (rotation-only), and frames that cannot be aligned at all are relocalised against recent
+   keyframes or marked lost.
 
 Keyframes: when fewer than ``keyframe_overlap`` of k's points project into b, or the baseline or rotation
 from k is too large. Why each step is as it is, with the measurements: docs/track.md.
@@ -22,6 +23,7 @@ from k is too large. Why each step is as it is, with the measurements: docs/trac
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
@@ -364,7 +366,14 @@ class Tracker:
             best = self._better(anchor, b, best, start, levels)
         return best
 
-    def _better(self, anchor: _Anchor, b: int, best: AlignResult, start, levels: LMConfig) -> AlignResult:
+    def _better(
+        self,
+        anchor: _Anchor,
+        b: int,
+        best: AlignResult,
+        start: Callable[[], np.ndarray | None],
+        levels: LMConfig,
+    ) -> AlignResult:
         """``best``, or the solve from ``start()`` (a pose, or ``None`` for no start) where that is preferred."""
         T0 = start()
         if T0 is None:
