@@ -54,7 +54,10 @@ class GlobalBAConfig:
         min_track: frames a track needs to be triangulated.
         max_observations: observations kept per track, evenly spaced along it (cost grows with their square).
         min_parallax_deg: largest angle between a track's rays and their mean a point needs, degrees.
-        max_error_px: reprojection error at the tracker's poses above which a whole track is dropped, pixels.
+        max_error_px: reprojection error at the tracker's poses above which a whole track is dropped, pixels, at
+            least; the gate widens to ``error_gate_ratio`` times the median track's largest error where the
+            tracker's poses are that much less exact (hand-held real footage), up to ``max_error_gate_px``.
+        error_gate_ratio, max_error_gate_px: see ``max_error_px``.
         cauchy_px: scale of the Cauchy loss on reprojection errors, pixels.
         iterations: Levenberg-Marquardt iterations at most.
         tolerance: iterations stop once a step lowers the cost by less than this share.
@@ -69,6 +72,8 @@ class GlobalBAConfig:
     max_observations: int = 20
     min_parallax_deg: float = 1.0
     max_error_px: float = 3.0
+    error_gate_ratio: float = 3.0
+    max_error_gate_px: float = 6.0
     cauchy_px: float = 1.0
     iterations: int = 50
     tolerance: float = 1e-6
@@ -121,6 +126,7 @@ class GlobalBAResult:
         n_points: points adjusted.
         iterations: Levenberg-Marquardt iterations run.
         error_before_px, error_after_px: median reprojection error at the tracker's and the adjusted poses, pixels.
+        error_gate_px: the error gate the point tracks passed (:func:`error_gate`), pixels.
     """
 
     c2w: np.ndarray
@@ -130,6 +136,7 @@ class GlobalBAResult:
     iterations: int
     error_before_px: float
     error_after_px: float
+    error_gate_px: float
 
 
 def track_corners(frames: FrameSet, config: GlobalBAConfig) -> PointTracks:
@@ -222,20 +229,38 @@ def _thin(tracks: PointTracks, most: int) -> PointTracks:
 
 def usable_tracks(
     c2w: np.ndarray, tracks: PointTracks, K: Intrinsics, config: GlobalBAConfig
-) -> tuple[PointTracks, np.ndarray]:
-    """The tracks worth adjusting and their triangulated points: long enough, with enough parallax, in front
-    of every camera and within ``max_error_px`` of every observation at the given poses."""
+) -> tuple[PointTracks, np.ndarray, float]:
+    """The tracks worth adjusting, their triangulated points and the error gate they passed: long enough, with
+    enough parallax, in front of every camera and within the gate (:func:`error_gate`) of every observation at
+    the given poses."""
     tracks = tracks.subset(tracks.lengths()[tracks.point] >= config.min_track)
     X, parallax = triangulate(c2w, tracks, K)
     P, r = reprojection(invert_pose(c2w), X, tracks, K)
-    bad_observation = ~(P[:, 2] > 0) | ~(np.linalg.norm(r, axis=1) <= config.max_error_px)
-    bad = np.zeros(tracks.n_points, bool)
-    np.logical_or.at(bad, tracks.point, bad_observation)
-    good = ~bad & (parallax >= config.min_parallax_deg)
+    error = np.where(P[:, 2] > 0, np.linalg.norm(r, axis=1), np.inf)
+    largest = np.zeros(tracks.n_points)
+    np.maximum.at(largest, tracks.point, error)
+    gate = error_gate(largest[parallax >= config.min_parallax_deg], config)
+    good = (largest <= gate) & (parallax >= config.min_parallax_deg)
     X = X[good]
     tracks = tracks.subset(good[tracks.point])
     thinned = _thin(tracks, config.max_observations)
-    return thinned, X
+    return thinned, X, gate
+
+
+def error_gate(largest: np.ndarray, config: GlobalBAConfig) -> float:
+    """The reprojection error, at the tracker's poses, beyond which a track is taken for a mismatch, pixels.
+
+    ``largest`` holds each candidate track's largest error. Where the tracker's poses are exact to a fraction of
+    a pixel (the synthetic walks, TUM fr2/desk: the median track's largest error is 0.5-0.7 px) the gate is
+    ``max_error_px``. Where they are not (hand-held TUM fr1/rpy: 2.3 px), a right track is as far off as the poses
+    are, and a fixed gate would keep only the tracks that agree with the tracker's errors; the gate then follows
+    the spread, ``error_gate_ratio`` times the median track's largest error, up to ``max_error_gate_px``: tracks
+    further off than that at the start are beyond what the Cauchy-robust adjustment pulls in, and where most of
+    the translations are a motion model's guess (synthetic hand-held seed 1) they tore the rotations apart.
+    """
+    finite = largest[np.isfinite(largest)]
+    spread = float(np.median(finite)) if len(finite) else 0.0
+    return float(np.clip(config.error_gate_ratio * spread, config.max_error_px, config.max_error_gate_px))
 
 
 def _jacobians(w2c: np.ndarray, P: np.ndarray, tracks: PointTracks, K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
@@ -490,7 +515,7 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
     raw = track_corners(frames, config)
     selected = _frames_to_adjust(c2w, config)
     raw = raw.subset(selected[raw.frame])
-    tracks, X = usable_tracks(c2w, raw, K, config)
+    tracks, X, gate = usable_tracks(c2w, raw, K, config)
     observations = np.bincount(tracks.frame, minlength=n)
     adjusted = observations >= config.min_frame_observations
     gauge = np.nonzero(adjusted)[0][:GAUGE_FRAMES]
@@ -510,13 +535,14 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
     c2w_after = _follow(c2w, c2w_after, moved)
     ratio = _depth_ratio(c2w, c2w_after, X, X_after, tracks, K, n)
     log.info(
-        "global bundle adjustment: %d points, %d observations in %d frames, %d iterations, median error %.3f -> %.3f "
-        "px",
+        "global bundle adjustment: %d points (error gate %.1f px), %d observations in %d frames, %d iterations, "
+        "median error %.3f -> %.3f px",
         tracks.n_points,
+        gate,
         len(tracks.point),
         int(moved.sum()),
         iterations,
         before,
         after,
     )
-    return GlobalBAResult(c2w_after, ratio, observations, tracks.n_points, iterations, before, after)
+    return GlobalBAResult(c2w_after, ratio, observations, tracks.n_points, iterations, before, after, gate)

@@ -16,6 +16,7 @@ from stages.track.global_ba import (
     reprojection,
     track_corners,
     triangulate,
+    usable_tracks,
 )
 
 K = Intrinsics(80.0, 80.0, 48.0, 36.0)
@@ -108,7 +109,7 @@ def test_bundle_adjustment_undoes_a_scale_walk():
     start = c2w.copy()
     for k in range(2, len(c2w)):  # the first two frames are the gauge
         start[k, :3, 3] = c2w[k, :3, 3] * (1 + 0.03 * k)
-        start[k, :3, :3] = so3_exp(rng.normal(0, np.radians(0.3), 3)) @ c2w[k, :3, :3]
+        start[k, :3, :3] = so3_exp(rng.normal(0, np.radians(0.7), 3)) @ c2w[k, :3, :3]
     X0, _ = triangulate(start, tracks, K)
     adjusted = np.ones(len(c2w), bool)
     adjusted[:2] = False
@@ -120,6 +121,45 @@ def test_bundle_adjustment_undoes_a_scale_walk():
     assert error_after < 0.02, (error_before, error_after, iterations)
     np.testing.assert_allclose(refined[:2], c2w[:2], atol=1e-12)
     assert np.median(np.linalg.norm(reprojection(invert_pose(refined), X1, tracks, K)[1], axis=1)) < 0.1
+
+
+def _with_mismatches(tracks: PointTracks, every: int, jump_px: float) -> tuple[PointTracks, np.ndarray]:
+    """Every ``every``-th track's last observation moved by ``jump_px`` (a corner that slipped onto another)."""
+    uv = tracks.uv.copy()
+    slipped = np.zeros(tracks.n_points, bool)
+    slipped[::every] = True
+    last = np.r_[tracks.point[1:] != tracks.point[:-1], True]
+    uv[last & slipped[tracks.point]] += jump_px
+    return PointTracks(tracks.point, tracks.frame, uv, tracks.n_points), slipped
+
+
+def test_the_error_gate_widens_with_the_poses_error_and_still_drops_mismatches():
+    """Exact poses keep the fixed 3 px gate; poses a few pixels off (hand-held footage) widen it, so that right
+    tracks are not dropped for the poses' error, while a slipped corner still is."""
+    c2w, _, tracks = _scene(10, 300, seed=7, noise_px=0.1)
+    tracks, slipped = _with_mismatches(tracks, every=10, jump_px=40.0)
+    config = GlobalBAConfig(min_parallax_deg=0.0, max_observations=100)
+    _, _, gate = usable_tracks(c2w, tracks, K, config)
+    assert gate == config.max_error_px
+
+    rng = np.random.default_rng(8)
+    off = c2w.copy()
+    for k in range(len(off)):
+        off[k, :3, :3] = so3_exp(rng.normal(0, np.radians(0.7), 3)) @ c2w[k, :3, :3]
+    kept_fixed, _, _ = usable_tracks(off, tracks, K, GlobalBAConfig(min_parallax_deg=0.0, error_gate_ratio=0.0))
+    kept, _, gate = usable_tracks(off, tracks, K, config)
+    right = int((~slipped & (tracks.lengths() >= config.min_track)).sum())
+    assert gate > config.max_error_px
+    assert kept.n_points > 0.8 * right and kept_fixed.n_points < 0.4 * right, (kept.n_points, kept_fixed.n_points)
+    assert not slipped[_original_points(tracks, kept)].any()
+
+
+def _original_points(original: PointTracks, kept: PointTracks) -> np.ndarray:
+    """The original point index of each track ``usable_tracks`` kept (it renumbers them), found by its first
+    observation's frame and pixel."""
+    index = {(int(f), *np.round(uv, 6)): int(p) for p, f, uv in zip(original.point, original.frame, original.uv)}
+    first = np.r_[True, kept.point[1:] != kept.point[:-1]]
+    return np.array([index[(int(f), *np.round(uv, 6))] for f, uv in zip(kept.frame[first], kept.uv[first])])
 
 
 def test_corner_tracks_follow_a_known_shift(tmp_path):
