@@ -251,12 +251,10 @@ def error_gate(largest: np.ndarray, config: GlobalBAConfig) -> float:
     """The reprojection error, at the tracker's poses, beyond which a track is taken for a mismatch, pixels.
 
     ``largest`` holds each candidate track's largest error. Where the tracker's poses are exact to a fraction of
-    a pixel (the synthetic walks, TUM fr2/desk: the median track's largest error is 0.5-0.7 px) the gate is
-    ``max_error_px``. Where they are not (hand-held TUM fr1/rpy: 2.3 px), a right track is as far off as the poses
-    are, and a fixed gate would keep only the tracks that agree with the tracker's errors; the gate then follows
-    the spread, ``error_gate_ratio`` times the median track's largest error, up to ``max_error_gate_px``: tracks
-    further off than that at the start are beyond what the Cauchy-robust adjustment pulls in, and where most of
-    the translations are a motion model's guess (synthetic hand-held seed 1) they tore the rotations apart.
+    a pixel the gate is ``max_error_px``. Where they are not (hand-held real footage), a right track is as far off
+    as the poses are, and a fixed gate would keep only the tracks that agree with the tracker's errors; the gate
+    then follows the spread, ``error_gate_ratio`` times the median track's largest error, up to
+    ``max_error_gate_px``, beyond which the Cauchy-robust adjustment no longer pulls a track in (docs/track.md).
     """
     finite = largest[np.isfinite(largest)]
     spread = float(np.median(finite)) if len(finite) else 0.0
