@@ -239,8 +239,9 @@ def usable_tracks(
     error = np.where(P[:, 2] > 0, np.linalg.norm(r, axis=1), np.inf)
     largest = np.zeros(tracks.n_points)
     np.maximum.at(largest, tracks.point, error)
-    gate = error_gate(largest[parallax >= config.min_parallax_deg], config)
-    good = (largest <= gate) & (parallax >= config.min_parallax_deg)
+    with_parallax = parallax >= config.min_parallax_deg
+    gate = error_gate(largest[with_parallax], config)
+    good = (largest <= gate) & with_parallax
     X = X[good]
     tracks = tracks.subset(good[tracks.point])
     thinned = _thin(tracks, config.max_observations)
