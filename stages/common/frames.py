@@ -6,7 +6,8 @@ Intrinsics are taken from the first of these that exists:
 2. ``intrinsics.json`` in the frames folder or beside it;
 3. a COLMAP ``cameras.txt``/``.bin`` (in the folder, beside it, or in ``sparse/0`` beside it);
 4. a ``transforms.json`` in the folder or beside it;
-5. a guess from ``--fov`` (horizontal, degrees; 60 when not given, with a warning).
+5. a guess from ``--fov`` (horizontal, degrees; 60 when not given: the stages that need a calibration refuse
+   that default, COLMAP starts from it).
 
 Known OpenCV distortion is removed once, on load, at the original resolution; the undistorted images
 keep the same pinhole intrinsics.
@@ -15,7 +16,6 @@ keep the same pinhole intrinsics.
 from __future__ import annotations
 
 import hashlib
-import logging
 import math
 import os
 import re
@@ -30,8 +30,6 @@ from . import progress
 from .datasets import is_colmap_model, read_colmap_model, read_intrinsics_json, read_transforms_json
 from .errors import DpsrInputError
 from .geometry import Calibration, Intrinsics
-
-log = logging.getLogger("dpsr")
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
@@ -294,9 +292,6 @@ def _find_calibration(
             if calib is not None:
                 return calib.resized(width, height), str(tf)
     if fov is None:
-        log.warning(
-            "no intrinsics found for %s; guessing a %.0f degree horizontal field of view", folder, DEFAULT_FOV_DEG
-        )
         fov = DEFAULT_FOV_DEG
         source = f"{GUESSED} ({fov:g} degree horizontal field of view)"
     else:

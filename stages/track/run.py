@@ -28,7 +28,7 @@ from ..common.artifacts import (
 from ..common.datasets import frame_timestamps, write_tum_trajectory
 from ..common.device import seed_everything, trim_memory
 from ..common.errors import DpsrInputError
-from ..common.frames import FrameOptions, FrameSet
+from ..common.frames import GUESSED, FrameOptions, FrameSet
 from ..common.geometry import invert_pose, motion
 from .global_ba import GlobalBAConfig, GlobalBAResult, refine_track
 from .tracker import FBAConfig
@@ -117,6 +117,12 @@ def _run_colmap(config: TrackConfig, frames: FrameSet, out: Path) -> None:
     from .colmap import run_colmap
 
     known = frames.intrinsics_known
+    if frames.intrinsics_source.startswith(GUESSED):
+        log.warning(
+            "no intrinsics found for %s: COLMAP starts from a %s and refines it (pass --intrinsics or --fov)",
+            frames.source,
+            frames.intrinsics_source.removeprefix(GUESSED).strip(" ()"),
+        )
     start = time.perf_counter()
     result = run_colmap(
         frames, known_intrinsics=known, overlap=config.overlap, seed=config.seed, threads=config.threads

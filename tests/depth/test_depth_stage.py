@@ -332,7 +332,9 @@ def test_bad_input(tiny_scene, tmp_path, monkeypatch):
     )
     bare = tmp_path / "bare"
     write_images(bare, 3)
-    assert_input_error(runner.invoke(app, ["depth", str(bare), "-o", out]), "needs intrinsics")
+    uncalibrated = runner.invoke(app, ["depth", str(bare), "-o", out])
+    assert_input_error(uncalibrated, "needs intrinsics")
+    assert len(uncalibrated.output.strip().splitlines()) == 1, uncalibrated.output  # no warning of a guess before it
     single = tmp_path / "single"
     write_images(single, 1)
     assert_input_error(runner.invoke(app, ["depth", str(single), "-o", out, "--fov", "60"]), "at least 2 frames")
