@@ -89,7 +89,12 @@ class FrameSet:
     @property
     def intrinsics_known(self) -> bool:
         """Whether the intrinsics come from a calibration (a file or ``--intrinsics``), not a field-of-view guess."""
-        return not (self.intrinsics_source.startswith("--fov") or self.intrinsics_source.startswith(GUESSED))
+        return not (self.intrinsics_source.startswith("--fov") or self.intrinsics_guessed)
+
+    @property
+    def intrinsics_guessed(self) -> bool:
+        """Whether the intrinsics are the default field of view: no calibration was found and no ``--fov`` given."""
+        return self.intrinsics_source.startswith(GUESSED)
 
     @property
     def fingerprint(self) -> str:

@@ -141,7 +141,7 @@ def _run(config: DepthConfig, frames_path: Path, out: Path, overwrite: bool, wor
             raise DpsrInputError(f"weights file {weights} does not exist")
         weights_sha = file_sha256(weights)
         inputs.append(InputRef(str(weights), weights_sha, "weights"))
-    elif not frames.intrinsics_known and not frames.intrinsics_source.startswith("--fov"):
+    elif frames.intrinsics_guessed:
         raise DpsrInputError(
             f"the geometric prior needs intrinsics, and none were found for {frames.source}: "
             "pass --intrinsics fx,fy,cx,cy or --fov DEG, or put an intrinsics.json beside the frames"

@@ -28,7 +28,7 @@ from ..common.artifacts import (
 from ..common.datasets import frame_timestamps, write_tum_trajectory
 from ..common.device import seed_everything, trim_memory
 from ..common.errors import DpsrInputError
-from ..common.frames import GUESSED, FrameOptions, FrameSet
+from ..common.frames import FrameOptions, FrameSet
 from ..common.geometry import invert_pose, motion
 from .global_ba import GlobalBAConfig, GlobalBAResult, refine_track
 from .tracker import FBAConfig
@@ -117,11 +117,11 @@ def _run_colmap(config: TrackConfig, frames: FrameSet, out: Path) -> None:
     from .colmap import run_colmap
 
     known = frames.intrinsics_known
-    if frames.intrinsics_source.startswith(GUESSED):
+    if frames.intrinsics_guessed:
         log.warning(
-            "no intrinsics found for %s: COLMAP starts from a %s and refines it (pass --intrinsics or --fov)",
+            "no intrinsics found for %s: COLMAP starts from the %s and refines it (pass --intrinsics or --fov)",
             frames.source,
-            frames.intrinsics_source.removeprefix(GUESSED).strip(" ()"),
+            frames.intrinsics_source,
         )
     start = time.perf_counter()
     result = run_colmap(
@@ -158,7 +158,7 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
     from .features import DEFAULT_WEIGHTS, ImagePyramid, load_unet
     from .tracker import Tracker
 
-    if not frames.intrinsics_known and not frames.intrinsics_source.startswith("--fov"):
+    if frames.intrinsics_guessed:
         raise DpsrInputError(
             f"FBA needs intrinsics, and none were found for {frames.source}: pass --intrinsics fx,fy,cx,cy or --fov DEG"
         )
