@@ -16,9 +16,11 @@ keep the same pinhole intrinsics.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import math
 import os
 import re
+from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -59,7 +61,8 @@ class FrameSet:
     """An ordered set of frames at one working resolution.
 
     Images are decoded on demand by :meth:`read`, so a long sequence never sits in memory whole
-    (video frames are the exception: a video cannot be seeked cheaply, so they are kept decoded).
+    (video frames are the exception: a video cannot be seeked cheaply, so they are kept decoded, at the
+    working resolution).
 
     Attributes:
         source: the folder or video the frames came from.
@@ -226,7 +229,10 @@ def load_frames(
 
 
 def _image_files(folder: Path) -> list[Path]:
-    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+    # Hidden files are skipped: macOS leaves an unreadable "._name.jpg" beside every image it copies to some disks.
+    files = [
+        p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
+    ]
     return sorted(files, key=lambda p: natural_key(p.name))
 
 
@@ -245,33 +251,55 @@ def _quiet_stderr():
 
 
 def _load_video(path, size, max_side, intrinsics, fov) -> FrameSet:
-    raw: list[np.ndarray] = []
+    # Each frame is brought to the working size as it is decoded: a 2-minute 1080p phone video holds 22 GB of
+    # full-size frames, 0.6 GB at 320x180.
     with _quiet_stderr():
-        cap = cv2.VideoCapture(str(path))
-        while cap.isOpened():
-            ok, bgr = cap.read()
-            if not ok:
-                break
-            raw.append(bgr)
-        cap.release()
-    if len(raw) < 2:
-        raise DpsrInputError(f"need at least 2 frames, could decode {len(raw)} from video {path}")
-    height, width = raw[0].shape[:2]
-    calib, source = _find_calibration(path.parent, width, height, intrinsics, fov)
-    w, h = working_size(width, height, size, max_side)
-    frames = FrameSet(
-        source=path,
-        names=[f"{path.stem}_{i:06d}" for i in range(len(raw))],
-        hashes=[hashlib.sha1(f.tobytes()).hexdigest() for f in raw],
-        width=w,
-        height=h,
-        intrinsics=calib.intrinsics.scaled(w / width, h / height),
-        calibration=calib,
-        intrinsics_source=source,
-        _maps=calib.undistortion_maps(),
-    )
-    frames._video = [frames._prepare(f) for f in raw]
+        capture = cv2.VideoCapture(str(path))
+    try:
+        decoded = _decoded_frames(capture)
+        first = next(decoded, None)
+        if first is None:
+            raise DpsrInputError(f"need at least 2 frames, could decode 0 from video {path}")
+        height, width = first.shape[:2]
+        calib, source = _find_calibration(path.parent, width, height, intrinsics, fov)
+        w, h = working_size(width, height, size, max_side)
+        frames = FrameSet(
+            source=path,
+            names=[],
+            hashes=[],
+            width=w,
+            height=h,
+            intrinsics=calib.intrinsics.scaled(w / width, h / height),
+            calibration=calib,
+            intrinsics_source=source,
+            _maps=calib.undistortion_maps(),
+        )
+        expected = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) or None  # the container's count: an estimate
+        for bgr in progress.track(itertools.chain([first], decoded), f"decoding {path.name}", total=expected):
+            frames.hashes.append(hashlib.sha1(bgr.tobytes()).hexdigest())
+            frames._video.append(frames._prepare(bgr))
+    finally:
+        capture.release()
+    if len(frames.hashes) < 2:
+        raise DpsrInputError(f"need at least 2 frames, could decode {len(frames.hashes)} from video {path}")
+    frames.names = [f"{path.stem}_{i:06d}" for i in range(len(frames.hashes))]
     return frames
+
+
+def _decoded_frames(capture: cv2.VideoCapture, chunk: int = 8) -> Iterator[np.ndarray]:
+    """The video's frames in order, decoded a few at a time with FFmpeg's complaints silenced; stderr is
+    restored between chunks, so progress and warnings still reach it."""
+    while capture.isOpened():
+        with _quiet_stderr():
+            frames = []
+            while len(frames) < chunk:
+                ok, bgr = capture.read()
+                if not ok:
+                    break
+                frames.append(bgr)
+        yield from frames
+        if len(frames) < chunk:
+            return
 
 
 def _find_calibration(

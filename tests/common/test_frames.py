@@ -1,6 +1,8 @@
 """Frame loading: intrinsics discovery, resizing, undistortion, video, and every bad input via the CLI."""
 
+import hashlib
 import json
+import tracemalloc
 
 import cv2
 import numpy as np
@@ -81,16 +83,50 @@ def test_distortion_is_undistorted_on_load(tmp_path):
     assert np.median(err) < 3.0 and np.median(err) < 0.2 * np.median(raw_err)
 
 
+def _write_video(path, frames: int, width: int, height: int) -> list[np.ndarray]:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (width, height))
+    rng = np.random.default_rng(0)
+    for _ in range(frames):
+        writer.write(rng.integers(0, 256, (height, width, 3), dtype=np.uint8))
+    writer.release()
+    capture, decoded = cv2.VideoCapture(str(path)), []
+    while (frame := capture.read())[0]:
+        decoded.append(frame[1])
+    return decoded
+
+
 def test_video_is_loaded(tmp_path):
     path = tmp_path / "clip.avi"
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
-    rng = np.random.default_rng(0)
-    for _ in range(6):
-        writer.write(rng.integers(0, 256, (48, 64, 3), dtype=np.uint8))
-    writer.release()
+    decoded = _write_video(path, 6, 64, 48)
     frames = load_frames(path, fov=60, size=(32, 24))
     assert len(frames) == 6 and frames.names[0] == "clip_000000"
-    assert frames.read(5).shape == (24, 32, 3)
+    assert frames.hashes == [hashlib.sha1(bgr.tobytes()).hexdigest() for bgr in decoded]
+    for k, bgr in enumerate(decoded):
+        expected = cv2.resize(bgr, (32, 24), interpolation=cv2.INTER_AREA)[..., ::-1]
+        assert np.array_equal(frames.read(k), expected)
+
+
+def test_video_is_shrunk_as_it_is_decoded(tmp_path):
+    """A long video must not sit in memory at full size before it is brought to the working size."""
+    path = tmp_path / "long.avi"
+    _write_video(path, 60, 320, 240)
+    full_size = 60 * 320 * 240 * 3
+    tracemalloc.start()
+    try:
+        frames = load_frames(path, fov=60, size=(32, 24))
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert len(frames) == 60
+    assert peak < 0.35 * full_size, f"peak {peak / 1e6:.1f} MB for {full_size / 1e6:.1f} MB of decoded frames"
+
+
+def test_hidden_files_are_skipped(tmp_path):
+    write_images(tmp_path, 3)
+    (tmp_path / "._frame0.png").write_bytes(b"\x00\x05\x16\x07 AppleDouble resource fork")
+    (tmp_path / ".thumb.jpg").write_bytes(b"not an image")
+    frames = load_frames(tmp_path, fov=60)
+    assert len(frames) == 3 and not any(name.startswith(".") for name in frames.names)
 
 
 def test_subfolder_of_a_scene_is_found(tiny_scene):
