@@ -8,7 +8,8 @@
 #
 # Variables, all overridable on the command line:
 #   SCENE     frames: a folder of images, a `dpsr synth` scene or a TUM RGB-D folder
-#   GT        ground truth for the report (TUM folder, dpsr scene, transforms.json, TUM file) [SCENE]
+#   GT        ground truth for the report (TUM folder, dpsr scene, transforms.json, TUM file) [SCENE];
+#             without any, the report scores the held-out views against the frames
 #   OUT       where the artifacts go
 #   PRESET    fit schedule: fast | default | quality
 #   DEVICE    auto | cpu | cuda
@@ -28,8 +29,14 @@ DPSR     ?= $(if $(wildcard ../.venv/bin/dpsr),../.venv/bin/dpsr,dpsr)
 # or removing one (which changes its folder's mtime), re-runs depth and everything after it.
 FRAMES := $(shell test -d $(SCENE) && find $(SCENE) -path '*/depth' -prune -o -type f \( -iname '*.png' -o -iname '*.jpg' -o -iname '*.jpeg' \) -print | sort)
 STAMP  := $(OUT)/.frames
+# Ground truth, as `dpsr evaluate --gt` reads it: a trajectory file, or a folder with groundtruth.txt,
+# transforms.json or a COLMAP model. Footage without any (or GT=) gets a report of its held-out views against
+# the frames, and no COLMAP run, which nothing could score.
+HAS_GT = $(if $(GT),$(or $(shell test -f '$(GT)' && echo file),$(wildcard $(addprefix $(GT)/,groundtruth.txt \
+  transforms.json images.txt images.bin sparse/images.txt sparse/images.bin sparse/0/images.txt sparse/0/images.bin))))
 # Depth is scored only where the ground truth has depth (a dpsr scene's depth/, a TUM folder's depth.txt).
 DEPTH_EVAL = $(if $(wildcard $(GT)/depth $(GT)/depth.txt),--depth $(OUT)/depth.h5 --depth $(OUT)/fit.h5)
+POSE_EVAL = --gt $(GT) --poses $(OUT)/fit.h5 --poses $(OUT)/track.h5 --against colmap --colmap $(OUT)/colmap.h5 $(DEPTH_EVAL)
 
 .PHONY: all report export colmap-fit clean
 all: report export
@@ -68,14 +75,12 @@ $(OUT)/render_colmap/render.h5: $(OUT)/fit_colmap.h5
 	$(DPSR) render $< --frames test --device $(DEVICE) -o $(OUT)/render_colmap
 
 # The track beside the fit it started from: the report shows what the fit changed.
-$(OUT)/report/metrics.json: $(OUT)/fit.h5 $(OUT)/track.h5 $(OUT)/render/render.h5 $(OUT)/colmap.h5 $(OUT)/depth.h5
-	$(DPSR) -q evaluate --gt $(GT) --frames $(SCENE) --poses $(OUT)/fit.h5 --poses $(OUT)/track.h5 \
-	  --against colmap --colmap $(OUT)/colmap.h5 \
-	  --render $(OUT)/render/render.h5 $(DEPTH_EVAL) -o $(OUT)/report
+$(OUT)/report/metrics.json: $(OUT)/fit.h5 $(OUT)/render/render.h5 $(if $(HAS_GT),$(OUT)/track.h5 $(OUT)/colmap.h5 $(OUT)/depth.h5)
+	$(DPSR) -q evaluate $(if $(HAS_GT),$(POSE_EVAL)) --frames $(SCENE) --render $(OUT)/render/render.h5 -o $(OUT)/report
 	@cat $(OUT)/report/report.md
 
 $(OUT)/report_colmap/metrics.json: $(OUT)/fit_colmap.h5 $(OUT)/render_colmap/render.h5
-	$(DPSR) -q evaluate --gt $(GT) --frames $(SCENE) --poses $(OUT)/fit_colmap.h5 --render $(OUT)/render_colmap/render.h5 -o $(OUT)/report_colmap
+	$(DPSR) -q evaluate $(if $(HAS_GT),--gt $(GT) --poses $(OUT)/fit_colmap.h5) --frames $(SCENE) --render $(OUT)/render_colmap/render.h5 -o $(OUT)/report_colmap
 	@cat $(OUT)/report_colmap/report.md
 
 $(OUT)/export/colmap/sparse/0/images.bin: $(OUT)/fit.h5

@@ -11,6 +11,7 @@ import pytest
 
 from stages.synth.run import SynthConfig
 from stages.synth.run import run as synth
+from tests.conftest import write_images
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
@@ -58,3 +59,20 @@ def test_example_makefile_runs_a_tiny_scene_and_reruns_only_what_changed(tmp_pat
     assert subprocess.run([*make, str(out / "depth.h5")], capture_output=True).returncode == 0
     plan = subprocess.run([*make, "-n", "report"], capture_output=True, text=True).stdout
     assert "dpsr_cli.main depth " not in plan and f"dpsr_cli.main track {scene} --depth" in plan
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="needs GNU make")
+def test_example_makefile_on_footage_without_ground_truth(tmp_path):
+    """A user's own frames: the report scores the held-out views against them, and COLMAP is not run for it."""
+    footage = tmp_path / "footage"
+    write_images(footage, 4)
+    make = ["make", "--no-print-directory", "-C", str(EXAMPLES), f"SCENE={footage}", f"OUT={tmp_path / 'out'}"]
+    plan = subprocess.run([*make, "DPSR=dpsr", "-n", "report"], capture_output=True, text=True, check=True).stdout
+    evaluate = next(line for line in plan.splitlines() if " evaluate " in line)
+    assert f"--frames {footage} --render" in evaluate and "--gt" not in evaluate and "--poses" not in evaluate
+    assert "--method colmap" not in plan and "dpsr fit " in plan
+    # With ground truth given, the poses and the COLMAP baseline are back in the report.
+    gt = tmp_path / "groundtruth.txt"
+    gt.write_text("0 0 0 0 0 0 0 1\n")
+    plan = subprocess.run([*make, "DPSR=dpsr", f"GT={gt}", "-n", "report"], capture_output=True, text=True).stdout
+    assert f"--gt {gt} --poses" in plan and "--method colmap" in plan

@@ -100,7 +100,7 @@ def _results(rep: MethodReport) -> tuple[dict[str, Any], dict[str, Any]]:
     return results, per_frame
 
 
-def write_report(out: Path, reports: list[MethodReport], ground_truth: str) -> Path:
+def write_report(out: Path, reports: list[MethodReport], ground_truth: str | None) -> Path:
     """Write ``metrics.json``, ``report.md``, ``report.html``, ``trajectory.png`` and (with views) ``per_frame.png``
     into ``out``."""
     out.mkdir(parents=True, exist_ok=True)
@@ -149,8 +149,9 @@ def _fmt(value: Any, digits: int = 4, scale: float = 1.0) -> str:
     return f"{value * scale:.{digits}g}"
 
 
-def _markdown(methods: list[dict], ground_truth: str) -> str:
-    lines = ["# dpsr evaluation\n", f"Ground truth: `{ground_truth}`\n"]
+def _markdown(methods: list[dict], ground_truth: str | None) -> str:
+    truth = f"`{ground_truth}`" if ground_truth else "none (held-out views scored against the real frames)"
+    lines = ["# dpsr evaluation\n", f"Ground truth: {truth}\n"]
     pose_rows = [m for m in methods if "ate" in m["results"]]
     if pose_rows:
         align = pose_rows[0]["results"]["align"]

@@ -1,4 +1,5 @@
-"""``dpsr evaluate``: poses, depth (and, once rendering lands, views) against independent ground truth.
+"""``dpsr evaluate``: poses, depth and rendered views against independent ground truth; without ground truth,
+rendered held-out views against the real frames.
 
 ``--against colmap`` puts the COLMAP baseline beside the method under test in the same tables and plots. It
 reuses a colmap track artifact when given (``--colmap``) or found (``colmap.h5`` beside ``--poses`` or in the
@@ -74,11 +75,13 @@ def run(
     """
     depths = _paths(depth)
     poses_list = _paths(poses)
-    if gt is None:
+    if gt is None and (poses_list or depths or config.against):
         raise DpsrInputError(
-            "--gt is required: a TUM RGB-D folder, a dpsr synthetic scene, a transforms.json, a COLMAP model or a "
-            "TUM trajectory"
+            "scoring poses or depth needs --gt: a TUM RGB-D folder, a dpsr synthetic scene, a transforms.json, a "
+            "COLMAP model or a TUM trajectory (without it, only --render is scored, against --frames)"
         )
+    if gt is None and render is not None and frames is None:
+        raise DpsrInputError("--render without --gt needs --frames: the real frames its views are compared with")
     if config.align not in ALIGNMENTS:
         raise DpsrInputError(f"--align must be one of {', '.join(ALIGNMENTS)}, got {config.align!r}")
     unknown = [a for a in config.against if a not in AGAINST]
@@ -96,14 +99,32 @@ def run(
 def _run(
     config: EvaluateConfig,
     out: Path,
-    gt: Path,
+    gt: Path | None,
     poses: list[Path],
     depths: list[Path],
     colmap: Path | None,
     frames: Path | None,
     render: Path | None,
 ) -> Path:
-    truth = load_ground_truth(gt)
+    reports = _truth_reports(config, out, load_ground_truth(gt), poses, depths, colmap, frames) if gt else []
+    if render is not None:
+        reference = frames or gt
+        assert reference is not None  # run() refuses --render with neither
+        reports.append(_views_report(render, Path(reference), config))
+    write_report(out, reports, str(gt) if gt is not None else None)
+    return out
+
+
+def _truth_reports(
+    config: EvaluateConfig,
+    out: Path,
+    truth: GroundTruth,
+    poses: list[Path],
+    depths: list[Path],
+    colmap: Path | None,
+    frames: Path | None,
+) -> list[MethodReport]:
+    """The rows scored against ground truth: each pose input, the COLMAP baseline, each depth input."""
     reports: list[MethodReport] = []
     estimates = [read_poses(path) for path in poses]
     for estimate in estimates:
@@ -120,10 +141,7 @@ def _run(
             reports.append(_pose_report(baseline, truth, config, method="COLMAP baseline"))
     for path in depths:
         reports.append(_depth_report(path, truth, config))
-    if render is not None:
-        reports.append(_views_report(render, Path(frames or gt), config))
-    write_report(out, reports, str(gt))
-    return out
+    return reports
 
 
 def _paths(value: Path | Sequence[Path] | None) -> list[Path]:

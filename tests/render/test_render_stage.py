@@ -53,6 +53,17 @@ def test_render_round_trips_and_evaluates(fit_scene, fixed_pose_fit, tmp_path):
     )
     assert views["results"]["psnr"] == pytest.approx(expected, abs=1e-3)
 
+    # Footage without ground truth: the same views, scored against the frames alone.
+    bare = ["-q", "evaluate", "--render", str(out / "render.h5"), "-o", str(tmp_path / "bare")]
+    result = runner.invoke(app, bare)
+    assert result.exit_code == 2 and "needs --frames" in result.output and not (tmp_path / "bare").exists()
+    result = runner.invoke(app, [*bare, "--frames", str(folder)])
+    assert result.exit_code == 0, result.output
+    doc = json.loads((tmp_path / "bare" / "metrics.json").read_text())
+    assert doc["ground_truth"] is None and [m["method_name"] for m in doc["methods"]] == [views["method_name"]]
+    assert doc["methods"][0]["results"]["psnr"] == pytest.approx(expected, abs=1e-3)
+    assert "Ground truth: none" in (tmp_path / "bare" / "report.md").read_text()
+
 
 def test_render_of_arbitrary_poses_and_sizes(fixed_pose_fit, tmp_path):
     fitted = fixed_pose_fit

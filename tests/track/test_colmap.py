@@ -108,9 +108,7 @@ def assert_input_error(result, fragment):
 
 def test_bad_inputs(walk, tmp_path):
     scene, track = walk
-    assert_input_error(
-        runner.invoke(app, ["evaluate", "--poses", str(track), "-o", str(tmp_path / "r")]), "--gt is required"
-    )
+    assert_input_error(runner.invoke(app, ["evaluate", "--poses", str(track), "-o", str(tmp_path / "r")]), "needs --gt")
     other = synth(
         SynthConfig(frames=4, width=32, height=24, distance=1.0, workers=1, seed=2, scene="rooms"), tmp_path / "other"
     )
