@@ -268,7 +268,7 @@ def _print_frames(path: Path, as_json: bool, size, max_side, intrinsics, fov, gt
         f"{frames.calibration.width}x{frames.calibration.height} -> {frames.width}x{frames.height}"
     )
     typer.echo(
-        f"intrinsics fx={K.fx:.2f} fy={K.fy:.2f} cx={K.cx:.2f} cy={K.cy:.2f} px from {frames.intrinsics_source}"
+        f"intrinsics {K} from {frames.intrinsics_source}"
         + (f", undistorting {frames.calibration.distortion}" if frames.calibration.distortion else "")
     )
     typer.echo(f"fingerprint {frames.fingerprint}")

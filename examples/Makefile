@@ -14,6 +14,7 @@
 #   PRESET    fit schedule: fast | default | quality
 #   DEVICE    auto | cpu | cuda
 #   FIT_SIZE  working size of fit and render (depth and track work at --max-side 320)
+#   CAMERA    for frames without a calibration file: "--fov DEG" or "--intrinsics fx,fy,cx,cy"
 #   SYNTH     how the default corridor is generated
 SCENE    ?= corridor
 GT       ?= $(SCENE)
@@ -22,6 +23,7 @@ PRESET   ?= fast
 DEVICE   ?= auto
 SEED     ?= 0
 FIT_SIZE ?= 96x72
+CAMERA   ?=
 SYNTH    ?= --frames 60 --size 320x240 --distance 12 --seed 0
 DPSR     ?= $(if $(wildcard ../.venv/bin/dpsr),../.venv/bin/dpsr,dpsr)
 
@@ -53,19 +55,19 @@ $(STAMP): $(FRAMES) $(sort $(dir $(FRAMES))) | $(SCENE)
 	@touch $@
 
 $(OUT)/depth.h5: $(STAMP)
-	$(DPSR) depth $(SCENE) --device $(DEVICE) --overwrite -o $@
+	$(DPSR) depth $(SCENE) $(CAMERA) --device $(DEVICE) --overwrite -o $@
 
 $(OUT)/track.h5: $(OUT)/depth.h5
-	$(DPSR) track $(SCENE) --depth $< -o $@ --export-tum $(OUT)/track.txt
+	$(DPSR) track $(SCENE) $(CAMERA) --depth $< -o $@ --export-tum $(OUT)/track.txt
 
 $(OUT)/colmap.h5: $(STAMP)
-	$(DPSR) track $(SCENE) --method colmap -o $@
+	$(DPSR) track $(SCENE) $(CAMERA) --method colmap -o $@
 
 $(OUT)/fit.h5: $(OUT)/track.h5 $(OUT)/depth.h5
-	$(DPSR) fit $(SCENE) --track $(OUT)/track.h5 --depth $(OUT)/depth.h5 --preset $(PRESET) --size $(FIT_SIZE) --device $(DEVICE) --seed $(SEED) -o $@
+	$(DPSR) fit $(SCENE) $(CAMERA) --track $(OUT)/track.h5 --depth $(OUT)/depth.h5 --preset $(PRESET) --size $(FIT_SIZE) --device $(DEVICE) --seed $(SEED) -o $@
 
 $(OUT)/fit_colmap.h5: $(OUT)/colmap.h5 $(OUT)/depth.h5
-	$(DPSR) fit $(SCENE) --track $(OUT)/colmap.h5 --freeze-poses --depth $(OUT)/depth.h5 --preset $(PRESET) --size $(FIT_SIZE) --device $(DEVICE) --seed $(SEED) -o $@
+	$(DPSR) fit $(SCENE) $(CAMERA) --track $(OUT)/colmap.h5 --freeze-poses --depth $(OUT)/depth.h5 --preset $(PRESET) --size $(FIT_SIZE) --device $(DEVICE) --seed $(SEED) -o $@
 
 $(OUT)/render/render.h5: $(OUT)/fit.h5
 	$(DPSR) render $< --frames test --device $(DEVICE) -o $(OUT)/render

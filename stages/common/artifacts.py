@@ -41,6 +41,7 @@ from .. import __version__
 from .atomic import commit_tmp
 from .errors import ArtifactError, DpsrInputError
 from .frames import FrameSet
+from .geometry import Intrinsics
 
 DEFAULT_SCHEMA_VERSION = 1
 # A track's per-frame state (/track/state): what its pose rests on. Fit reads it to weigh the track's motions.
@@ -351,6 +352,12 @@ def write_frames_group(f: h5py.File, frames: FrameSet) -> None:
     k.attrs["width"] = frames.width
     k.attrs["height"] = frames.height
     k.attrs["source"] = frames.intrinsics_source
+
+
+def read_frames_intrinsics(f: h5py.File) -> tuple[Intrinsics, str]:
+    """The intrinsics ``/frames`` records (at the artifact's working resolution) and where they came from."""
+    recorded = Intrinsics(*read_array(f, "frames/intrinsics").tolist())
+    return recorded, str(f["frames/intrinsics"].attrs.get("source", "not recorded"))
 
 
 def _open(path: Path) -> h5py.File:

@@ -22,7 +22,7 @@ import os
 import re
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import cv2
@@ -103,6 +103,13 @@ class FrameSet:
     def fingerprint(self) -> str:
         """See :func:`frames_fingerprint`."""
         return frames_fingerprint(self.names, self.hashes)
+
+    def with_intrinsics(self, intrinsics: Intrinsics, source: str) -> FrameSet:
+        """These frames with other pinhole intrinsics (at the working resolution), as ``--intrinsics`` gives them:
+        for frames whose own are the default guess, which have no distortion to undo."""
+        original = intrinsics.scaled(self.calibration.width / self.width, self.calibration.height / self.height)
+        calibration = Calibration(self.calibration.width, self.calibration.height, original)
+        return replace(self, intrinsics=intrinsics, calibration=calibration, intrinsics_source=source, _maps=None)
 
     def read(self, index: int) -> np.ndarray:
         """Frame ``index`` as ``uint8 [H, W, 3]`` RGB at the working resolution, undistorted."""

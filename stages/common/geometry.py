@@ -51,6 +51,9 @@ class Intrinsics:
         """``[fx, fy, cx, cy]`` as float64."""
         return np.array([self.fx, self.fy, self.cx, self.cy], dtype=np.float64)
 
+    def __str__(self) -> str:
+        return f"fx={self.fx:.2f} fy={self.fy:.2f} cx={self.cx:.2f} cy={self.cy:.2f} px"
+
 
 def hat(w: np.ndarray) -> np.ndarray:
     """Skew-symmetric matrices of 3-vectors, ``[..., 3] -> [..., 3, 3]``."""

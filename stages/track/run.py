@@ -13,6 +13,7 @@ from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from ..common.artifacts import (
@@ -23,12 +24,13 @@ from ..common.artifacts import (
     create_artifact,
     file_sha256,
     open_artifact,
+    read_frames_intrinsics,
     reserved,
 )
 from ..common.datasets import frame_timestamps, write_tum_trajectory
 from ..common.device import seed_everything, trim_memory
 from ..common.errors import DpsrInputError
-from ..common.frames import FrameOptions, FrameSet
+from ..common.frames import GUESSED, FrameOptions, FrameSet
 from ..common.geometry import invert_pose, motion
 from .global_ba import GlobalBAConfig, GlobalBAResult, refine_track
 from .tracker import FBAConfig
@@ -158,10 +160,6 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
     from .features import DEFAULT_WEIGHTS, ImagePyramid, load_unet
     from .tracker import Tracker
 
-    if frames.intrinsics_guessed:
-        raise DpsrInputError(
-            f"FBA needs intrinsics, and none were found for {frames.source}: pass --intrinsics fx,fy,cx,cy or --fov DEG"
-        )
     # The prior is read a frame at a time as the tracker needs it, so the file stays open while it runs.
     with open_artifact(depth, "depth", frames=frames) as (f, _):
         # A frame whose depth the prior carried from another (it had no parallax of its own) holds nothing the
@@ -175,6 +173,7 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
                 f"{depth.name} is {inv.shape[2]}x{inv.shape[1]}; these frames load at {frames.width}x{frames.height} "
                 "(use the same --size/--max-side)"
             )
+        frames = _with_prior_intrinsics(frames, f, depth)
         seed_everything(config.seed)
         inputs = [InputRef.of(depth)]
         weights_sha = ""
@@ -261,6 +260,26 @@ def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> N
         )
         k = track.create_dataset("intrinsics", data=frames.intrinsics.as_array())
         k.attrs["order"] = "fx fy cx cy"
+
+
+def _with_prior_intrinsics(frames: FrameSet, f: h5py.File, depth: Path) -> FrameSet:
+    """The frames with the intrinsics their depth prior was triangulated with (its shape depends on them): taken
+    over where the frames have none of their own, refused where they have others."""
+    recorded, source = read_frames_intrinsics(f)
+    if frames.intrinsics_guessed:
+        if source.startswith(GUESSED):
+            raise DpsrInputError(
+                f"FBA needs intrinsics, and none were found for {frames.source}: pass --intrinsics fx,fy,cx,cy or "
+                "--fov DEG"
+            )
+        log.info("intrinsics %s from %s, as %s was computed with them", recorded, source, depth.name)
+        return frames.with_intrinsics(recorded, f"{source} (recorded in {depth.name})")
+    if not np.allclose(recorded.as_array(), frames.intrinsics.as_array(), rtol=1e-6, atol=1e-6):
+        raise DpsrInputError(
+            f"{depth.name} was computed with intrinsics {recorded} ({source}), these frames have {frames.intrinsics} "
+            f"({frames.intrinsics_source}): give track the same --intrinsics or --fov as depth"
+        )
+    return frames
 
 
 def _write_global_ba(track, refined: GlobalBAResult | None, fba_c2w: np.ndarray, wall: float) -> None:

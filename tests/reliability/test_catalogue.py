@@ -335,6 +335,12 @@ CASES: list[Case] = [
         "computed from",
     ),
     (
+        "track-intrinsics-other-than-depth",
+        lambda w, o: ["track", str(w.scene), "--intrinsics", "30,30,24,18", "--depth", str(w.depth), "-o", str(o)],
+        2,
+        "was computed with intrinsics",
+    ),
+    (
         "track-depth-is-a-track",
         lambda w, o: ["track", str(w.scene), "--depth", str(w.track), "-o", str(o)],
         2,

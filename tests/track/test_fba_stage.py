@@ -1,5 +1,8 @@
 """dpsr track --method fba end to end, the shipped feature weights, and bad input."""
 
+import shutil
+
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -8,7 +11,7 @@ from typer.testing import CliRunner
 from dpsr_cli.main import app
 from stages.common.artifacts import open_artifact
 from stages.common.datasets import read_tum_trajectory
-from stages.common.frames import FrameOptions
+from stages.common.frames import GUESSED, FrameOptions, load_frames
 from stages.common.geometry import so3_exp
 from stages.depth.run import DepthConfig
 from stages.depth.run import run as depth_run
@@ -172,11 +175,6 @@ def test_bad_input(tiny_scene, depth_of_tiny, tmp_path):
         runner.invoke(app, ["track", str(other), "--depth", str(depth_of_tiny), "-o", out]),
         "was computed from 12 frames",
     )
-    bare = tmp_path / "bare"
-    write_images(bare, 3)
-    assert_input_error(
-        runner.invoke(app, ["track", str(bare), "--depth", str(depth_of_tiny), "-o", out]), "needs intrinsics"
-    )
     single = tmp_path / "single"
     write_images(single, 1)
     assert_input_error(
@@ -201,3 +199,25 @@ def test_bad_input(tiny_scene, depth_of_tiny, tmp_path):
         "cannot read FBA feature weights",
     )
     assert not (tmp_path / "t.h5").exists()
+
+
+def test_intrinsics_follow_the_depth_prior(tiny_scene, tmp_path):
+    """Frames without a calibration take the intrinsics their prior was computed with; other ones are refused."""
+    bare = tmp_path / "bare"
+    shutil.copytree(tiny_scene / "images", bare)
+    given = ",".join(f"{v:.6f}" for v in load_frames(tiny_scene).calibration.intrinsics.as_array())
+    depth = tmp_path / "depth.h5"
+    assert runner.invoke(app, ["-q", "depth", str(bare), "--intrinsics", given, "-o", str(depth)]).exit_code == 0
+    taken_over, explicit = tmp_path / "taken_over.h5", tmp_path / "explicit.h5"
+    track = ["-q", "track", str(bare), "--depth", str(depth), "--features", "image", "--no-global-ba"]
+    assert runner.invoke(app, [*track, "-o", str(taken_over)]).exit_code == 0
+    assert runner.invoke(app, [*track, "--intrinsics", given, "-o", str(explicit)]).exit_code == 0
+    with open_artifact(taken_over, "track") as (f, _), open_artifact(explicit, "track") as (g, _):
+        assert np.array_equal(f["poses/c2w"][()], g["poses/c2w"][()])
+        assert np.array_equal(f["track/intrinsics"][()], g["track/intrinsics"][()])
+        assert "recorded in depth.h5" in f["frames/intrinsics"].attrs["source"]
+    assert_input_error(runner.invoke(app, [*track, "--fov", "30", "-o", str(tmp_path / "t.h5")]), "--fov 30")
+    # A network prior may run on the default guess; that gives the tracker nothing to take over.
+    with h5py.File(depth, "r+") as f:
+        f["frames/intrinsics"].attrs["source"] = f"{GUESSED} of 60 degrees"
+    assert_input_error(runner.invoke(app, [*track, "-o", str(tmp_path / "t.h5")]), "needs intrinsics")
