@@ -31,10 +31,10 @@ DPSR     ?= $(if $(wildcard ../.venv/bin/dpsr),../.venv/bin/dpsr,dpsr)
 # or removing one (which changes its folder's mtime), re-runs depth and everything after it.
 FRAMES := $(shell test -d $(SCENE) && find $(SCENE) -path '*/depth' -prune -o -type f \( -iname '*.png' -o -iname '*.jpg' -o -iname '*.jpeg' \) -print | sort)
 STAMP  := $(OUT)/.frames
-# Ground truth, as `dpsr evaluate --gt` reads it: a trajectory file, or a folder with groundtruth.txt,
-# transforms.json or a COLMAP model. Footage without any (or GT=) gets a report of its held-out views against
-# the frames, and no COLMAP run, which nothing could score.
-HAS_GT = $(if $(GT),$(or $(shell test -f '$(GT)' && echo file),$(wildcard $(addprefix $(GT)/,groundtruth.txt \
+# Ground truth for the report: GT as given, or else SCENE when it holds some as `dpsr evaluate --gt` reads it
+# (groundtruth.txt, transforms.json or a COLMAP model). Footage without any (or GT=) gets a report of its
+# held-out views against the frames, and no COLMAP run, which nothing could score.
+HAS_GT = $(if $(GT),$(if $(filter-out file default,$(origin GT)),given,$(wildcard $(addprefix $(GT)/,groundtruth.txt \
   transforms.json images.txt images.bin sparse/images.txt sparse/images.bin sparse/0/images.txt sparse/0/images.bin))))
 # Depth is scored only where the ground truth has depth (a dpsr scene's depth/, a TUM folder's depth.txt).
 DEPTH_EVAL = $(if $(wildcard $(GT)/depth $(GT)/depth.txt),--depth $(OUT)/depth.h5 --depth $(OUT)/fit.h5)
