@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import itertools
+import logging
 import math
 import os
 import re
@@ -36,6 +37,7 @@ from .geometry import Calibration, Intrinsics
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".mkv", ".webm", ".m4v")
 DEFAULT_FOV_DEG = 60.0
+log = logging.getLogger("dpsr")
 GUESSED = "default guess"  # intrinsics_source of frames that had no calibration and no --fov
 _IMAGE_SUBFOLDERS = ("images", "rgb")
 
@@ -289,6 +291,14 @@ def _load_video(path, size, max_side, intrinsics, fov) -> FrameSet:
         capture.release()
     if len(frames.hashes) < 2:
         raise DpsrInputError(f"need at least 2 frames, could decode {len(frames.hashes)} from video {path}")
+    # The container's count is an estimate (variable frame rates), but a large shortfall is a damaged file.
+    if expected is not None and len(frames.hashes) < 0.98 * expected - 2:
+        log.warning(
+            "decoded %d of the %d frames %s lists: the rest could not be read (a truncated or damaged file?)",
+            len(frames.hashes),
+            expected,
+            path.name,
+        )
     frames.names = [f"{path.stem}_{i:06d}" for i in range(len(frames.hashes))]
     return frames
 

@@ -206,3 +206,19 @@ def test_ground_truth_that_matches(tiny_scene):
 def test_load_frames_raises_input_error_type(tmp_path):
     with pytest.raises(DpsrInputError):
         load_frames(tmp_path / "missing")
+
+
+def test_a_truncated_video_loads_what_it_can_and_says_so(tmp_path, caplog):
+    path = tmp_path / "clip.avi"
+    _write_video(path, 30, 64, 48)
+    data = path.read_bytes()
+    truncated = tmp_path / "cut.avi"
+    truncated.write_bytes(data[: len(data) // 2])
+    with caplog.at_level("WARNING", logger="dpsr"):
+        frames = load_frames(truncated, fov=60)
+    assert 2 <= len(frames) < 25
+    assert f"decoded {len(frames)} of the 30 frames cut.avi lists" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="dpsr"):
+        assert len(load_frames(path, fov=60)) == 30
+    assert "decoded" not in caplog.text
