@@ -688,7 +688,9 @@ def _evaluate_defaults():
 def evaluate(
     out: Path = typer.Option(..., "--out", "-o", help="Report folder to write."),
     gt: Path | None = typer.Option(
-        None, help="Ground truth: TUM RGB-D folder, dpsr scene, transforms.json, COLMAP model or TUM file."
+        None,
+        help="Ground truth: TUM RGB-D folder, dpsr scene, transforms.json, COLMAP model or TUM file (not needed to "
+        "score --render against --frames).",
     ),
     poses: list[Path] | None = typer.Option(
         None, help="Poses to evaluate: a track or fit artifact or a TUM trajectory file; repeatable (one row each)."
@@ -719,7 +721,7 @@ def evaluate(
     intrinsics: str | None = typer.Option(None, help=INTRINSICS_HELP),
     fov: float | None = typer.Option(None, help=FOV_HELP),
 ) -> None:
-    """Score poses, depth and rendered views against independent ground truth; write metrics.json, report.md, plots."""
+    """Score poses, depth and views against independent ground truth (views alone: against the frames)."""
     from stages.evaluate.run import EvaluateConfig, run
 
     values = dict(
