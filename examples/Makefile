@@ -55,19 +55,19 @@ $(STAMP): $(FRAMES) $(sort $(dir $(FRAMES))) | $(SCENE)
 	@touch $@
 
 $(OUT)/depth.h5: $(STAMP)
-	$(DPSR) depth $(SCENE) $(CAMERA) --device $(DEVICE) --overwrite -o $@
+	$(DPSR) depth $(SCENE) --device $(DEVICE) --overwrite -o $@ $(CAMERA)
 
 $(OUT)/track.h5: $(OUT)/depth.h5
-	$(DPSR) track $(SCENE) $(CAMERA) --depth $< -o $@ --export-tum $(OUT)/track.txt
+	$(DPSR) track $(SCENE) --depth $< -o $@ --export-tum $(OUT)/track.txt $(CAMERA)
 
 $(OUT)/colmap.h5: $(STAMP)
-	$(DPSR) track $(SCENE) $(CAMERA) --method colmap -o $@
+	$(DPSR) track $(SCENE) --method colmap -o $@ $(CAMERA)
 
 $(OUT)/fit.h5: $(OUT)/track.h5 $(OUT)/depth.h5
-	$(DPSR) fit $(SCENE) $(CAMERA) --track $(OUT)/track.h5 --depth $(OUT)/depth.h5 --preset $(PRESET) --size $(FIT_SIZE) --device $(DEVICE) --seed $(SEED) -o $@
+	$(DPSR) fit $(SCENE) --track $(OUT)/track.h5 --depth $(OUT)/depth.h5 --preset $(PRESET) --size $(FIT_SIZE) --device $(DEVICE) --seed $(SEED) -o $@ $(CAMERA)
 
 $(OUT)/fit_colmap.h5: $(OUT)/colmap.h5 $(OUT)/depth.h5
-	$(DPSR) fit $(SCENE) $(CAMERA) --track $(OUT)/colmap.h5 --freeze-poses --depth $(OUT)/depth.h5 --preset $(PRESET) --size $(FIT_SIZE) --device $(DEVICE) --seed $(SEED) -o $@
+	$(DPSR) fit $(SCENE) --track $(OUT)/colmap.h5 --freeze-poses --depth $(OUT)/depth.h5 --preset $(PRESET) --size $(FIT_SIZE) --device $(DEVICE) --seed $(SEED) -o $@ $(CAMERA)
 
 $(OUT)/render/render.h5: $(OUT)/fit.h5
 	$(DPSR) render $< --frames test --device $(DEVICE) -o $(OUT)/render
