@@ -88,7 +88,14 @@ SYNTH_FIELDS: FieldMap = {
     "supersample": "supersample",
     "workers": "workers",
 }
-EXPORT_FIELDS: FieldMap = {"format": "format", "text": "text", "source": "source", "min_alpha": "min_alpha"}
+EXPORT_FIELDS: FieldMap = {
+    "format": "format",
+    "text": "text",
+    "source": "source",
+    "min_alpha": "min_alpha",
+    "size": "size",
+    "max_side": "max_side",
+}
 VIEW_FIELDS: FieldMap = {
     "host": "host",
     "port": "port",

@@ -601,11 +601,21 @@ def export(
     frames: Path | None = typer.Option(
         None, help="The frames, where they are no longer where the artifact says (default: its frames_source)."
     ),
+    size: str | None = typer.Option(
+        None, help="colmap, nerfstudio: the images' size WxH, the camera scaled to it (default: the artifact's)."
+    ),
+    max_side: int | None = typer.Option(
+        None, help="colmap, nerfstudio: shrink the images so the longer side is at most this (0 = original size)."
+    ),
 ) -> None:
     """Write an artifact's poses (and the frames as the stages saw them) for COLMAP, nerfstudio, gsplat or evo."""
+    from stages.common.frames import parse_size
     from stages.export.run import ExportConfig, run
 
-    config = override(ExportConfig(), EXPORT_FIELDS, dict(format=format, text=text, source=source, min_alpha=min_alpha))
+    values = dict(
+        format=format, text=text, source=source, min_alpha=min_alpha, size=parse_size(size), max_side=max_side
+    )
+    config = override(ExportConfig(), EXPORT_FIELDS, values)
     typer.echo(str(run(config, artifact, out, frames_path=frames)))
 
 

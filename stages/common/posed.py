@@ -17,6 +17,7 @@ from .camera import backproject
 from .datasets import frame_timestamps
 from .errors import DpsrInputError
 from .frames import FrameOptions, FrameSet
+from .geometry import Intrinsics
 
 if TYPE_CHECKING:
     from .radiance.field import VMField
@@ -37,11 +38,18 @@ class Posed:
     frames: FrameSet
     index: np.ndarray  # each exported frame's index in ``frames``
     timestamps: np.ndarray  # seconds (TUM names are timestamps; others are numbered at 10 Hz)
+    intrinsics: Intrinsics  # the camera the poses were estimated with, at the size of ``frames``
 
 
-def read_posed(artifact: Path, frames_path: Path | None, need_frames: bool) -> Posed:
+def read_posed(
+    artifact: Path, frames_path: Path | None, need_frames: bool, size: tuple[int, int] | None = None
+) -> Posed:
     """The registered frames of a track or fit ``artifact``; with ``need_frames``, their images too (from
-    ``frames_path``, else where the artifact says they came from, loaded as the artifact's stage loaded them)."""
+    ``frames_path``, else where the artifact says they came from, loaded as the artifact's stage loaded them, or
+    at ``size``).
+
+    The intrinsics are the artifact's own: a fit's, a track's (COLMAP refines an unknown focal length; FBA may
+    take them from its depth prior), which need not be those the frames load with."""
     header = read_header(artifact)
     if header.stage not in ("track", "fit"):
         raise DpsrInputError(f"{artifact.name} is a '{header.stage}' artifact; a track or a fit is needed")
@@ -55,11 +63,18 @@ def read_posed(artifact: Path, frames_path: Path | None, need_frames: bool) -> P
             options["size"] = tuple(options["size"])
         if options.get("intrinsics") is not None:
             options["intrinsics"] = tuple(options["intrinsics"])
+        if size is not None:
+            options["size"] = size
         frames = FrameOptions(**options).load(source)
     with open_artifact(artifact, header.stage, frames=frames) as (f, _):
         c2w = read_array(f, "poses/c2w")
         registered = read_array(f, "poses/registered").astype(bool) if "poses/registered" in f else None
         test = read_array(f, "fit/test").astype(bool) if "fit/test" in f else np.zeros(len(c2w), bool)
+        own = next((key for key in ("fit/intrinsics", "track/intrinsics") if key in f), "frames/intrinsics")
+        K = Intrinsics(*read_array(f, own).tolist())
+        width, height = int(f["frames/intrinsics"].attrs["width"]), int(f["frames/intrinsics"].attrs["height"])
+    if frames is not None:
+        K = K.scaled(frames.width / width, frames.height / height)
     if registered is None:
         registered = np.ones(len(c2w), bool)
     index = np.nonzero(registered)[0]
@@ -67,7 +82,7 @@ def read_posed(artifact: Path, frames_path: Path | None, need_frames: bool) -> P
         raise DpsrInputError(f"{artifact.name} has no registered frame")
     names = [header.frame_names[i] for i in index]
     stamps = frame_timestamps(header.frame_names)[index]
-    return Posed(names, c2w[index], test[index], frames, index, stamps)  # type: ignore[arg-type]
+    return Posed(names, c2w[index], test[index], frames, index, stamps, K)  # type: ignore[arg-type]
 
 
 def aligned_ground_truth_poses(posed: Posed, gt: Path) -> tuple[np.ndarray, np.ndarray, float]:
@@ -123,7 +138,9 @@ def fused_points(artifact: Path, posed: Posed, voxel_px: float | None = None) ->
         if "fit/refined_depth" not in f:
             raise DpsrInputError(f"{artifact.name} has no refined depth (a fit on fixed poses); --format ply needs one")
         depth = read_array(f, "fit/refined_depth")
-    K = posed.frames.intrinsics
+    if depth.shape[1:] != (posed.frames.height, posed.frames.width):
+        raise ValueError("fused_points needs the frames at the fit's working size")
+    K = posed.intrinsics
     rows, cols = np.mgrid[0 : posed.frames.height : POINT_STRIDE, 0 : posed.frames.width : POINT_STRIDE]
     uv = np.stack([cols.ravel() + 0.5, rows.ravel() + 0.5], -1)
     points, colours, frames, pixels = [], [], [], []

@@ -2,8 +2,9 @@
 a fit's refined depth as a coloured point cloud (PLY).
 
 The poses are the artifact's (a fit's refined ones); frames it did not register are left out. The COLMAP and
-nerfstudio exports carry the frames as the stages saw them, undistorted at the working resolution, in
-``OUT/images/``, so that their pinhole intrinsics hold exactly for the images beside them.
+nerfstudio exports carry the frames as the stages saw them, undistorted, at the artifact's working resolution or
+another (``--size``, ``--max-side``), in ``OUT/images/``, with the artifact's own pinhole intrinsics scaled to
+them, so that they hold exactly for the images beside them.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 import logging
 import os
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -22,7 +23,8 @@ from ..common.artifacts import reserved
 from ..common.atomic import write_bytes_atomic
 from ..common.datasets import write_transforms_json, write_tum_trajectory
 from ..common.errors import DpsrInputError
-from ..common.geometry import Calibration, Intrinsics, c2w_to_cam_from_world
+from ..common.frames import working_size
+from ..common.geometry import Calibration, c2w_to_cam_from_world
 from ..common.posed import (
     FIELD_MIN_ALPHA,
     POINT_STRIDE,
@@ -53,12 +55,17 @@ class ExportConfig:
         source: ply: ``depth`` (the fit's refined depth, back-projected) or ``field`` (its fields where dense).
         min_alpha: ply from the field: a grid cell (1/128 of a field's cube) is a point when its opacity across
             its own side exceeds this.
+        size: colmap, nerfstudio: the images' size ``(W, H)``, the camera scaled to it; default the artifact's
+            working size (a fit's is small: a splatting trainer wants the frames larger).
+        max_side: colmap, nerfstudio: the images shrunk so the longer side is at most this (0: the original size).
     """
 
     format: str = "colmap"
     text: bool = False
     source: str = "depth"
     min_alpha: float = FIELD_MIN_ALPHA
+    size: tuple[int, int] | None = None
+    max_side: int | None = None
 
 
 def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | None = None) -> Path:
@@ -98,28 +105,38 @@ def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | Non
         return out
     if out.exists() and not out.is_dir():
         raise DpsrInputError(f"-o {out} is a file; --format {config.format} writes a folder")
+    if config.max_side is not None and config.max_side < 0:
+        raise DpsrInputError(f"--max-side must be 0 (the original size) or more, got {config.max_side}")
     with reserved(out.with_name(out.name + ".export"), "export"):
         posed = read_posed(Path(artifact), frames_path, need_frames=True)
+        frames = posed.frames
+        size = working_size(frames.calibration.width, frames.calibration.height, config.size, config.max_side or None)
+        if config.size is None and config.max_side is None:
+            size = (frames.width, frames.height)
+        # The points come from the artifact's own frames; the images and the camera may be larger.
+        shown = posed if size == (frames.width, frames.height) else read_posed(Path(artifact), frames_path, True, size)
         tmp = out.with_name(out.name + ".tmp")
         shutil.rmtree(tmp, ignore_errors=True)
         try:
-            file_names = _write_images(tmp / "images", posed)
+            file_names = _write_images(tmp / "images", shown)
             points = None
             if has_refined_depth(Path(artifact)):
                 points = fused_points(Path(artifact), posed, COLMAP_VOXEL_PX if config.format == "colmap" else None)
+                scale = np.array([size[0] / frames.width, size[1] / frames.height])
+                points = replace(points, sample_uv=points.sample_uv * scale)
             else:
                 log.info("%s has no refined depth (a track, or a fit on fixed poses): no 3D points", artifact)
             if config.format == "colmap":
-                _write_colmap(tmp / "sparse" / "0", posed, file_names, points, config.text)
+                _write_colmap(tmp / "sparse" / "0", shown, file_names, points, config.text)
             else:
-                _write_nerfstudio(tmp, posed, file_names, points)
+                _write_nerfstudio(tmp, shown, file_names, points)
             if out.exists():
                 shutil.rmtree(out)
             os.replace(tmp, out)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
-    log.info("wrote %d posed frames as %s to %s", len(posed.names), config.format, out)
+    log.info("wrote %d posed frames at %dx%d as %s to %s", len(posed.names), *size, config.format, out)
     return out
 
 
@@ -140,7 +157,7 @@ def _write_colmap(folder: Path, posed: Posed, file_names: list[str], points: Fus
     import pycolmap
 
     folder.mkdir(parents=True)
-    K: Intrinsics = posed.frames.intrinsics
+    K = posed.intrinsics
     rec = pycolmap.Reconstruction()
     camera = pycolmap.Camera.create_from_model_name(1, "PINHOLE", K.fx, posed.frames.width, posed.frames.height)
     camera.params = [K.fx, K.fy, K.cx, K.cy]
@@ -197,7 +214,7 @@ def _write_nerfstudio(folder: Path, posed: Posed, file_names: list[str], points:
     """``transforms.json`` (OpenGL axes), with nerfstudio's train / test split for a fit's held-out frames, and
     the fused points as ``points.ply`` (its ``ply_file_path``)."""
     paths = [f"images/{name}" for name in file_names]
-    calib = Calibration(posed.frames.width, posed.frames.height, posed.frames.intrinsics, None)
+    calib = Calibration(posed.frames.width, posed.frames.height, posed.intrinsics, None)
     if points is not None:
         write_ply(folder / "points.ply", points.xyz, points.rgb)
     write_transforms_json(

@@ -123,7 +123,7 @@ def _wxyz(R: np.ndarray) -> np.ndarray:
 
 
 def _add_cameras(server, posed: Posed, size: float) -> None:
-    K, width, height = posed.frames.intrinsics, posed.frames.width, posed.frames.height
+    K, width, height = posed.intrinsics, posed.frames.width, posed.frames.height
     fov = 2 * math.atan(height / (2 * K.fy))
     scale = THUMBNAIL_SIDE / max(width, height)
     thumb = (max(1, round(width * scale)), max(1, round(height * scale)))

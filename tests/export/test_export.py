@@ -1,6 +1,7 @@
 """dpsr export through the real CLI, read back by the real readers: pycolmap, dpsr's transforms.json reader, evo."""
 
 import json
+import shutil
 
 import cv2
 import h5py
@@ -205,3 +206,36 @@ def test_ply_from_a_faint_field_is_refused_with_one_line(fixed_pose_fit, tmp_pat
     )
     assert result.exit_code == 2 and "--min-alpha" in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_export_at_another_size_scales_the_camera_and_the_observations(fit, tmp_path):
+    native = pycolmap.Reconstruction(str(_export(fit, tmp_path / "native", "--format", "colmap") / "sparse" / "0"))
+    large = _export(fit, tmp_path / "large", "--format", "colmap", "--size", "96x72")
+    rec = pycolmap.Reconstruction(str(large / "sparse" / "0"))
+    camera, small = rec.cameras[1], native.cameras[1]
+    assert (camera.width, camera.height) == (96, 72) and (small.width, small.height) == (48, 36)
+    assert np.allclose(camera.params, 2 * np.asarray(small.params))
+    assert cv2.imread(str(large / "images" / rec.images[1].name)).shape == (72, 96, 3)
+    # The same points, seen at twice the size: every observation twice as far from its projection.
+    assert rec.num_points3D() == native.num_points3D()
+    assert rec.compute_mean_reprojection_error() == pytest.approx(2 * native.compute_mean_reprojection_error())
+    data = json.loads(
+        (_export(fit, tmp_path / "ns", "--format", "nerfstudio", "--max-side", "0") / "transforms.json").read_text()
+    )
+    assert (data["w"], data["h"]) == (48, 36)  # the scene's own size
+
+
+def test_export_carries_the_artifacts_camera_not_the_frames_guess(fit_scene, tmp_path):
+    """A track of uncalibrated frames took its camera from the depth prior; the export must carry that one."""
+    folder, _, _ = fit_scene
+    bare = tmp_path / "bare"
+    shutil.copytree(folder / "images", bare)
+    depth, track = tmp_path / "depth.h5", tmp_path / "track.h5"
+    assert runner.invoke(app, ["-q", "depth", str(bare), "--fov", "75", "-o", str(depth)]).exit_code == 0
+    args = ["-q", "track", str(bare), "--depth", str(depth), "--features", "image", "--no-global-ba", "-o", str(track)]
+    assert runner.invoke(app, args).exit_code == 0
+    with h5py.File(track) as f:
+        tracked = f["track/intrinsics"][()]
+    rec = pycolmap.Reconstruction(str(_export(track, tmp_path / "colmap", "--format", "colmap") / "sparse" / "0"))
+    assert np.allclose(rec.cameras[1].params, tracked)
+    assert tracked[0] == pytest.approx(24 / np.tan(np.radians(37.5)))  # 75 degrees across 48 px, not the guess
