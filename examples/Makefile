@@ -15,6 +15,7 @@
 #   DEVICE    auto | cpu | cuda
 #   FIT_SIZE  working size of fit and render (depth and track work at --max-side 320)
 #   CAMERA    for frames without a calibration file: "--fov DEG" or "--intrinsics fx,fy,cx,cy"
+#   EXPORT_SIDE  longest side of the exported images for nerfstudio / gsplat / COLMAP (0: the original size)
 #   SYNTH     how the default corridor is generated
 SCENE    ?= corridor
 GT       ?= $(SCENE)
@@ -24,6 +25,7 @@ DEVICE   ?= auto
 SEED     ?= 0
 FIT_SIZE ?= 96x72
 CAMERA   ?=
+EXPORT_SIDE ?= 0
 SYNTH    ?= --frames 60 --size 320x240 --distance 12 --seed 0
 DPSR     ?= $(if $(wildcard ../.venv/bin/dpsr),../.venv/bin/dpsr,dpsr)
 
@@ -86,10 +88,10 @@ $(OUT)/report_colmap/metrics.json: $(OUT)/fit_colmap.h5 $(OUT)/render_colmap/ren
 	@cat $(OUT)/report_colmap/report.md
 
 $(OUT)/export/colmap/sparse/0/images.bin: $(OUT)/fit.h5
-	$(DPSR) -q export $< --format colmap -o $(OUT)/export/colmap
+	$(DPSR) -q export $< --format colmap --max-side $(EXPORT_SIDE) -o $(OUT)/export/colmap
 
 $(OUT)/export/nerfstudio/transforms.json: $(OUT)/fit.h5
-	$(DPSR) -q export $< --format nerfstudio -o $(OUT)/export/nerfstudio
+	$(DPSR) -q export $< --format nerfstudio --max-side $(EXPORT_SIDE) -o $(OUT)/export/nerfstudio
 
 clean:
 	rm -rf $(OUT)
