@@ -251,6 +251,18 @@ def frame_timestamps(names: list[str]) -> np.ndarray:
         return np.arange(len(names)) / 10.0
 
 
+def listed_timestamps(folder: Path, names: list[str]) -> np.ndarray | None:
+    """The timestamps an ``rgb.txt`` in or above ``folder`` (a TUM RGB-D or dpsr scene) lists for ``names``, or
+    ``None`` when there is none or it does not list them all."""
+    for listing in (folder / "rgb.txt", folder.parent / "rgb.txt"):
+        if listing.is_file():
+            stamps, files = _read_tum_list(listing)
+            by_name = {Path(file).name: stamp for stamp, file in zip(stamps.tolist(), files)}
+            if all(name in by_name for name in names):
+                return np.array([by_name[name] for name in names])
+    return None
+
+
 def write_tum_trajectory(path: Path, timestamps: np.ndarray, c2w: np.ndarray) -> None:
     """Write c2w poses as a TUM trajectory, one ``timestamp tx ty tz qx qy qz qw`` line each."""
     rows = pose_to_tum(np.asarray(c2w))

@@ -30,7 +30,14 @@ import cv2
 import numpy as np
 
 from . import progress
-from .datasets import is_colmap_model, read_colmap_model, read_intrinsics_json, read_transforms_json
+from .datasets import (
+    frame_timestamps,
+    is_colmap_model,
+    listed_timestamps,
+    read_colmap_model,
+    read_intrinsics_json,
+    read_transforms_json,
+)
 from .errors import DpsrInputError
 from .geometry import Calibration, Intrinsics
 
@@ -85,6 +92,8 @@ class FrameSet:
     calibration: Calibration
     intrinsics_source: str
     paths: list[Path] = field(default_factory=list)
+    frame_rate: float | None = None  # frames per second of a video (None: a folder of images)
+    listed_timestamps: np.ndarray | None = field(default=None, repr=False)  # from an rgb.txt beside the frames
     _video: list[np.ndarray] = field(default_factory=list, repr=False)
     _maps: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
@@ -105,6 +114,16 @@ class FrameSet:
     def fingerprint(self) -> str:
         """See :func:`frames_fingerprint`."""
         return frames_fingerprint(self.names, self.hashes)
+
+    @property
+    def timestamps(self) -> np.ndarray:
+        """Each frame's time in seconds: from the ``rgb.txt`` of a TUM or dpsr scene, from a video's frame rate,
+        else from the names (see :func:`frame_timestamps`)."""
+        if self.listed_timestamps is not None:
+            return self.listed_timestamps
+        if self.frame_rate:
+            return np.arange(len(self.names)) / self.frame_rate
+        return frame_timestamps(self.names)
 
     def with_intrinsics(self, intrinsics: Intrinsics, source: str) -> FrameSet:
         """These frames with other pinhole intrinsics (at the working resolution), as ``--intrinsics`` gives them:
@@ -233,6 +252,7 @@ def load_frames(
         calibration=calib,
         intrinsics_source=source,
         paths=files,
+        listed_timestamps=listed_timestamps(path, [f.name for f in files]),
         _maps=calib.undistortion_maps(),
     )
 
@@ -281,6 +301,7 @@ def _load_video(path, size, max_side, intrinsics, fov) -> FrameSet:
             intrinsics=calib.intrinsics.scaled(w / width, h / height),
             calibration=calib,
             intrinsics_source=source,
+            frame_rate=capture.get(cv2.CAP_PROP_FPS) or None,
             _maps=calib.undistortion_maps(),
         )
         expected = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) or None  # the container's count: an estimate

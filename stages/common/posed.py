@@ -73,6 +73,7 @@ def read_posed(
         own = next((key for key in ("fit/intrinsics", "track/intrinsics") if key in f), "frames/intrinsics")
         K = Intrinsics(*read_array(f, own).tolist())
         width, height = int(f["frames/intrinsics"].attrs["width"]), int(f["frames/intrinsics"].attrs["height"])
+        timestamps = read_array(f, "frames/timestamps") if "frames/timestamps" in f else None  # older artifacts
     if frames is not None:
         K = K.scaled(frames.width / width, frames.height / height)
     if registered is None:
@@ -81,7 +82,7 @@ def read_posed(
     if not len(index):
         raise DpsrInputError(f"{artifact.name} has no registered frame")
     names = [header.frame_names[i] for i in index]
-    stamps = frame_timestamps(header.frame_names)[index]
+    stamps = (timestamps if timestamps is not None else frame_timestamps(header.frame_names))[index]
     return Posed(names, c2w[index], test[index], frames, index, stamps, K)  # type: ignore[arg-type]
 
 

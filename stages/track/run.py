@@ -27,7 +27,7 @@ from ..common.artifacts import (
     read_frames_intrinsics,
     reserved,
 )
-from ..common.datasets import frame_timestamps, write_tum_trajectory
+from ..common.datasets import write_tum_trajectory
 from ..common.device import seed_everything, trim_memory
 from ..common.errors import DpsrInputError
 from ..common.frames import GUESSED, FrameOptions, FrameSet
@@ -111,7 +111,7 @@ def _run(config: TrackConfig, frames_path: Path, out: Path, depth: Path | None, 
     if export_tum is not None:
         with open_artifact(out, STAGE) as (f, _):
             c2w, registered = f["poses/c2w"][()], f["poses/registered"][()]
-        write_tum_trajectory(Path(export_tum), frame_timestamps(frames.names)[registered], c2w[registered])
+        write_tum_trajectory(Path(export_tum), frames.timestamps[registered], c2w[registered])
     return out
 
 

@@ -100,6 +100,7 @@ def test_video_is_loaded(tmp_path):
     decoded = _write_video(path, 6, 64, 48)
     frames = load_frames(path, fov=60, size=(32, 24))
     assert len(frames) == 6 and frames.names[0] == "clip_000000"
+    assert np.allclose(frames.timestamps, np.arange(6) / 10)  # written at 10 frames a second
     assert frames.hashes == [hashlib.sha1(bgr.tobytes()).hexdigest() for bgr in decoded]
     for k, bgr in enumerate(decoded):
         expected = cv2.resize(bgr, (32, 24), interpolation=cv2.INTER_AREA)[..., ::-1]
@@ -133,6 +134,7 @@ def test_subfolder_of_a_scene_is_found(tiny_scene):
     frames = load_frames(tiny_scene)
     assert frames.source.name == "images" and len(frames) == 12
     assert frames.intrinsics_source.endswith("intrinsics.json")
+    assert np.allclose(frames.timestamps, np.arange(12) / 10)  # the scene's rgb.txt, not the names 000000 ...
 
 
 # ------------------------------------------------------------------------- bad input, through the real CLI

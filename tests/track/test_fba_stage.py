@@ -1,5 +1,6 @@
 """dpsr track --method fba end to end, the shipped feature weights, and bad input."""
 
+import json
 import shutil
 
 import h5py
@@ -10,7 +11,7 @@ from typer.testing import CliRunner
 
 from dpsr_cli.main import app
 from stages.common.artifacts import open_artifact
-from stages.common.datasets import read_tum_trajectory
+from stages.common.datasets import load_ground_truth, read_tum_trajectory
 from stages.common.frames import GUESSED, FrameOptions, load_frames
 from stages.common.geometry import so3_exp
 from stages.depth.run import DepthConfig
@@ -84,11 +85,18 @@ def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features, wi
         assert (f["track"].attrs["weights_sha256"] != "") == (features == "learned")
     assert header.inputs[0]["stage"] == "depth"
     assert np.allclose(c2w[0], np.eye(4)) and np.isfinite(c2w).all()
-    _, poses = read_tum_trajectory(tum)
+    stamps, poses = read_tum_trajectory(tum)
     assert np.allclose(poses, c2w, atol=1e-6)
     report = tmp_path / "report"
     result = runner.invoke(app, ["-q", "evaluate", "--gt", str(tiny_scene), "--poses", str(out), "-o", str(report)])
     assert result.exit_code == 0, result.output
+    # The trajectory file carries the scene's own timestamps (its rgb.txt, 10 Hz), so that evo, or evaluate
+    # matching by timestamp, pairs every pose with its ground truth.
+    assert np.allclose(stamps, load_ground_truth(tiny_scene).timestamps)
+    result = runner.invoke(app, ["-q", "evaluate", "--gt", str(tiny_scene), "--poses", str(tum), "-o", str(report)])
+    assert result.exit_code == 0, result.output
+    by_file = json.loads((report / "metrics.json").read_text())["methods"][0]["results"]
+    assert by_file["n_matched"] == 12
 
 
 def test_depth_the_prior_carried_from_another_frame_is_not_tracked_on(tiny_scene, depth_of_tiny, tmp_path):
