@@ -37,7 +37,7 @@ class Posed:
     test: np.ndarray
     frames: FrameSet
     index: np.ndarray  # each exported frame's index in ``frames``
-    timestamps: np.ndarray  # seconds (TUM names are timestamps; others are numbered at 10 Hz)
+    timestamps: np.ndarray  # seconds, as /frames/timestamps records them (older artifacts: from the names)
     intrinsics: Intrinsics  # the camera the poses were estimated with, at the size of ``frames``
 
 
