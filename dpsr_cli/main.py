@@ -255,6 +255,8 @@ def _print_frames(path: Path, as_json: bool, size, max_side, intrinsics, fov, gt
         "intrinsics_source": frames.intrinsics_source,
         "distortion": frames.calibration.distortion,
         "fingerprint": frames.fingerprint,
+        "timestamps_s": [float(frames.timestamps[0]), float(frames.timestamps[-1])],
+        "timestamps_source": frames.timestamps_source,
     }
     if gt is not None:
         truth = load_ground_truth(gt)
@@ -271,6 +273,8 @@ def _print_frames(path: Path, as_json: bool, size, max_side, intrinsics, fov, gt
         f"intrinsics {K} from {frames.intrinsics_source}"
         + (f", undistorting {frames.calibration.distortion}" if frames.calibration.distortion else "")
     )
+    stamps = frames.timestamps
+    typer.echo(f"timestamps {stamps[0]:.3f} .. {stamps[-1]:.3f} s from {frames.timestamps_source}")
     typer.echo(f"fingerprint {frames.fingerprint}")
     if gt is not None:
         g = meta["ground_truth"]

@@ -354,12 +354,7 @@ def write_frames_group(f: h5py.File, frames: FrameSet) -> None:
     k.attrs["source"] = frames.intrinsics_source
     t = g.create_dataset("timestamps", data=frames.timestamps)
     t.attrs["units"] = "s"
-    if frames.listed_timestamps is not None:
-        t.attrs["source"] = "the rgb.txt beside the frames"
-    elif frames.frame_rate:
-        t.attrs["source"] = f"the video's frame rate, {frames.frame_rate:g} per second"
-    else:
-        t.attrs["source"] = "the file names where they are numbers (TUM), else numbered at 10 Hz"
+    t.attrs["source"] = frames.timestamps_source
 
 
 def read_frames_intrinsics(f: h5py.File) -> tuple[Intrinsics, str]:

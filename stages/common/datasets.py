@@ -243,12 +243,20 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return arr[:, 0], pose_from_tum(arr[:, 1:4], arr[:, 4:8])
 
 
+def names_are_timestamps(names: list[str]) -> bool:
+    """Whether every frame name is a number (TUM names its frames by their timestamps, in seconds)."""
+    try:
+        [float(Path(n).stem) for n in names]
+    except ValueError:
+        return False
+    return True
+
+
 def frame_timestamps(names: list[str]) -> np.ndarray:
     """Frame names that are timestamps (TUM) keep them; others are numbered at 10 Hz."""
-    try:
+    if names_are_timestamps(names):
         return np.array([float(Path(n).stem) for n in names])
-    except ValueError:
-        return np.arange(len(names)) / 10.0
+    return np.arange(len(names)) / 10.0
 
 
 def listed_timestamps(folder: Path, names: list[str]) -> np.ndarray | None:

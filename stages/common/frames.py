@@ -34,6 +34,7 @@ from .datasets import (
     frame_timestamps,
     is_colmap_model,
     listed_timestamps,
+    names_are_timestamps,
     read_colmap_model,
     read_intrinsics_json,
     read_transforms_json,
@@ -124,6 +125,15 @@ class FrameSet:
         if self.frame_rate:
             return np.arange(len(self.names)) / self.frame_rate
         return frame_timestamps(self.names)
+
+    @property
+    def timestamps_source(self) -> str:
+        """Where :attr:`timestamps` come from, for the log and the artifacts."""
+        if self.listed_timestamps is not None:
+            return "the rgb.txt beside the frames"
+        if self.frame_rate:
+            return f"the video's frame rate, {self.frame_rate:g} per second"
+        return "the file names, as seconds" if names_are_timestamps(self.names) else "nothing: numbered at 10 Hz"
 
     def with_intrinsics(self, intrinsics: Intrinsics, source: str) -> FrameSet:
         """These frames with other pinhole intrinsics (at the working resolution), as ``--intrinsics`` gives them:
