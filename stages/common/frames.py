@@ -82,6 +82,9 @@ class FrameSet:
         intrinsics: pinhole intrinsics at the working resolution.
         calibration: the camera at the original resolution, distortion included.
         intrinsics_source: where the intrinsics came from, for the log and the artifacts.
+        paths: the image files (empty for a video).
+        frame_rate: a video's frames per second (None for a folder of images).
+        listed_timestamps: the frames' times as an ``rgb.txt`` beside them lists them (TUM, dpsr scenes).
     """
 
     source: Path
@@ -93,8 +96,8 @@ class FrameSet:
     calibration: Calibration
     intrinsics_source: str
     paths: list[Path] = field(default_factory=list)
-    frame_rate: float | None = None  # frames per second of a video (None: a folder of images)
-    listed_timestamps: np.ndarray | None = field(default=None, repr=False)  # from an rgb.txt beside the frames
+    frame_rate: float | None = None
+    listed_timestamps: np.ndarray | None = field(default=None, repr=False)
     _video: list[np.ndarray] = field(default_factory=list, repr=False)
     _maps: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
