@@ -7,7 +7,7 @@
 #   make -C examples clean
 #
 # Variables, all overridable on the command line:
-#   SCENE     frames: a folder of images, a `dpsr synth` scene or a TUM RGB-D folder
+#   SCENE     frames: a folder of images, a video, a `dpsr synth` scene or a TUM RGB-D folder
 #   GT        ground truth for the report (TUM folder, dpsr scene, transforms.json, TUM file) [SCENE];
 #             without any, the report scores the held-out views against the frames
 #   OUT       where the artifacts go
@@ -29,9 +29,9 @@ EXPORT_SIDE ?= 0
 SYNTH    ?= --frames 60 --size 320x240 --distance 12 --seed 0
 DPSR     ?= $(if $(wildcard ../.venv/bin/dpsr),../.venv/bin/dpsr,dpsr)
 
-# The frame files (ground-truth depth maps excluded) and their folders: editing or touching a frame, or adding
-# or removing one (which changes its folder's mtime), re-runs depth and everything after it.
-FRAMES := $(shell test -d $(SCENE) && find $(SCENE) -path '*/depth' -prune -o -type f \( -iname '*.png' -o -iname '*.jpg' -o -iname '*.jpeg' \) -print | sort)
+# The frame files (ground-truth depth maps excluded) and their folders, or the video: editing or touching a frame,
+# or adding or removing one (which changes its folder's mtime), re-runs depth and everything after it.
+FRAMES := $(shell if test -d $(SCENE); then find $(SCENE) -path '*/depth' -prune -o -type f \( -iname '*.png' -o -iname '*.jpg' -o -iname '*.jpeg' \) -print | sort; elif test -f $(SCENE); then echo $(SCENE); fi)
 STAMP  := $(OUT)/.frames
 # Ground truth for the report: GT as given, or else SCENE when it holds some as `dpsr evaluate --gt` reads it
 # (groundtruth.txt, transforms.json or a COLMAP model). Footage without any (or GT=) gets a report of its
@@ -52,7 +52,7 @@ colmap-fit: $(OUT)/report_colmap/metrics.json
 corridor:
 	$(DPSR) synth corridor --scene corridor $(SYNTH)
 
-$(STAMP): $(FRAMES) $(sort $(dir $(FRAMES))) | $(SCENE)
+$(STAMP): $(FRAMES) $(if $(wildcard $(SCENE)/.),$(sort $(dir $(FRAMES)))) | $(SCENE)
 	@mkdir -p $(OUT)
 	@touch $@
 

@@ -76,3 +76,25 @@ def test_example_makefile_on_footage_without_ground_truth(tmp_path):
     gt.write_text("0 0 0 0 0 0 0 1\n")
     plan = subprocess.run([*make, "DPSR=dpsr", f"GT={gt}", "-n", "report"], capture_output=True, text=True).stdout
     assert f"--gt {gt} --poses" in plan and "--method colmap" in plan
+
+
+@pytest.mark.skipif(shutil.which("make") is None, reason="needs GNU make")
+def test_example_makefile_reruns_when_the_video_changes(tmp_path):
+    video = tmp_path / "walk.mp4"
+    video.write_bytes(b"stands in for a video: make only looks at its time")
+    stamp = tmp_path / "out" / ".frames"
+    make = [
+        "make",
+        "--no-print-directory",
+        "-C",
+        str(EXAMPLES),
+        f"SCENE={video}",
+        f"OUT={tmp_path / 'out'}",
+        "DPSR=dpsr",
+    ]
+    subprocess.run([*make, str(stamp)], check=True, capture_output=True)
+    (tmp_path / "unrelated.txt").write_text("a new file beside the video does not make it new")
+    assert subprocess.run([*make, "-q", str(stamp)]).returncode == 0
+    later = stamp.stat().st_mtime + 10
+    os.utime(video, (later, later))
+    assert subprocess.run([*make, "-q", str(stamp)]).returncode == 1
