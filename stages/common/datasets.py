@@ -243,20 +243,18 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return arr[:, 0], pose_from_tum(arr[:, 1:4], arr[:, 4:8])
 
 
-def names_are_timestamps(names: list[str]) -> bool:
-    """Whether every frame name is a number (TUM names its frames by their timestamps, in seconds)."""
+def name_timestamps(names: list[str]) -> np.ndarray | None:
+    """The frame names as seconds where every one is a number (TUM names its frames by their timestamps)."""
     try:
-        [float(Path(n).stem) for n in names]
+        return np.array([float(Path(n).stem) for n in names])
     except ValueError:
-        return False
-    return True
+        return None
 
 
 def frame_timestamps(names: list[str]) -> np.ndarray:
     """Frame names that are timestamps (TUM) keep them; others are numbered at 10 Hz."""
-    if names_are_timestamps(names):
-        return np.array([float(Path(n).stem) for n in names])
-    return np.arange(len(names)) / 10.0
+    stamps = name_timestamps(names)
+    return stamps if stamps is not None else np.arange(len(names)) / 10.0
 
 
 def listed_timestamps(folder: Path, names: list[str]) -> np.ndarray | None:

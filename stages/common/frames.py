@@ -34,7 +34,7 @@ from .datasets import (
     frame_timestamps,
     is_colmap_model,
     listed_timestamps,
-    names_are_timestamps,
+    name_timestamps,
     read_colmap_model,
     read_intrinsics_json,
     read_transforms_json,
@@ -136,7 +136,7 @@ class FrameSet:
             return "the rgb.txt beside the frames"
         if self.frame_rate:
             return f"the video's frame rate, {self.frame_rate:g} per second"
-        return "the file names, as seconds" if names_are_timestamps(self.names) else "nothing: numbered at 10 Hz"
+        return "the file names, as seconds" if name_timestamps(self.names) is not None else "nothing: numbered at 10 Hz"
 
     def with_intrinsics(self, intrinsics: Intrinsics, source: str) -> FrameSet:
         """These frames with other pinhole intrinsics (at the working resolution), as ``--intrinsics`` gives them:

@@ -106,7 +106,7 @@ def _run(
     frames: Path | None,
     render: Path | None,
 ) -> Path:
-    reports = _truth_reports(config, out, load_ground_truth(gt), poses, depths, colmap, frames) if gt else []
+    reports = [] if gt is None else _truth_reports(config, out, load_ground_truth(gt), poses, depths, colmap, frames)
     if render is not None:
         reference = frames or gt
         assert reference is not None  # run() refuses --render with neither

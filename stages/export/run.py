@@ -110,9 +110,11 @@ def run(config: ExportConfig, artifact: Path, out: Path, frames_path: Path | Non
     with reserved(out.with_name(out.name + ".export"), "export"):
         posed = read_posed(Path(artifact), frames_path, need_frames=True)
         frames = posed.frames
-        size = working_size(frames.calibration.width, frames.calibration.height, config.size, config.max_side or None)
         if config.size is None and config.max_side is None:
             size = (frames.width, frames.height)
+        else:
+            original = (frames.calibration.width, frames.calibration.height)
+            size = working_size(*original, config.size, config.max_side or None)
         # The points come from the artifact's own frames; the images and the camera may be larger.
         shown = posed if size == (frames.width, frames.height) else read_posed(Path(artifact), frames_path, True, size)
         tmp = out.with_name(out.name + ".tmp")
