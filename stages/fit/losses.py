@@ -43,7 +43,8 @@ def normalised_depth_loss(
     Args:
         rendered_inv, prior_inv: ``[F, R]`` inverse depths of ``R`` rays from each of ``F`` frames. Each row is
             normalised on its own, which makes the loss blind to the prior's unknown per-frame scale (and shift).
-        mask: ``[F, R]`` rays where the prior is confident; rows with fewer than ``min_rays`` are left out.
+        mask: ``[F, R]`` each ray's weight in [0, 1] (or a boolean mask of the rays to use); rows whose weights
+            sum to less than ``min_rays`` are left out.
         shift: whether the prior's inverse depth has an unknown shift as well as an unknown scale.
     """
     mask = mask.float()

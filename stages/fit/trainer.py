@@ -43,7 +43,9 @@ class FieldTrainingConfig:
             prior shapes a young field, the images finish it (LocalRF weighs its regularisers with the learning
             rates' decay; this falls faster, as measured in docs/fit.md).
         tv_weight, l1_weight: total-variation and L1 regularisers of the density factors.
-        prior_confidence: prior pixels below this confidence neither guide samples nor enter L_d.
+        prior_confidence: prior pixels below this confidence do not guide samples, and weigh in L_d only by
+            their share of it (a hole-filled pixel at 0.05: 1/6): on an untextured face nothing else places
+            the surface (docs/fit.md).
         align_every: steps between refits of the per-frame prior alignment.
         align_start: fraction of ``iters`` before which the alignment is not refitted (the field's depth is
             not yet worth fitting to; frames keep the alignment they started with).
@@ -371,8 +373,9 @@ class FieldTrainer:
             shape = tuple(batch["shape"].tolist())
             confident = (batch["confidence"] >= spec.prior_confidence).reshape(shape)
             if spec.depth_weight > 0:
+                weight = (batch["confidence"] / spec.prior_confidence).clamp(0.0, 1.0).reshape(shape)
                 depth = normalised_depth_loss(
-                    rendered_inv.reshape(shape), batch["prior"].reshape(shape), confident, shift=self.alignment.shift
+                    rendered_inv.reshape(shape), batch["prior"].reshape(shape), weight, shift=self.alignment.shift
                 )
                 loss = loss + spec.depth_weight * spec.depth_decay**progress * depth
                 losses["depth"] = float(depth.detach())
