@@ -22,18 +22,23 @@ def _image() -> np.ndarray:
     return np.round(rgb * 255).astype(np.uint8)
 
 
-def _trainer(images: list[np.ndarray], appearance: FrameAppearance) -> FieldTrainer:
-    store = FrameStore(W, H)
-    for k, image in enumerate(images):
-        store.add(k, image, None, None)
-    poses = PoseSet(np.repeat(np.eye(4)[None], len(images), 0)).freeze()  # one camera: only the colours differ
-    field = VMField(
+def tiny_field() -> VMField:
+    """A small field centred one unit in front of an identity camera."""
+    return VMField(
         FieldConfig(density_rank=2, app_rank=4, app_dim=8, hidden=16),
         16,
         np.array([0.0, 0.0, 1.0]),
         1.0,
         torch.Generator().manual_seed(0),
     )
+
+
+def _trainer(images: list[np.ndarray], appearance: FrameAppearance) -> FieldTrainer:
+    store = FrameStore(W, H)
+    for k, image in enumerate(images):
+        store.add(k, image, None, None)
+    poses = PoseSet(np.repeat(np.eye(4)[None], len(images), 0)).freeze()  # one camera: only the colours differ
+    field = tiny_field()
     spec = FieldTrainingConfig(
         rays=2 * W * H, frames_per_batch=2, iters=400, final_res=16, upsample_at=(), occupancy_at=(), tv_weight=0
     )

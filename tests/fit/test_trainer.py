@@ -5,12 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from stages.common.radiance.field import FieldConfig, VMField
 from stages.common.radiance.volume import SamplingConfig, render_image
 from stages.fit.trainer import DepthAlignment, FieldTrainer, FieldTrainingConfig, FrameStore, PoseSet
-
-W, H = 16, 12
-K = np.array([14.0, 14.0, 8.0, 6.0])
+from tests.fit.test_appearance import H, K, W, tiny_field
 
 
 def test_the_prior_s_filled_pixels_shape_an_untextured_wall():
@@ -22,13 +19,7 @@ def test_the_prior_s_filled_pixels_shape_an_untextured_wall():
     store = FrameStore(W, H)
     store.add(0, grey, 1 / depth, np.full((H, W), 0.05))  # every pixel filled, none measured
     poses = PoseSet(np.eye(4)[None]).freeze()
-    field = VMField(
-        FieldConfig(density_rank=2, app_rank=4, app_dim=8, hidden=16),
-        16,
-        np.array([0.0, 0.0, 1.0]),
-        1.0,
-        torch.Generator().manual_seed(0),
-    )
+    field = tiny_field()
     spec = FieldTrainingConfig(
         rays=W * H, frames_per_batch=1, iters=300, final_res=16, upsample_at=(), occupancy_at=(), tv_weight=0
     )
