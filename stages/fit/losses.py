@@ -30,7 +30,7 @@ def _normalise(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
 
 
 def normalised_depth_loss(
-    rendered_inv: torch.Tensor, prior_inv: torch.Tensor, mask: torch.Tensor, shift: bool = True, min_rays: int = 8
+    rendered_inv: torch.Tensor, prior_inv: torch.Tensor, weight: torch.Tensor, shift: bool = True, min_rays: int = 8
 ) -> torch.Tensor:
     """``L_d = |D_hat* - D*|``: inverse depths normalised per frame.
 
@@ -43,15 +43,15 @@ def normalised_depth_loss(
     Args:
         rendered_inv, prior_inv: ``[F, R]`` inverse depths of ``R`` rays from each of ``F`` frames. Each row is
             normalised on its own, which makes the loss blind to the prior's unknown per-frame scale (and shift).
-        mask: ``[F, R]`` each ray's weight in [0, 1] (or a boolean mask of the rays to use); rows whose weights
+        weight: ``[F, R]`` each ray's weight in [0, 1] (or a boolean mask of the rays to use); rows whose weights
             sum to less than ``min_rays`` are left out.
         shift: whether the prior's inverse depth has an unknown shift as well as an unknown scale.
     """
-    mask = mask.float()
-    rows = mask.sum(-1) >= min_rays
+    weight = weight.float()
+    rows = weight.sum(-1) >= min_rays
     if not rows.any():
         return rendered_inv.sum() * 0.0
-    r, p, m = rendered_inv[rows], prior_inv[rows], mask[rows]
+    r, p, m = rendered_inv[rows], prior_inv[rows], weight[rows]
     if shift:
         diff = _normalise(r, m) - _normalise(p, m)
     else:
