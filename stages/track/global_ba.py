@@ -39,6 +39,7 @@ GAUGE_FRAMES = 2  # the first adjusted frames are held: they set the origin, the
 POINT_STEPS = 3  # points-only Gauss-Newton steps after each accepted joint step
 EXPLODED_PX = 100.0  # a residual this large after a step means the point crossed or neared a camera
 MIN_DAMPING = 1e-10  # the scale walk is a direction of very low curvature: a higher floor damps its steps away
+RESECT_ITERATIONS = 10  # Levenberg-Marquardt iterations posing a frame between adjusted ones on the points
 PAIR_CHUNK = 16384  # observation pairs whose camera couplings are formed at once
 
 
@@ -89,12 +90,20 @@ class PointTracks:
         frame: ``[n]`` frame index of each observation.
         uv: ``[n, 2]`` pixel coordinates (pixel centres at +0.5).
         n_points: number of points.
+        ids: ``[n_points]`` each point's index in the tracks it was taken from by :meth:`subset` (ascending);
+            ``None``: its own index.
     """
 
     point: np.ndarray
     frame: np.ndarray
     uv: np.ndarray
     n_points: int
+    ids: np.ndarray | None = None
+
+    @property
+    def point_ids(self) -> np.ndarray:
+        """Each point's index in the first tracks of its line of subsets."""
+        return np.arange(self.n_points) if self.ids is None else self.ids
 
     def subset(self, observations: np.ndarray) -> PointTracks:
         """The tracks with only the observations where ``observations`` (a boolean mask) is set, points
@@ -102,7 +111,7 @@ class PointTracks:
         point, frame, uv = self.point[observations], self.frame[observations], self.uv[observations]
         kept, point = np.unique(point, return_inverse=True)
         order = np.argsort(point, kind="stable")
-        return PointTracks(point[order], frame[order], uv[order], len(kept))
+        return PointTracks(point[order], frame[order], uv[order], len(kept), self.point_ids[kept])
 
     def lengths(self) -> np.ndarray:
         """Observations per point."""
@@ -127,6 +136,7 @@ class GlobalBAResult:
         iterations: Levenberg-Marquardt iterations run.
         error_before_px, error_after_px: median reprojection error at the tracker's and the adjusted poses, pixels.
         error_gate_px: the error gate the point tracks passed (:func:`error_gate`), pixels.
+        resected: frames between adjusted ones posed on the adjusted points (:func:`_resect`).
     """
 
     c2w: np.ndarray
@@ -137,6 +147,7 @@ class GlobalBAResult:
     error_before_px: float
     error_after_px: float
     error_gate_px: float
+    resected: int = 0
 
 
 def track_corners(frames: FrameSet, config: GlobalBAConfig) -> PointTracks:
@@ -464,6 +475,70 @@ def _follow(c2w_before: np.ndarray, c2w_after: np.ndarray, moved: np.ndarray) ->
     return out
 
 
+def _resect(
+    w2c: np.ndarray, X: np.ndarray, uv: np.ndarray, K: Intrinsics, scale: float
+) -> tuple[np.ndarray, float, float]:
+    """One camera's w2c posed on fixed points by Levenberg-Marquardt on the Cauchy-robust reprojection error,
+    from ``w2c``; returns the pose, and the median reprojection error before and after, pixels."""
+    seen = PointTracks(np.arange(len(X)), np.zeros(len(X), dtype=np.int64), uv, len(X))
+    pose = w2c[None]
+    everyone = np.ones(len(X))
+    cost, P, r = _robust_cost(pose, X, seen, K, scale, everyone)
+    start_error = float(np.median(np.linalg.norm(r, axis=1)))
+    damping = 1e-3
+    for _ in range(RESECT_ITERATIONS):
+        weights = 1.0 / (1.0 + (r**2).sum(1) / scale**2)
+        J = _jacobians(pose, P, seen, K)[0]
+        H = np.einsum("nki,n,nkj->ij", J, weights, J)
+        g = np.einsum("nki,n,nk->i", J, weights, r)
+        while damping < 1e4:
+            step = -np.linalg.solve(H + damping * np.diag(np.diag(H)) + 1e-9 * np.eye(6), g)
+            trial = (se3_exp(step) @ pose[0])[None]
+            trial_cost, P_trial, r_trial = _robust_cost(trial, X, seen, K, scale, everyone)
+            if trial_cost < cost:
+                gain = (cost - trial_cost) / max(cost, 1e-12)
+                pose, cost, P, r = trial, trial_cost, P_trial, r_trial
+                damping = max(damping / 3, MIN_DAMPING)
+                break
+            damping *= 10
+        else:
+            break
+        if gain < 1e-6:
+            break
+    return pose[0], start_error, float(np.median(np.linalg.norm(r, axis=1)))
+
+
+def _pose_between(
+    c2w: np.ndarray,
+    moved: np.ndarray,
+    corners: PointTracks,
+    tracks: PointTracks,
+    X: np.ndarray,
+    K: Intrinsics,
+    config: GlobalBAConfig,
+    gate: float,
+) -> tuple[np.ndarray, int]:
+    """Frames between adjusted ones posed on the adjusted points they see (their corners are tracked through every
+    frame), each from its followed pose; a frame keeps that pose where it sees fewer than
+    ``config.min_frame_observations`` of the points, or where the solve does not bring its median error within
+    ``gate``. The tracker's steps between adjusted frames are less exact than the points (docs/track.md)."""
+    out = c2w.copy()
+    index_of = np.full(int(corners.point_ids.max()) + 1, -1)
+    index_of[tracks.point_ids] = np.arange(tracks.n_points)
+    point_of = index_of[corners.point_ids[corners.point]]
+    usable = point_of >= 0
+    resected = 0
+    for k in np.nonzero(~moved)[0]:
+        mine = usable & (corners.frame == k)
+        if mine.sum() < config.min_frame_observations:
+            continue
+        w2c, before, after = _resect(invert_pose(c2w[k]), X[point_of[mine]], corners.uv[mine], K, config.cauchy_px)
+        if after <= min(before, gate):
+            out[k] = orthonormalize(invert_pose(w2c))
+            resected += 1
+    return out, resected
+
+
 def _depth_ratio(
     c2w_before: np.ndarray,
     c2w_after: np.ndarray,
@@ -511,9 +586,9 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
     tracked through every frame, and the frames between move by a blend of the corrections on either side.
     """
     K, n = frames.intrinsics, len(frames)
-    raw = track_corners(frames, config)
+    corners = track_corners(frames, config)
     selected = _frames_to_adjust(c2w, config)
-    raw = raw.subset(selected[raw.frame])
+    raw = corners.subset(selected[corners.frame])
     tracks, X, gate = usable_tracks(c2w, raw, K, config)
     observations = np.bincount(tracks.frame, minlength=n)
     adjusted = observations >= config.min_frame_observations
@@ -532,10 +607,11 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
     c2w_after, X_after, iterations = bundle_adjust(c2w, X, tracks, K, config, adjusted)
     after = float(np.median(np.linalg.norm(reprojection(invert_pose(c2w_after), X_after, tracks, K)[1], axis=1)))
     c2w_after = _follow(c2w, c2w_after, moved)
+    c2w_after, resected = _pose_between(c2w_after, moved, corners, tracks, X_after, K, config, gate)
     ratio = _depth_ratio(c2w, c2w_after, X, X_after, tracks, K, n)
     log.info(
         "global bundle adjustment: %d points (error gate %.1f px), %d observations in %d frames, %d iterations, "
-        "median error %.3f -> %.3f px",
+        "median error %.3f -> %.3f px; %d frames between posed on the points",
         tracks.n_points,
         gate,
         len(tracks.point),
@@ -543,5 +619,6 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
         iterations,
         before,
         after,
+        resected,
     )
-    return GlobalBAResult(c2w_after, ratio, observations, tracks.n_points, iterations, before, after, gate)
+    return GlobalBAResult(c2w_after, ratio, observations, tracks.n_points, iterations, before, after, gate, resected)

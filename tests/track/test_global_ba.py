@@ -11,6 +11,7 @@ from stages.track.global_ba import (
     GlobalBAConfig,
     PointTracks,
     _jacobians,
+    _pose_between,
     _ReducedSystem,
     bundle_adjust,
     reprojection,
@@ -121,6 +122,33 @@ def test_bundle_adjustment_undoes_a_scale_walk():
     assert error_after < 0.02, (error_before, error_after, iterations)
     np.testing.assert_allclose(refined[:2], c2w[:2], atol=1e-12)
     assert np.median(np.linalg.norm(reprojection(invert_pose(refined), X1, tracks, K)[1], axis=1)) < 0.1
+
+
+def test_frames_between_adjusted_ones_are_posed_on_the_points():
+    """A frame left out of the adjustment is solved on the adjusted points it sees, from the pose its neighbours'
+    corrections gave it; one that sees too few keeps that pose."""
+    c2w, X, seen = _scene(9, 200, seed=8, noise_px=0.05)
+    tracks = PointTracks(seen.point, seen.frame, seen.uv, seen.n_points)  # the root of the subsets below
+    rng = np.random.default_rng(9)
+    followed = c2w.copy()
+    between = np.array([1, 2, 4, 5, 7, 8])
+    for k in between:  # the tracker's steps between adjusted frames, a few centimetres and a degree off
+        followed[k, :3, 3] += rng.normal(0, 0.03, 3)
+        followed[k, :3, :3] = so3_exp(rng.normal(0, np.radians(1.0), 3)) @ c2w[k, :3, :3]
+    moved = np.ones(len(c2w), bool)
+    moved[between] = False
+    adjusted_points = tracks.subset(moved[tracks.frame])
+    points = X[adjusted_points.point_ids]  # every point is seen by some adjusted frame here
+    assert adjusted_points.n_points == len(X)
+    posed, count = _pose_between(followed, moved, tracks, adjusted_points, points, K, GlobalBAConfig(), 3.0)
+    assert count == len(between)
+    np.testing.assert_array_equal(posed[moved], followed[moved])
+    centre_error = np.linalg.norm(posed[between, :3, 3] - c2w[between, :3, 3], axis=1)
+    assert centre_error.max() < 0.01 < np.linalg.norm(followed[between, :3, 3] - c2w[between, :3, 3], axis=1).min()
+    few = tracks.subset((tracks.frame != 4) | (tracks.point < 5))  # frame 4 sees five points
+    posed, count = _pose_between(followed, moved, few, adjusted_points, points, K, GlobalBAConfig(), 3.0)
+    assert count == len(between) - 1
+    np.testing.assert_array_equal(posed[4], followed[4])
 
 
 def _with_mismatches(tracks: PointTracks, every: int, jump_px: float) -> tuple[PointTracks, np.ndarray]:
