@@ -8,7 +8,8 @@ together: Levenberg-Marquardt on the Cauchy-robust reprojection error, with the 
 complement and the reduced camera system solved as a sparse matrix (SuperLU). Every third frame is adjusted
 (every frame in fast turns), the first two of them held (the gauge: origin, orientation and scale); the frames
 between, and those with too few observations, move by a blend of the corrections of the adjusted frames on
-either side. Points come from the frames and the tracker's poses alone.
+either side, and are then posed on the adjusted points they see, where they see enough of them. Points come from
+the frames and the tracker's poses alone.
 """
 
 from __future__ import annotations
@@ -136,7 +137,7 @@ class GlobalBAResult:
         iterations: Levenberg-Marquardt iterations run.
         error_before_px, error_after_px: median reprojection error at the tracker's and the adjusted poses, pixels.
         error_gate_px: the error gate the point tracks passed (:func:`error_gate`), pixels.
-        resected: frames between adjusted ones posed on the adjusted points (:func:`_resect`).
+        resected: frames between adjusted ones posed on the adjusted points (:func:`_pose_between`).
     """
 
     c2w: np.ndarray
@@ -501,7 +502,7 @@ def _resect(
                 damping = max(damping / 3, MIN_DAMPING)
                 break
             damping *= 10
-        else:
+        else:  # no step lowered the cost
             break
         if gain < 1e-6:
             break
@@ -583,7 +584,8 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
     """Adjust a whole track over point tracks; ``None`` when too few points or frames can take part.
 
     Only some frames are adjusted (:func:`_frames_to_adjust`), with their observations; the corners are still
-    tracked through every frame, and the frames between move by a blend of the corrections on either side.
+    tracked through every frame, and the frames between move by a blend of the corrections on either side, then
+    are posed on the adjusted points (:func:`_pose_between`).
     """
     K, n = frames.intrinsics, len(frames)
     corners = track_corners(frames, config)

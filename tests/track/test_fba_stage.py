@@ -63,6 +63,7 @@ def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features, wi
         if global_ba:
             assert f["track/fba_c2w"].shape == (12, 4, 4) and len(f["track/global_ba_observations"]) == 12
             assert f["track"].attrs["global_ba_error_after_px"] <= f["track"].attrs["global_ba_error_before_px"]
+            assert 0 <= f["track"].attrs["global_ba_resected"] < 12
             relative = f["poses/relative"][()]
             np.testing.assert_allclose(relative[1:], np.linalg.inv(c2w[1:]) @ c2w[:-1], atol=1e-9)
         else:
