@@ -527,11 +527,14 @@ def _pose_between(
     index_of = np.full(int(corners.point_ids.max()) + 1, -1)
     index_of[tracks.point_ids] = np.arange(tracks.n_points)
     point_of = index_of[corners.point_ids[corners.point]]
-    usable = point_of >= 0
+    # The usable observations grouped by frame once (stable: each frame's stay in point order).
+    usable = np.nonzero(point_of >= 0)[0]
+    usable = usable[np.argsort(corners.frame[usable], kind="stable")]
+    starts = np.searchsorted(corners.frame[usable], np.arange(len(c2w) + 1))
     resected = 0
     for k in np.nonzero(~moved)[0]:
-        mine = usable & (corners.frame == k)
-        if mine.sum() < config.min_frame_observations:
+        mine = usable[starts[k] : starts[k + 1]]
+        if len(mine) < config.min_frame_observations:
             continue
         w2c, before, after = _resect(invert_pose(c2w[k]), X[point_of[mine]], corners.uv[mine], K, config.cauchy_px)
         if after <= min(before, gate):
