@@ -40,6 +40,9 @@ GAUGE_FRAMES = 2  # the first adjusted frames are held: they set the origin, the
 POINT_STEPS = 3  # points-only Gauss-Newton steps after each accepted joint step
 EXPLODED_PX = 100.0  # a residual this large after a step means the point crossed or neared a camera
 MIN_DAMPING = 1e-10  # the scale walk is a direction of very low curvature: a higher floor damps its steps away
+COVARIANCE_CHUNK = 64  # cameras whose covariance columns are solved for at once
+MEDIAN_NORM_PER_SIGMA = 1.1774  # a 2-D Gaussian residual's median length over its per-axis sigma: sqrt(2 ln 2)
+MIN_SIGMA_PX = 0.1  # corner tracks are not more exact than this, however well they fit
 RESECT_ITERATIONS = 10  # Levenberg-Marquardt iterations posing a frame between adjusted ones on the points
 PAIR_CHUNK = 16384  # observation pairs whose camera couplings are formed at once
 
@@ -138,6 +141,8 @@ class GlobalBAResult:
         error_before_px, error_after_px: median reprojection error at the tracker's and the adjusted poses, pixels.
         error_gate_px: the error gate the point tracks passed (:func:`error_gate`), pixels.
         resected: frames between adjusted ones posed on the adjusted points (:func:`_pose_between`).
+        step_uncertainty: ``[N]`` per frame, how well the footage determines its translation
+            (:func:`step_uncertainty`; above 1 it does not).
     """
 
     c2w: np.ndarray
@@ -149,6 +154,7 @@ class GlobalBAResult:
     error_after_px: float
     error_gate_px: float
     resected: int = 0
+    step_uncertainty: np.ndarray | None = None
 
 
 def track_corners(frames: FrameSet, config: GlobalBAConfig) -> PointTracks:
@@ -319,6 +325,22 @@ class _ReducedSystem:
 
     def solve(self, Jc, Jp, weights, residuals, damping: float) -> tuple[np.ndarray, np.ndarray]:
         """The damped Gauss-Newton step: camera twists ``[n_free, 6]`` and point updates ``[n_points, 3]``."""
+        S, g, (point, W, H_pp_inv, g_p) = self._reduce(Jc, Jp, weights, residuals, damping)
+        d_cam = -torch.from_numpy(np.atleast_1d(scipy.sparse.linalg.spsolve(S, g.numpy())))
+        per_observation = torch.zeros(len(point), 6, dtype=torch.float64)
+        per_observation[self.free] = d_cam.reshape(-1, 6)[self.cameras[self.free]]
+        coupled = torch.zeros(self.tracks.n_points, 3, dtype=torch.float64).index_add_(
+            0, point, (W.transpose(1, 2) @ per_observation[:, :, None])[..., 0]
+        )
+        d_point = -(H_pp_inv @ (g_p + coupled)[:, :, None])[..., 0]
+        return d_cam.reshape(-1, 6).numpy(), d_point.numpy()
+
+    def matrix(self, Jc, Jp, weights) -> scipy.sparse.csc_matrix:
+        """The undamped reduced camera matrix ``[6 n_free, 6 n_free]``: the inverse of the cameras' covariance."""
+        return self._reduce(Jc, Jp, weights, np.zeros((len(Jc), 2)), 0.0)[0]
+
+    def _reduce(self, Jc, Jp, weights, residuals, damping: float):
+        """The reduced camera matrix, the reduced gradient, and what back-substitution needs."""
         point = torch.from_numpy(self.tracks.point)
         Jc, Jp = torch.from_numpy(Jc), torch.from_numpy(Jp)
         w, r = torch.from_numpy(weights), torch.from_numpy(residuals)
@@ -360,14 +382,7 @@ class _ReducedSystem:
             .index_add_(0, self.cameras[self.free], reduced[self.free])
             .reshape(-1)
         )
-        d_cam = -torch.from_numpy(np.atleast_1d(scipy.sparse.linalg.spsolve(S, g.numpy())))
-        per_observation = torch.zeros(len(point), 6, dtype=torch.float64)
-        per_observation[self.free] = d_cam.reshape(-1, 6)[self.cameras[self.free]]
-        coupled = torch.zeros(self.tracks.n_points, 3, dtype=torch.float64).index_add_(
-            0, point, (W.transpose(1, 2) @ per_observation[:, :, None])[..., 0]
-        )
-        d_point = -(H_pp_inv @ (g_p + coupled)[:, :, None])[..., 0]
-        return d_cam.reshape(-1, 6).numpy(), d_point.numpy()
+        return S, g, (point, W, H_pp_inv, g_p)
 
 
 def _robust_cost(w2c, X, tracks, K, scale, active) -> tuple[float, np.ndarray, np.ndarray]:
@@ -543,6 +558,85 @@ def _pose_between(
     return out, resected
 
 
+def step_uncertainty(
+    c2w: np.ndarray,
+    X: np.ndarray,
+    tracks: PointTracks,
+    K: Intrinsics,
+    config: GlobalBAConfig,
+    adjusted: np.ndarray,
+    posed: np.ndarray,
+) -> np.ndarray:
+    """Per frame, the standard deviation of the camera's step between the adjusted frames around it, over the
+    step's length, at the adjustment's optimum (``c2w``, ``X``).
+
+    The covariance is the inverse of the undamped reduced camera system, scaled by the residuals' own spread (a
+    reprojection error of 1 px is not assumed; at least :data:`MIN_SIGMA_PX`), given the scale; only the blocks of
+    each camera and its predecessor are formed, by solving for their columns. A step whose uncertainty exceeds its
+    length (above 1) is one whose direction and size the footage leaves open (a camera turning with little
+    parallax), whatever the tracker's states say. The pair of held gauge frames has none: its frames, and those
+    before the first adjusted one, take the nearest interval's value, as frames between adjusted ones take theirs.
+    Points with too little parallax never enter the adjustment, so a camera turning in place with no usable point
+    has no adjustment and no uncertainty at all.
+
+    Args:
+        adjusted: ``[N]`` the frames adjusted as free cameras.
+        posed: ``[N]`` those and the gauge frames, held in the adjustment.
+    """
+    n = len(c2w)
+    slot = np.full(n, -1)
+    slot[adjusted] = np.arange(int(adjusted.sum()))
+    w2c = invert_pose(c2w)
+    P, r = reprojection(w2c, X, tracks, K)
+    squared = (r**2).sum(1)
+    weights = np.where(P[:, 2] > 1e-6, 1.0 / (1.0 + squared / config.cauchy_px**2), 0.0)
+    Jc, Jp = _jacobians(w2c, P, tracks, K)
+    S = _ReducedSystem(tracks, slot).matrix(Jc, Jp, weights) + 1e-9 * scipy.sparse.identity(6 * slot.max() + 6)
+    sigma = max(float(np.median(np.sqrt(squared[weights > 0]))) / MEDIAN_NORM_PER_SIGMA, MIN_SIGMA_PX)
+    lu = scipy.sparse.linalg.splu(S.tocsc())
+    m = int(slot.max()) + 1
+    # The scale is a gauge freedom the two held frames fix only as well as their distance is known: the covariance
+    # is taken given the scale (conditioned on the cameras' component along a uniform scaling, rho = t).
+    scaling = np.zeros(6 * m)
+    scaling.reshape(m, 6)[:, :3] = w2c[adjusted, :3, 3]
+    along = lu.solve(scaling)
+    along_scaling = along / max(float(scaling @ along), 1e-300)
+    own, with_previous = np.zeros((m, 6, 6)), np.zeros((m, 6, 6))  # Sigma_jj and Sigma_(j-1)j
+    for lo in range(0, m, COVARIANCE_CHUNK):
+        hi = min(m, lo + COVARIANCE_CHUNK)
+        unit = np.zeros((6 * m, 6 * (hi - lo)))
+        unit[6 * lo : 6 * hi] = np.eye(6 * (hi - lo))
+        columns = lu.solve(unit)
+        columns -= along_scaling[:, None] * (scaling @ columns)[None]
+        for j in range(lo, hi):
+            column = columns[:, 6 * (j - lo) : 6 * (j - lo) + 6]
+            own[j] = column[6 * j : 6 * j + 6]
+            if j:
+                with_previous[j] = column[6 * (j - 1) : 6 * j]
+    # A left twist (rho, omega) of w2c moves the camera centre by -R^T rho.
+    frames = np.nonzero(posed)[0]
+    values = []
+    for a, b in zip(frames[:-1], frames[1:]):
+        Ra, Rb = w2c[a, :3, :3], w2c[b, :3, :3]
+        aa = own[slot[a]][:3, :3] if slot[a] >= 0 else np.zeros((3, 3))
+        bb = own[slot[b]][:3, :3] if slot[b] >= 0 else np.zeros((3, 3))
+        ab = with_previous[slot[b]][:3, :3] if slot[a] >= 0 and slot[b] == slot[a] + 1 else np.zeros((3, 3))
+        cross = Ra.T @ ab @ Rb
+        covariance = Rb.T @ bb @ Rb + Ra.T @ aa @ Ra - cross - cross.T
+        length = np.linalg.norm(c2w[b, :3, 3] - c2w[a, :3, 3])
+        held = slot[a] < 0 and slot[b] < 0
+        values.append(np.nan if held else sigma * np.sqrt(max(np.trace(covariance), 0.0)) / max(length, 1e-12))
+    out = np.full(n, np.nan)
+    for k, (a, value) in enumerate(zip(frames[:-1], values)):
+        out[a : frames[k + 1]] = value
+    out[frames[-1] :] = values[-1] if values else np.nan
+    known = np.isfinite(out)
+    if known.any():  # the held pair's frames and those before the first adjusted one: the nearest interval's
+        index = np.arange(n)
+        out[~known] = out[known][np.abs(index[~known, None] - index[None, known]).argmin(1)]
+    return out
+
+
 def _depth_ratio(
     c2w_before: np.ndarray,
     c2w_after: np.ndarray,
@@ -609,11 +703,12 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
     before = float(np.median(np.linalg.norm(reprojection(invert_pose(c2w), X, tracks, K)[1], axis=1)))
     moved = adjusted.copy()
     moved[gauge] = True
-    c2w_after, X_after, iterations = bundle_adjust(c2w, X, tracks, K, config, adjusted)
-    after = float(np.median(np.linalg.norm(reprojection(invert_pose(c2w_after), X_after, tracks, K)[1], axis=1)))
-    c2w_after = _follow(c2w, c2w_after, moved)
+    c2w_adjusted, X_after, iterations = bundle_adjust(c2w, X, tracks, K, config, adjusted)
+    after = float(np.median(np.linalg.norm(reprojection(invert_pose(c2w_adjusted), X_after, tracks, K)[1], axis=1)))
+    c2w_after = _follow(c2w, c2w_adjusted, moved)
     c2w_after, resected = _pose_between(c2w_after, moved, corners, tracks, X_after, K, config, gate)
     ratio = _depth_ratio(c2w, c2w_after, X, X_after, tracks, K, n)
+    uncertainty = step_uncertainty(c2w_adjusted, X_after, tracks, K, config, adjusted, moved)
     log.info(
         "global bundle adjustment: %d points (error gate %.1f px), %d observations in %d frames, %d iterations, "
         "median error %.3f -> %.3f px; %d frames between posed on the points",
@@ -626,4 +721,14 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
         after,
         resected,
     )
-    return GlobalBAResult(c2w_after, ratio, observations, tracks.n_points, iterations, before, after, gate, resected)
+    undetermined = int((uncertainty > 1).sum())
+    if undetermined:
+        log.warning(
+            "the footage leaves the translation of %d of %d frames undetermined (the uncertainty of their step "
+            "exceeds its length: a camera turning with little parallax); their rotations are measured",
+            undetermined,
+            n,
+        )
+    return GlobalBAResult(
+        c2w_after, ratio, observations, tracks.n_points, iterations, before, after, gate, resected, uncertainty
+    )

@@ -295,6 +295,13 @@ def _write_global_ba(track, refined: GlobalBAResult | None, fba_c2w: np.ndarray,
     track.attrs["global_ba_resected"] = refined.resected
     ds = track.create_dataset("fba_c2w", data=fba_c2w)
     ds.attrs["meaning"] = "the FBA tracker's camera-to-world poses before the global bundle adjustment (scene units)"
+    ds = track.create_dataset("step_uncertainty", data=refined.step_uncertainty.astype(np.float32))
+    ds.attrs["meaning"] = (
+        "per frame: the standard deviation of the camera's step between the adjusted frames around it over the "
+        "step's length, given the scale (the global adjustment's covariance, scaled by its residuals); above 1 the "
+        "footage does not determine the translation (unitless)"
+    )
+    track.attrs["n_translation_undetermined"] = int((refined.step_uncertainty > 1).sum())
     ds = track.create_dataset("global_ba_observations", data=refined.observations)
     ds.attrs["meaning"] = (
         "point-track observations per frame in the global bundle adjustment (frames with fewer than "

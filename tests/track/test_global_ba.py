@@ -15,6 +15,7 @@ from stages.track.global_ba import (
     _ReducedSystem,
     bundle_adjust,
     reprojection,
+    step_uncertainty,
     track_corners,
     triangulate,
     usable_tracks,
@@ -24,15 +25,22 @@ K = Intrinsics(80.0, 80.0, 48.0, 36.0)
 WIDTH, HEIGHT = 96, 72
 
 
-def _scene(n_frames: int, n_points: int, seed: int = 0, noise_px: float = 0.0):
-    """Cameras walking forward and turning slightly through random points; every visible point observed.
-    Returns the poses, the points seen at least twice and their tracks."""
+def _scene(
+    n_frames: int,
+    n_points: int,
+    seed: int = 0,
+    noise_px: float = 0.0,
+    step: tuple[float, float, float] = (0.05, 0.0, 0.2),
+    turn_deg: float = 1.0,
+):
+    """Cameras walking forward (``step`` a frame) and turning slightly (``turn_deg`` a frame) through random points;
+    every visible point observed. Returns the poses, the points seen at least twice and their tracks."""
     rng = np.random.default_rng(seed)
     X = np.stack([rng.uniform(-3, 3, n_points), rng.uniform(-2, 2, n_points), rng.uniform(4, 14, n_points)], 1)
     c2w = np.tile(np.eye(4), (n_frames, 1, 1))
     for k in range(n_frames):
-        c2w[k, :3, :3] = so3_exp(np.radians([0.0, 1.0 * k, 0.0]))
-        c2w[k, :3, 3] = [0.05 * k, 0.0, 0.2 * k]
+        c2w[k, :3, :3] = so3_exp(np.radians([0.0, turn_deg * k, 0.0]))
+        c2w[k, :3, 3] = np.asarray(step) * k
     point = np.repeat(np.arange(n_points), n_frames)
     frame = np.tile(np.arange(n_frames), n_points)
     everything = PointTracks(point, frame, np.zeros((len(point), 2)), n_points)
@@ -149,6 +157,61 @@ def test_frames_between_adjusted_ones_are_posed_on_the_points():
     posed, count = _pose_between(followed, moved, few, adjusted_points, points, K, GlobalBAConfig(), 3.0)
     assert count == len(between) - 1
     np.testing.assert_array_equal(posed[4], followed[4])
+
+
+def _adjusted_scene(noise_px: float, **motion):
+    """A scene adjusted from its true poses, the first two frames held: poses, points, tracks and the masks."""
+    c2w, X, tracks = _scene(8, 120, seed=5, noise_px=noise_px, **motion)
+    adjusted = np.ones(len(c2w), bool)
+    adjusted[:2] = False
+    refined, X1, _ = bundle_adjust(c2w, triangulate(c2w, tracks, K)[0], tracks, K, GlobalBAConfig(), adjusted)
+    return refined, X1, tracks, adjusted, np.ones(len(c2w), bool)
+
+
+def test_step_uncertainty_matches_the_dense_covariance():
+    """The Schur complement, the sparse columns and the scale conditioning against the full system inverted densely."""
+    c2w, X, tracks, adjusted, posed = _adjusted_scene(0.3)
+    out = step_uncertainty(c2w, X, tracks, K, GlobalBAConfig(), adjusted, posed)
+    w2c = invert_pose(c2w)
+    P, r = reprojection(w2c, X, tracks, K)
+    Jc, Jp = _jacobians(w2c, P, tracks, K)
+    weights = 1.0 / (1.0 + (r**2).sum(1))
+    free = np.nonzero(adjusted)[0]
+    m = len(free)
+    J = np.zeros((2 * len(r), 6 * m + 3 * tracks.n_points))
+    for o, (k, p) in enumerate(zip(tracks.frame, tracks.point)):
+        if adjusted[k]:
+            s = int(np.searchsorted(free, k))
+            J[2 * o : 2 * o + 2, 6 * s : 6 * s + 6] = Jc[o]
+        J[2 * o : 2 * o + 2, 6 * m + 3 * p : 6 * m + 3 * p + 3] = Jp[o]
+    H = J.T @ (np.repeat(weights, 2)[:, None] * J)
+    cameras = np.linalg.inv(H)[: 6 * m, : 6 * m]
+    scaling = np.zeros(6 * m)
+    scaling.reshape(m, 6)[:, :3] = w2c[free, :3, 3]
+    cameras -= np.outer(cameras @ scaling, scaling @ cameras) / (scaling @ cameras @ scaling)
+    sigma = np.median(np.linalg.norm(r, axis=1)) / np.sqrt(2 * np.log(2))
+    full = np.zeros((len(c2w), 6, len(c2w), 6))  # the held frames: no covariance
+    for i, a in enumerate(free):
+        for j, b in enumerate(free):
+            full[a, :, b] = cameras[6 * i : 6 * i + 6, 6 * j : 6 * j + 6]
+    for a in range(1, len(c2w) - 1):  # the held pair (0, 1) takes the next interval's value
+        b = a + 1
+        D = np.zeros((3, 6 * len(c2w)))  # the step's centre change in terms of every twist: -R_b^T rho_b + R_a^T rho_a
+        D[:, 6 * b : 6 * b + 3] = -w2c[b, :3, :3].T
+        D[:, 6 * a : 6 * a + 3] = w2c[a, :3, :3].T
+        covariance = D @ full.reshape(6 * len(c2w), -1) @ D.T
+        expected = sigma * np.sqrt(np.trace(covariance)) / np.linalg.norm(c2w[b, :3, 3] - c2w[a, :3, 3])
+        np.testing.assert_allclose(out[a], expected, rtol=1e-5)
+    assert out[0] == out[1] and out[-1] == out[-2]
+
+
+def test_a_camera_that_turns_more_than_it_moves_has_less_certain_steps():
+    walking = _adjusted_scene(0.3)
+    turning = _adjusted_scene(0.3, step=(0.01, 0.0, 0.0), turn_deg=2.0)  # a twentieth of the walk's step
+    config = GlobalBAConfig()
+    walked = step_uncertainty(*walking[:3], K, config, *walking[3:])
+    assert walked.max() < 0.2
+    assert np.median(step_uncertainty(*turning[:3], K, config, *turning[3:])) > 4 * np.median(walked)
 
 
 def _with_mismatches(tracks: PointTracks, every: int, jump_px: float) -> tuple[PointTracks, np.ndarray]:
