@@ -7,7 +7,8 @@ other scenes (``rooms``, ``outdoor``) at 35, 50 and 70 degrees of horizontal fie
 into the chain. Columns: ATE after Sim(3) alignment (m, % of the ground-truth path, and over the score of a
 trajectory collapsed to one point: the RMS distance of the true camera centres from their mean), RPE over
 consecutive frames (translation x100 in ground-truth units, rotation in degrees), the frame states (tracked /
-rotation-only / lost; COLMAP: registered / not), frames/s of the track stage, and the depth prior's Abs Rel
+rotation-only / lost; COLMAP: registered / not; in brackets, the frames whose translation the global adjustment
+leaves undetermined: step uncertainty above 1), frames/s of the track stage, and the depth prior's Abs Rel
 (median scaling) against the ground-truth depth (Kinect for TUM) beside a constant depth's, with the share of
 frames whose prior has any confidence.
 Run: `.venv/bin/python benchmarks/real_footage.py [--seeds 0,1,2] [--skip-colmap] [--only NAME,...] [--work DIR]`.
@@ -89,6 +90,8 @@ def rows(name: str, frames_path: Path, work: Path, options: FrameOptions, colmap
             if "state" in t:
                 state = t["state"][()]
                 states = " / ".join(str(int((state == k).sum())) for k in range(3))
+                if "n_translation_undetermined" in t.attrs:
+                    states += f" ({int(t.attrs['n_translation_undetermined'])} undetermined)"
             else:
                 registered = int(t.attrs["n_registered"])
                 states = f"{registered} / - / {n - registered}"
