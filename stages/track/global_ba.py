@@ -591,7 +591,7 @@ def step_uncertainty(
     squared = (r**2).sum(1)
     weights = np.where(P[:, 2] > 1e-6, 1.0 / (1.0 + squared / config.cauchy_px**2), 0.0)
     Jc, Jp = _jacobians(w2c, P, tracks, K)
-    S = _ReducedSystem(tracks, slot).matrix(Jc, Jp, weights) + 1e-9 * scipy.sparse.identity(6 * slot.max() + 6)
+    S = _ReducedSystem(tracks, slot).matrix(Jc, Jp, weights)
     sigma = max(float(np.median(np.sqrt(squared[weights > 0]))) / MEDIAN_NORM_PER_SIGMA, MIN_SIGMA_PX)
     lu = scipy.sparse.linalg.splu(S.tocsc())
     m = int(slot.max()) + 1
