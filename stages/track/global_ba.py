@@ -43,6 +43,7 @@ MIN_DAMPING = 1e-10  # the scale walk is a direction of very low curvature: a hi
 COVARIANCE_CHUNK = 64  # cameras whose covariance columns are solved for at once
 MEDIAN_NORM_PER_SIGMA = 1.1774  # a 2-D Gaussian residual's median length over its per-axis sigma: sqrt(2 ln 2)
 MIN_SIGMA_PX = 0.1  # corner tracks are not more exact than this, however well they fit
+UNDETERMINED_STEP = 1.0  # a step whose standard deviation exceeds this share of its length is undetermined
 RESECT_ITERATIONS = 10  # Levenberg-Marquardt iterations posing a frame between adjusted ones on the points
 PAIR_CHUNK = 16384  # observation pairs whose camera couplings are formed at once
 
@@ -153,8 +154,13 @@ class GlobalBAResult:
     error_before_px: float
     error_after_px: float
     error_gate_px: float
-    resected: int = 0
-    step_uncertainty: np.ndarray | None = None
+    resected: int
+    step_uncertainty: np.ndarray
+
+    @property
+    def n_translation_undetermined(self) -> int:
+        """Frames whose step the footage leaves open (:data:`UNDETERMINED_STEP`)."""
+        return int((self.step_uncertainty > UNDETERMINED_STEP).sum())
 
 
 def track_corners(frames: FrameSet, config: GlobalBAConfig) -> PointTracks:
@@ -721,14 +727,14 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
         after,
         resected,
     )
-    undetermined = int((uncertainty > 1).sum())
-    if undetermined:
+    result = GlobalBAResult(
+        c2w_after, ratio, observations, tracks.n_points, iterations, before, after, gate, resected, uncertainty
+    )
+    if result.n_translation_undetermined:
         log.warning(
             "the footage leaves the translation of %d of %d frames undetermined (the uncertainty of their step "
             "exceeds its length: a camera turning with little parallax); their rotations are measured",
-            undetermined,
+            result.n_translation_undetermined,
             n,
         )
-    return GlobalBAResult(
-        c2w_after, ratio, observations, tracks.n_points, iterations, before, after, gate, resected, uncertainty
-    )
+    return result

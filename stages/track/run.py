@@ -301,7 +301,7 @@ def _write_global_ba(track, refined: GlobalBAResult | None, fba_c2w: np.ndarray,
         "step's length, given the scale (the global adjustment's covariance, scaled by its residuals); above 1 the "
         "footage does not determine the translation (unitless)"
     )
-    track.attrs["n_translation_undetermined"] = int((refined.step_uncertainty > 1).sum())
+    track.attrs["n_translation_undetermined"] = refined.n_translation_undetermined
     ds = track.create_dataset("global_ba_observations", data=refined.observations)
     ds.attrs["meaning"] = (
         "point-track observations per frame in the global bundle adjustment (frames with fewer than "
