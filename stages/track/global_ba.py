@@ -3,13 +3,14 @@
 The FBA tracker ties each frame's depth prior to the last few frames' map, so its scale walks slowly over a
 long sequence: every scale fit and window passes its error on. A point that stays in view for tens of frames
 ties all of them to one scale. This pass follows corners through the whole sequence (pyramidal Lucas-Kanade,
-forward-backward checked), triangulates each track with the tracker's poses, and refines every pose and point
-together: Levenberg-Marquardt on the Cauchy-robust reprojection error, with the points eliminated by a Schur
-complement and the reduced camera system solved as a sparse matrix (SuperLU). Every third frame is adjusted
-(every frame in fast turns), the first two of them held (the gauge: origin, orientation and scale); the frames
-between, and those with too few observations, move by a blend of the corrections of the adjusted frames on
-either side, and are then posed on the adjusted points they see, where they see enough of them. Points come from
-the frames and the tracker's poses alone.
+forward-backward checked), triangulates each track with the tracker's poses (a track with too little parallax
+starts as a far point at the median depth), and refines every pose and point together: Levenberg-Marquardt on
+the Cauchy-robust reprojection error, with the points eliminated by a Schur complement and the reduced camera
+system solved as a sparse matrix (SuperLU). Every third frame is adjusted (every frame in fast turns), the first
+two of them held (the gauge: origin, orientation and scale); the frames between, and those with too few
+observations, move by a blend of the corrections of the adjusted frames on either side, and are then posed on
+the adjusted points they see, where they see enough of them. Points come from the frames and the tracker's poses
+alone.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ MIN_SIGMA_PX = 0.1  # corner tracks are not more exact than this, however well t
 UNDETERMINED_STEP = 1.0  # a step whose standard deviation exceeds this share of its length is undetermined
 RESECT_ITERATIONS = 10  # Levenberg-Marquardt iterations posing a frame between adjusted ones on the points
 PAIR_CHUNK = 16384  # observation pairs whose camera couplings are formed at once
+MIN_POINTS = 20  # triangulated points the adjustment needs: they set the scene's depth for the far points too
 
 
 @dataclass
@@ -59,7 +61,10 @@ class GlobalBAConfig:
         fb_threshold_px: a corner whose forward-backward Lucas-Kanade round trip misses by more ends its track, pixels.
         min_track: frames a track needs to be triangulated.
         max_observations: observations kept per track, evenly spaced along it (cost grows with their square).
-        min_parallax_deg: largest angle between a track's rays and their mean a point needs, degrees.
+        min_parallax_deg: largest angle between a track's rays and their mean a point needs to be triangulated,
+            degrees. A track with less is a far point: it starts at the triangulated points' median depth along its
+            first ray, and holds the rotations (and the translations as far as its parallax allows).
+        far_points: adjust the tracks below ``min_parallax_deg`` as far points; off, they are dropped.
         max_error_px: reprojection error at the tracker's poses above which a whole track is dropped, pixels, at
             least; the gate widens to ``error_gate_ratio`` times the median track's largest error where the
             tracker's poses are that much less exact (hand-held real footage), up to ``max_error_gate_px``.
@@ -77,11 +82,12 @@ class GlobalBAConfig:
     min_track: int = 3
     max_observations: int = 20
     min_parallax_deg: float = 1.0
+    far_points: bool = True
     max_error_px: float = 3.0
     error_gate_ratio: float = 3.0
     max_error_gate_px: float = 6.0
     cauchy_px: float = 1.0
-    iterations: int = 50
+    iterations: int = 150
     tolerance: float = 1e-6
     min_frame_observations: int = 8
 
@@ -251,25 +257,59 @@ def _thin(tracks: PointTracks, most: int) -> PointTracks:
     return tracks.subset(keep)
 
 
-def usable_tracks(
-    c2w: np.ndarray, tracks: PointTracks, K: Intrinsics, config: GlobalBAConfig
-) -> tuple[PointTracks, np.ndarray, float]:
-    """The tracks worth adjusting, their triangulated points and the error gate they passed: long enough, with
-    enough parallax, in front of every camera and within the gate (:func:`error_gate`) of every observation at
-    the given poses."""
+@dataclass
+class UsableTracks:
+    """The tracks worth adjusting (:func:`usable_tracks`).
+
+    Attributes:
+        tracks: their observations, thinned to ``max_observations`` per track.
+        points: ``[n_points, 3]`` starting world points.
+        far: ``[n_points]`` whether a point started at a median depth rather than triangulated.
+        gate: the error gate they passed (:func:`error_gate`), pixels.
+    """
+
+    tracks: PointTracks
+    points: np.ndarray
+    far: np.ndarray
+    gate: float
+
+
+def usable_tracks(c2w: np.ndarray, tracks: PointTracks, K: Intrinsics, config: GlobalBAConfig) -> UsableTracks:
+    """The tracks worth adjusting and their starting points: long enough, in front of every camera and within
+    the gate (:func:`error_gate`) of every observation at the given poses. Those with enough parallax are
+    triangulated; the rest are far points (``config.far_points``) where at least :data:`MIN_POINTS` are, and
+    dropped where not."""
     tracks = tracks.subset(tracks.lengths()[tracks.point] >= config.min_track)
     X, parallax = triangulate(c2w, tracks, K)
-    P, r = reprojection(invert_pose(c2w), X, tracks, K)
+    w2c = invert_pose(c2w)
+    with_parallax = parallax >= config.min_parallax_deg
+    far = ~with_parallax
+    if config.far_points and with_parallax.sum() >= MIN_POINTS:
+        X[far] = _at_median_depth(c2w, X, tracks, K, with_parallax, far)
+    else:
+        far[:] = False
+    P, r = reprojection(w2c, X, tracks, K)
     error = np.where(P[:, 2] > 0, np.linalg.norm(r, axis=1), np.inf)
     largest = np.zeros(tracks.n_points)
     np.maximum.at(largest, tracks.point, error)
-    with_parallax = parallax >= config.min_parallax_deg
+    # The gate follows the triangulated tracks: a far point fits any pose error that is mostly a rotation.
     gate = error_gate(largest[with_parallax], config)
-    good = (largest <= gate) & with_parallax
-    X = X[good]
+    good = (largest <= gate) & (with_parallax | far)
     tracks = tracks.subset(good[tracks.point])
-    thinned = _thin(tracks, config.max_observations)
-    return thinned, X, gate
+    return UsableTracks(_thin(tracks, config.max_observations), X[good], far[good], gate)
+
+
+def _at_median_depth(
+    c2w: np.ndarray, X: np.ndarray, tracks: PointTracks, K: Intrinsics, triangulated: np.ndarray, wanted: np.ndarray
+) -> np.ndarray:
+    """Points for the ``wanted`` tracks on their first ray, at the median z-depth of the ``triangulated`` points'
+    observations (one depth for the whole sequence; each frame's own median did no better, docs/track.md)."""
+    z = reprojection(invert_pose(c2w), X, tracks, K)[0][:, 2]
+    depth = float(np.median(z[triangulated[tracks.point] & (z > 0)]))
+    first = np.array([start for start, _ in tracks.spans()], dtype=np.int64)[wanted]
+    frame = tracks.frame[first]
+    rays = backproject(tracks.uv[first], np.full(len(first), depth), K)
+    return np.einsum("nij,nj->ni", c2w[frame, :3, :3], rays) + c2w[frame, :3, 3]
 
 
 def error_gate(largest: np.ndarray, config: GlobalBAConfig) -> float:
@@ -649,13 +689,15 @@ def _depth_ratio(
     X_before: np.ndarray,
     X_after: np.ndarray,
     tracks: PointTracks,
+    far: np.ndarray,
     K: Intrinsics,
     n: int,
 ) -> np.ndarray:
     z_before = reprojection(invert_pose(c2w_before), X_before, tracks, K)[0][:, 2]
     z_after = reprojection(invert_pose(c2w_after), X_after, tracks, K)[0][:, 2]
     ratio = np.full(n, np.nan)
-    valid = (z_before > 0) & (z_after > 0)
+    # A far point's starting depth is a guess, not the tracker's scale.
+    valid = (z_before > 0) & (z_after > 0) & ~far[tracks.point]
     log_ratio = np.log(np.where(valid, z_after, 1.0) / np.where(valid, z_before, 1.0))
     for k in range(n):
         mine = valid & (tracks.frame == k)
@@ -694,12 +736,13 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
     corners = track_corners(frames, config)
     selected = _frames_to_adjust(c2w, config)
     raw = corners.subset(selected[corners.frame])
-    tracks, X, gate = usable_tracks(c2w, raw, K, config)
+    usable = usable_tracks(c2w, raw, K, config)
+    tracks, X, gate = usable.tracks, usable.points, usable.gate
     observations = np.bincount(tracks.frame, minlength=n)
     adjusted = observations >= config.min_frame_observations
     gauge = np.nonzero(adjusted)[0][:GAUGE_FRAMES]
     adjusted[gauge] = False
-    if tracks.n_points < 20 or not adjusted.any():
+    if tracks.n_points < MIN_POINTS or not adjusted.any():
         log.info(
             "global bundle adjustment skipped: %d usable point tracks, %d frames with enough of them",
             tracks.n_points,
@@ -713,12 +756,13 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
     after = float(np.median(np.linalg.norm(reprojection(invert_pose(c2w_adjusted), X_after, tracks, K)[1], axis=1)))
     c2w_after = _follow(c2w, c2w_adjusted, moved)
     c2w_after, resected = _pose_between(c2w_after, moved, corners, tracks, X_after, K, config, gate)
-    ratio = _depth_ratio(c2w, c2w_after, X, X_after, tracks, K, n)
+    ratio = _depth_ratio(c2w, c2w_after, X, X_after, tracks, usable.far, K, n)
     uncertainty = step_uncertainty(c2w_adjusted, X_after, tracks, K, config, adjusted, moved)
     log.info(
-        "global bundle adjustment: %d points (error gate %.1f px), %d observations in %d frames, %d iterations, "
-        "median error %.3f -> %.3f px; %d frames between posed on the points",
+        "global bundle adjustment: %d points (%d far; error gate %.1f px), %d observations in %d frames, "
+        "%d iterations, median error %.3f -> %.3f px; %d frames between posed on the points",
         tracks.n_points,
+        int(usable.far.sum()),
         gate,
         len(tracks.point),
         int(moved.sum()),

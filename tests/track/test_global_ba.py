@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from stages.common.frames import FrameOptions
-from stages.common.geometry import Intrinsics, invert_pose, se3_exp, so3_exp
+from stages.common.geometry import Intrinsics, invert_pose, se3_exp, so3_exp, so3_log
 from stages.track.global_ba import (
     GlobalBAConfig,
     PointTracks,
@@ -32,11 +32,15 @@ def _scene(
     noise_px: float = 0.0,
     step: tuple[float, float, float] = (0.05, 0.0, 0.2),
     turn_deg: float = 1.0,
+    n_far: int = 0,
 ):
-    """Cameras walking forward (``step`` a frame) and turning slightly (``turn_deg`` a frame) through random points;
-    every visible point observed. Returns the poses, the points seen at least twice and their tracks."""
+    """Cameras walking forward (``step`` a frame) and turning slightly (``turn_deg`` a frame) through random points,
+    and ``n_far`` points 30 times farther; every visible point observed. Returns the poses, the points seen at least
+    twice and their tracks."""
     rng = np.random.default_rng(seed)
+    n_points += n_far
     X = np.stack([rng.uniform(-3, 3, n_points), rng.uniform(-2, 2, n_points), rng.uniform(4, 14, n_points)], 1)
+    X[n_points - n_far :] *= 30
     c2w = np.tile(np.eye(4), (n_frames, 1, 1))
     for k in range(n_frames):
         c2w[k, :3, :3] = so3_exp(np.radians([0.0, turn_deg * k, 0.0]))
@@ -130,6 +134,48 @@ def test_bundle_adjustment_undoes_a_scale_walk():
     assert error_after < 0.02, (error_before, error_after, iterations)
     np.testing.assert_allclose(refined[:2], c2w[:2], atol=1e-12)
     assert np.median(np.linalg.norm(reprojection(invert_pose(refined), X1, tracks, K)[1], axis=1)) < 0.1
+
+
+def test_tracks_without_parallax_start_as_far_points_at_the_median_depth():
+    c2w, X, tracks = _scene(8, 60, seed=11, n_far=200)
+    config = GlobalBAConfig(max_observations=100)
+    usable = usable_tracks(c2w, tracks, K, config)
+    kept = _original_points(tracks, usable.tracks)
+    np.testing.assert_array_equal(usable.far, triangulate(c2w, tracks, K)[1][kept] < config.min_parallax_deg)
+    truly_far = np.linalg.norm(X - c2w[0, :3, 3], axis=1) > 100
+    assert usable.far[truly_far[kept]].all()
+    assert usable.far.sum() > 30 and (~usable.far).sum() > 30, (usable.far.sum(), (~usable.far).sum())
+    P, r = reprojection(invert_pose(c2w), usable.points, usable.tracks, K)
+    first = np.r_[True, usable.tracks.point[1:] != usable.tracks.point[:-1]]
+    far_first = first & usable.far[usable.tracks.point]
+    np.testing.assert_allclose(r[far_first], 0.0, atol=1e-9)  # on the ray of its first observation
+    median = np.median(P[~usable.far[usable.tracks.point], 2])
+    np.testing.assert_allclose(P[far_first, 2], median, rtol=1e-9)
+    without = usable_tracks(c2w, tracks, K, GlobalBAConfig(max_observations=100, far_points=False))
+    np.testing.assert_array_equal(_original_points(tracks, without.tracks), kept[~usable.far])
+
+
+def test_far_points_hold_the_rotations():
+    """Few near points and many far ones: adjusting the far points as well brings the rotations closer, over five
+    scenes (on one of them it gains nothing)."""
+    error = {False: [], True: []}
+    for seed in range(12, 17):
+        c2w, _, tracks = _scene(10, 30, seed=seed, noise_px=0.2, n_far=300)
+        rng = np.random.default_rng(13)
+        start = c2w.copy()
+        for k in range(2, len(c2w)):
+            start[k, :3, :3] = so3_exp(rng.normal(0, np.radians(0.15), 3)) @ c2w[k, :3, :3]
+        adjusted = np.ones(len(c2w), bool)
+        adjusted[:2] = False
+        for far_points in (False, True):
+            config = GlobalBAConfig(max_observations=100, far_points=far_points)
+            usable = usable_tracks(start, tracks, K, config)
+            assert usable.far.any() == far_points
+            refined = bundle_adjust(start, usable.points, usable.tracks, K, config, adjusted)[0]
+            error[far_points] += [
+                np.degrees(np.linalg.norm(so3_log(refined[k, :3, :3].T @ c2w[k, :3, :3]))) for k in range(2, len(c2w))
+            ]
+    assert np.mean(error[True]) < 0.75 * np.mean(error[False]), (np.mean(error[True]), np.mean(error[False]))
 
 
 def test_frames_between_adjusted_ones_are_posed_on_the_points():
@@ -230,15 +276,16 @@ def test_the_error_gate_widens_with_the_poses_error_and_still_drops_mismatches()
     c2w, _, tracks = _scene(10, 300, seed=7, noise_px=0.1)
     tracks, slipped = _with_mismatches(tracks, every=10, jump_px=40.0)
     config = GlobalBAConfig(min_parallax_deg=0.0, max_observations=100)
-    _, _, gate = usable_tracks(c2w, tracks, K, config)
+    gate = usable_tracks(c2w, tracks, K, config).gate
     assert gate == config.max_error_px
 
     rng = np.random.default_rng(8)
     off = c2w.copy()
     for k in range(len(off)):
         off[k, :3, :3] = so3_exp(rng.normal(0, np.radians(0.7), 3)) @ c2w[k, :3, :3]
-    kept_fixed, _, _ = usable_tracks(off, tracks, K, GlobalBAConfig(min_parallax_deg=0.0, error_gate_ratio=0.0))
-    kept, _, gate = usable_tracks(off, tracks, K, config)
+    kept_fixed = usable_tracks(off, tracks, K, GlobalBAConfig(min_parallax_deg=0.0, error_gate_ratio=0.0)).tracks
+    usable = usable_tracks(off, tracks, K, config)
+    kept, gate = usable.tracks, usable.gate
     right = int((~slipped & (tracks.lengths() >= config.min_track)).sum())
     assert gate > config.max_error_px
     assert kept.n_points > 0.8 * right and kept_fixed.n_points < 0.4 * right, (kept.n_points, kept_fixed.n_points)
