@@ -144,6 +144,7 @@ class GlobalBAResult:
             (the local change of scale; interpolated where a frame has no observation).
         observations: ``[N]`` observations per frame.
         n_points: points adjusted.
+        n_far_points: of those, the far points (:func:`usable_tracks`).
         iterations: Levenberg-Marquardt iterations run.
         error_before_px, error_after_px: median reprojection error at the tracker's and the adjusted poses, pixels.
         error_gate_px: the error gate the point tracks passed (:func:`error_gate`), pixels.
@@ -156,6 +157,7 @@ class GlobalBAResult:
     depth_ratio: np.ndarray
     observations: np.ndarray
     n_points: int
+    n_far_points: int
     iterations: int
     error_before_px: float
     error_after_px: float
@@ -772,7 +774,17 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
         resected,
     )
     result = GlobalBAResult(
-        c2w_after, ratio, observations, tracks.n_points, iterations, before, after, gate, resected, uncertainty
+        c2w_after,
+        ratio,
+        observations,
+        tracks.n_points,
+        int(usable.far.sum()),
+        iterations,
+        before,
+        after,
+        gate,
+        resected,
+        uncertainty,
     )
     if result.n_translation_undetermined:
         log.warning(

@@ -288,6 +288,7 @@ def _write_global_ba(track, refined: GlobalBAResult | None, fba_c2w: np.ndarray,
         return
     track.attrs["global_ba_wall_s"] = wall
     track.attrs["global_ba_points"] = refined.n_points
+    track.attrs["global_ba_far_points"] = refined.n_far_points
     track.attrs["global_ba_iterations"] = refined.iterations
     track.attrs["global_ba_error_before_px"] = refined.error_before_px
     track.attrs["global_ba_error_after_px"] = refined.error_after_px
