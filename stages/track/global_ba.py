@@ -286,15 +286,16 @@ def usable_tracks(c2w: np.ndarray, tracks: PointTracks, K: Intrinsics, config: G
     w2c = invert_pose(c2w)
     with_parallax = parallax >= config.min_parallax_deg
     far = ~with_parallax
-    if config.far_points and with_parallax.sum() >= MIN_POINTS:
-        X[far] = _at_median_depth(c2w, X, tracks, K, with_parallax, far)
-    else:
+    start = _at_median_depth(c2w, X, tracks, K, with_parallax, far) if config.far_points else None
+    if start is None:
         far[:] = False
+    else:
+        X[far] = start
     P, r = reprojection(w2c, X, tracks, K)
     error = np.where(P[:, 2] > 0, np.linalg.norm(r, axis=1), np.inf)
     largest = np.zeros(tracks.n_points)
     np.maximum.at(largest, tracks.point, error)
-    # The gate follows the triangulated tracks: a far point fits any pose error that is mostly a rotation.
+    # The gate measures the tracker's poses on triangulated tracks: a far point's error holds its depth guess's too.
     gate = error_gate(largest[with_parallax], config)
     good = (largest <= gate) & (with_parallax | far)
     tracks = tracks.subset(good[tracks.point])
@@ -303,11 +304,15 @@ def usable_tracks(c2w: np.ndarray, tracks: PointTracks, K: Intrinsics, config: G
 
 def _at_median_depth(
     c2w: np.ndarray, X: np.ndarray, tracks: PointTracks, K: Intrinsics, triangulated: np.ndarray, wanted: np.ndarray
-) -> np.ndarray:
+) -> np.ndarray | None:
     """Points for the ``wanted`` tracks on their first ray, at the median z-depth of the ``triangulated`` points'
-    observations (one depth for the whole sequence; each frame's own median did no better, docs/track.md)."""
+    observations in front of their cameras (one depth for the whole sequence; each frame's own median did no
+    better, docs/track.md); None where fewer than :data:`MIN_POINTS` triangulated points are."""
     z = reprojection(invert_pose(c2w), X, tracks, K)[0][:, 2]
-    depth = float(np.median(z[triangulated[tracks.point] & (z > 0)]))
+    in_front = triangulated[tracks.point] & (z > 0)
+    if len(np.unique(tracks.point[in_front])) < MIN_POINTS:
+        return None
+    depth = float(np.median(z[in_front]))
     first = np.array([start for start, _ in tracks.spans()], dtype=np.int64)[wanted]
     frame = tracks.frame[first]
     rays = backproject(tracks.uv[first], np.full(len(first), depth), K)

@@ -154,6 +154,11 @@ def test_tracks_without_parallax_start_as_far_points_at_the_median_depth():
     without = usable_tracks(c2w, tracks, K, GlobalBAConfig(max_observations=100, far_points=False))
     np.testing.assert_array_equal(_original_points(tracks, without.tracks), kept[~usable.far])
 
+    # Too few triangulated points to give the depth: the far tracks are dropped, as without far points.
+    c2w, _, tracks = _scene(8, 12, seed=11, n_far=200)
+    few = usable_tracks(c2w, tracks, K, config)
+    assert not few.far.any() and few.tracks.n_points < 20
+
 
 def test_far_points_hold_the_rotations():
     """Few near points and many far ones: adjusting the far points as well brings the rotations closer, over five
