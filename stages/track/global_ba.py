@@ -284,14 +284,15 @@ def usable_tracks(c2w: np.ndarray, tracks: PointTracks, K: Intrinsics, config: G
     tracks = tracks.subset(tracks.lengths()[tracks.point] >= config.min_track)
     X, parallax = triangulate(c2w, tracks, K)
     w2c = invert_pose(c2w)
+    P, r = reprojection(w2c, X, tracks, K)
     with_parallax = parallax >= config.min_parallax_deg
     far = ~with_parallax
-    start = _at_median_depth(c2w, X, tracks, K, with_parallax, far) if config.far_points else None
+    start = _at_median_depth(c2w, P[:, 2], tracks, K, with_parallax, far) if config.far_points else None
     if start is None:
         far[:] = False
     else:
         X[far] = start
-    P, r = reprojection(w2c, X, tracks, K)
+        P, r = reprojection(w2c, X, tracks, K)
     error = np.where(P[:, 2] > 0, np.linalg.norm(r, axis=1), np.inf)
     largest = np.zeros(tracks.n_points)
     np.maximum.at(largest, tracks.point, error)
@@ -303,12 +304,11 @@ def usable_tracks(c2w: np.ndarray, tracks: PointTracks, K: Intrinsics, config: G
 
 
 def _at_median_depth(
-    c2w: np.ndarray, X: np.ndarray, tracks: PointTracks, K: Intrinsics, triangulated: np.ndarray, wanted: np.ndarray
+    c2w: np.ndarray, z: np.ndarray, tracks: PointTracks, K: Intrinsics, triangulated: np.ndarray, wanted: np.ndarray
 ) -> np.ndarray | None:
-    """Points for the ``wanted`` tracks on their first ray, at the median z-depth of the ``triangulated`` points'
-    observations in front of their cameras (one depth for the whole sequence; each frame's own median did no
-    better, docs/track.md); None where fewer than :data:`MIN_POINTS` triangulated points are."""
-    z = reprojection(invert_pose(c2w), X, tracks, K)[0][:, 2]
+    """Points for the ``wanted`` tracks on their first ray, at the median z-depth (``z``, per observation) of the
+    ``triangulated`` points' observations in front of their cameras (one depth for the whole sequence; each frame's
+    own median did no better, docs/track.md); None where fewer than :data:`MIN_POINTS` triangulated points are."""
     in_front = triangulated[tracks.point] & (z > 0)
     if len(np.unique(tracks.point[in_front])) < MIN_POINTS:
         return None
@@ -765,19 +765,6 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
     c2w_after, resected = _pose_between(c2w_after, moved, corners, tracks, X_after, K, config, gate)
     ratio = _depth_ratio(c2w, c2w_after, X, X_after, tracks, usable.far, K, n)
     uncertainty = step_uncertainty(c2w_adjusted, X_after, tracks, K, config, adjusted, moved)
-    log.info(
-        "global bundle adjustment: %d points (%d far; error gate %.1f px), %d observations in %d frames, "
-        "%d iterations, median error %.3f -> %.3f px; %d frames between posed on the points",
-        tracks.n_points,
-        int(usable.far.sum()),
-        gate,
-        len(tracks.point),
-        int(moved.sum()),
-        iterations,
-        before,
-        after,
-        resected,
-    )
     result = GlobalBAResult(
         c2w_after,
         ratio,
@@ -790,6 +777,19 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
         gate,
         resected,
         uncertainty,
+    )
+    log.info(
+        "global bundle adjustment: %d points (%d far; error gate %.1f px), %d observations in %d frames, "
+        "%d iterations, median error %.3f -> %.3f px; %d frames between posed on the points",
+        tracks.n_points,
+        result.n_far_points,
+        gate,
+        len(tracks.point),
+        int(moved.sum()),
+        iterations,
+        before,
+        after,
+        resected,
     )
     if result.n_translation_undetermined:
         log.warning(
