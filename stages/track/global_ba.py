@@ -9,8 +9,9 @@ the Cauchy-robust reprojection error, with the points eliminated by a Schur comp
 system solved as a sparse matrix (SuperLU). Every third frame is adjusted (every frame in fast turns), the first
 two of them held (the gauge: origin, orientation and scale); the frames between, and those with too few
 observations, move by a blend of the corrections of the adjusted frames on either side, and are then posed on
-the adjusted points they see, where they see enough of them. Points come from the frames and the tracker's poses
-alone.
+the adjusted points they see, where they see enough of them. Across a step that too few point tracks span (a fast
+turn the corners did not survive) the tracker's relative pose is held. Points come from the frames and the
+tracker's poses alone.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import torch
 from ..common import progress
 from ..common.camera import backproject, project, projection_jacobian, twist_jacobian
 from ..common.frames import FrameSet
-from ..common.geometry import Intrinsics, blend_poses, invert_pose, orthonormalize, se3_exp, so3_log
+from ..common.geometry import Intrinsics, blend_poses, hat, invert_pose, orthonormalize, se3_exp, se3_log, so3_log
 
 log = logging.getLogger("dpsr")
 
@@ -48,6 +49,10 @@ UNDETERMINED_STEP = 1.0  # a step whose standard deviation exceeds this share of
 RESECT_ITERATIONS = 10  # Levenberg-Marquardt iterations posing a frame between adjusted ones on the points
 PAIR_CHUNK = 16384  # observation pairs whose camera couplings are formed at once
 MIN_POINTS = 20  # triangulated points the adjustment needs: they set the scene's depth for the far points too
+# A weak link's relative pose is held to the tracker's this closely (standard deviations, each costing as much as one
+# observation off by the Cauchy scale): about the tracker's own error on a pair.
+LINK_SIGMA_DEG = 0.1
+LINK_SIGMA_STEP = 0.1  # share of the step's length (at least the median step's)
 
 
 @dataclass
@@ -73,6 +78,9 @@ class GlobalBAConfig:
         iterations: Levenberg-Marquardt iterations at most.
         tolerance: iterations stop once a step lowers the cost by less than this share.
         min_frame_observations: a frame with fewer observations is not adjusted (it follows its neighbours).
+        min_link_points: points that must span the step between two consecutive adjusted frames (seen at or before
+            the one and at or after the other) for the corners to fix it; across a step with fewer (a turn the
+            corner tracks did not survive) the tracker's relative pose is held.
     """
 
     corners: int = 300
@@ -90,6 +98,7 @@ class GlobalBAConfig:
     iterations: int = 150
     tolerance: float = 1e-6
     min_frame_observations: int = 8
+    min_link_points: int = 10
 
 
 @dataclass
@@ -151,6 +160,8 @@ class GlobalBAResult:
         resected: frames between adjusted ones posed on the adjusted points (:func:`_pose_between`).
         step_uncertainty: ``[N]`` per frame, how well the footage determines its translation
             (:func:`step_uncertainty`; above 1 it does not).
+        weak_links: steps between adjusted frames that too few points span, held at the tracker's relative pose
+            (:func:`weak_links`).
     """
 
     c2w: np.ndarray
@@ -164,6 +175,7 @@ class GlobalBAResult:
     error_gate_px: float
     resected: int
     step_uncertainty: np.ndarray
+    weak_links: int = 0
 
     @property
     def n_translation_undetermined(self) -> int:
@@ -376,9 +388,20 @@ class _ReducedSystem:
         self.rows = (6 * row[:, None] + i).ravel()  # entry (i, j) of a block is its value 6 i + j
         self.cols = (6 * col[:, None] + j).ravel()
 
-    def solve(self, Jc, Jp, weights, residuals, damping: float) -> tuple[np.ndarray, np.ndarray]:
-        """The damped Gauss-Newton step: camera twists ``[n_free, 6]`` and point updates ``[n_points, 3]``."""
+    def solve(
+        self,
+        Jc,
+        Jp,
+        weights,
+        residuals,
+        damping: float,
+        prior: tuple[scipy.sparse.csc_matrix, np.ndarray] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The damped Gauss-Newton step: camera twists ``[n_free, 6]`` and point updates ``[n_points, 3]``;
+        ``prior`` adds a cameras-only term's normal equations (its Hessian and gradient)."""
         S, g, (point, W, H_pp_inv, g_p) = self._reduce(Jc, Jp, weights, residuals, damping)
+        if prior is not None:
+            S, g = S + prior[0], g + torch.from_numpy(prior[1])
         d_cam = -torch.from_numpy(np.atleast_1d(scipy.sparse.linalg.spsolve(S, g.numpy())))
         per_observation = torch.zeros(len(point), 6, dtype=torch.float64)
         per_observation[self.free] = d_cam.reshape(-1, 6)[self.cameras[self.free]]
@@ -389,7 +412,7 @@ class _ReducedSystem:
         return d_cam.reshape(-1, 6).numpy(), d_point.numpy()
 
     def matrix(self, Jc, Jp, weights) -> scipy.sparse.csc_matrix:
-        """The undamped reduced camera matrix ``[6 n_free, 6 n_free]``: the inverse of the cameras' covariance."""
+        """The undamped reduced camera matrix ``[6 n_free, 6 n_free]`` of the observations alone."""
         return self._reduce(Jc, Jp, weights, np.zeros((len(Jc), 2)), 0.0)[0]
 
     def _reduce(self, Jc, Jp, weights, residuals, damping: float):
@@ -438,6 +461,102 @@ class _ReducedSystem:
         return S, g, (point, W, H_pp_inv, g_p)
 
 
+def weak_links(tracks: PointTracks, posed: np.ndarray, min_points: int) -> np.ndarray:
+    """Frame pairs ``[m, 2]`` whose relative pose the adjustment holds: each step between consecutive ``posed``
+    frames that fewer than ``min_points`` point tracks span (on a sequential track a step is fixed only by the
+    points seen on both sides of it), and the two steps that reach one frame further across it."""
+    frames = np.nonzero(posed)[0]
+    if len(frames) < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    first = np.full(tracks.n_points, np.iinfo(np.int64).max)
+    last = np.full(tracks.n_points, -1)
+    np.minimum.at(first, tracks.point, tracks.frame)
+    np.maximum.at(last, tracks.point, tracks.frame)
+    a, b = frames[:-1], frames[1:]
+    spanning = ((first[None] <= a[:, None]) & (last[None] >= b[:, None])).sum(1)
+    weak = np.nonzero(spanning < min_points)[0]
+    # The relative pose a -> b alone leaves each side free to scale about its own end of the cut; a -> (the frame
+    # after b) and (the frame before a) -> b fix the two scales.
+    pairs = [(a[k], b[k]) for k in weak]
+    pairs += [(a[k], b[k + 1]) for k in weak if k + 1 < len(b)]
+    pairs += [(a[k - 1], b[k]) for k in weak if k > 0]
+    return np.array(sorted(set(pairs)), dtype=np.int64).reshape(-1, 2)
+
+
+class _LinkPrior:
+    """The tracker's relative pose held across weak links (:func:`weak_links`).
+
+    The residual is the left error ``log(T_ab T_ref^-1)`` of the relative pose ``T_ab = w2c_b c2w_a`` (twist
+    ``(rho, omega)``), in standard deviations (:data:`LINK_SIGMA_DEG`, :data:`LINK_SIGMA_STEP`) scaled to the
+    reprojection errors' units. The few points that span such a link cannot fix its 7 degrees of freedom; without
+    it the frames after a fast turn are free to turn and rescale as a block.
+    """
+
+    def __init__(self, w2c: np.ndarray, links: np.ndarray, slot: np.ndarray, typical_step: float, scale_px: float):
+        self.a, self.b, self.slot = links[:, 0], links[:, 1], slot
+        reference = self._relative(w2c)
+        self.reference_inverse = invert_pose(reference)
+        step = np.maximum(np.linalg.norm(reference[:, :3, 3], axis=1), max(typical_step, 1e-12))
+        self.sigma = (
+            np.concatenate(
+                [
+                    LINK_SIGMA_STEP * np.repeat(step[:, None], 3, 1),
+                    np.full((len(step), 3), np.radians(LINK_SIGMA_DEG)),
+                ],
+                axis=1,
+            )
+            / scale_px
+        )
+
+    def _relative(self, w2c: np.ndarray) -> np.ndarray:
+        return w2c[self.b] @ invert_pose(w2c[self.a])
+
+    def residuals(self, w2c: np.ndarray) -> np.ndarray:
+        return se3_log(self._relative(w2c) @ self.reference_inverse) / self.sigma
+
+    def cost(self, w2c: np.ndarray, scale_px: float) -> float:
+        return float((self.residuals(w2c) ** 2).sum() / scale_px**2)
+
+    def normal_equations(self, w2c: np.ndarray) -> tuple[scipy.sparse.csc_matrix, np.ndarray]:
+        """Gauss-Newton Hessian ``[6 m, 6 m]`` and gradient ``[6 m]`` over the free cameras' left twists of w2c,
+        in the reduced system's units (unweighted J^T J and J^T r)."""
+        m = int(self.slot.max()) + 1
+        e = self.residuals(w2c)
+        T = self._relative(w2c)
+        R, t = T[:, :3, :3], T[:, :3, 3]
+        # Left twists xi_a, xi_b of w2c_a, w2c_b move T_ab by exp(xi_b) exp(-Ad(T_ab) xi_a) T_ab.
+        adjoint = np.zeros((len(T), 6, 6))
+        adjoint[:, :3, :3], adjoint[:, 3:, 3:], adjoint[:, :3, 3:] = R, R, hat(t) @ R
+        J_a = -adjoint / self.sigma[:, :, None]
+        J_b = np.broadcast_to(np.eye(6), adjoint.shape) / self.sigma[:, :, None]
+        rows, cols, values = [], [], []
+        g = np.zeros((m, 6))
+        i, j = (index.ravel() for index in np.meshgrid(np.arange(6), np.arange(6), indexing="ij"))
+        for frame_1, J_1 in ((self.a, J_a), (self.b, J_b)):
+            slot_1 = self.slot[frame_1]
+            free_1 = slot_1 >= 0
+            np.add.at(g, slot_1[free_1], np.einsum("nki,nk->ni", J_1, e)[free_1])
+            for frame_2, J_2 in ((self.a, J_a), (self.b, J_b)):
+                slot_2 = self.slot[frame_2]
+                both = free_1 & (slot_2 >= 0)
+                rows.append((6 * slot_1[both, None] + i).ravel())
+                cols.append((6 * slot_2[both, None] + j).ravel())
+                values.append(np.einsum("nki,nkj->nij", J_1[both], J_2[both]).ravel())
+        H = scipy.sparse.csc_matrix(
+            (np.concatenate(values), (np.concatenate(rows), np.concatenate(cols))), shape=(6 * m, 6 * m)
+        )
+        return H, g.ravel()
+
+
+def _link_prior(w2c: np.ndarray, links: np.ndarray | None, slot: np.ndarray, scale_px: float) -> _LinkPrior | None:
+    """The prior on ``links`` at ``w2c``'s relative poses, its steps measured against the adjusted frames' median."""
+    if links is None or not len(links):
+        return None
+    frames = np.nonzero(slot >= 0)[0]
+    steps = np.linalg.norm((w2c[frames[1:]] @ invert_pose(w2c[frames[:-1]]))[:, :3, 3], axis=1)
+    return _LinkPrior(w2c, links, slot, float(np.median(steps)) if len(steps) else 0.0, scale_px)
+
+
 def _robust_cost(w2c, X, tracks, K, scale, active) -> tuple[float, np.ndarray, np.ndarray]:
     """The Cauchy cost over the active observations, the camera-frame points and the residuals."""
     P, r = reprojection(w2c, X, tracks, K)
@@ -475,24 +594,39 @@ def _refine_points(w2c, X, tracks, K, scale, active, cost, r, P, steps: int = PO
 
 
 def bundle_adjust(
-    c2w: np.ndarray, X: np.ndarray, tracks: PointTracks, K: Intrinsics, config: GlobalBAConfig, adjusted: np.ndarray
+    c2w: np.ndarray,
+    X: np.ndarray,
+    tracks: PointTracks,
+    K: Intrinsics,
+    config: GlobalBAConfig,
+    adjusted: np.ndarray,
+    links: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Levenberg-Marquardt on poses (those where ``adjusted``) and points; returns c2w, points, iterations."""
+    """Levenberg-Marquardt on poses (those where ``adjusted``) and points, the relative poses of ``links``
+    (``[m, 2]`` frame pairs, :func:`weak_links`) held near ``c2w``'s; returns c2w, points, iterations."""
     w2c = invert_pose(c2w)
     slot = np.full(len(c2w), -1)
     slot[adjusted] = np.arange(int(adjusted.sum()))
     system = _ReducedSystem(tracks, slot)
     scale = config.cauchy_px
+    links = _link_prior(w2c, links, slot, scale)
+
+    def link_cost(w2c: np.ndarray) -> float:
+        return links.cost(w2c, scale) if links is not None else 0.0
+
     active = np.ones(len(tracks.point))
     cost, P, r = _robust_cost(w2c, X, tracks, K, scale, active)
+    held = link_cost(w2c)
     damping, done = 1e-3, 0
     frames = np.nonzero(adjusted)[0]
     for done in range(1, config.iterations + 1):
         weights = active / (1.0 + (r**2).sum(1) / scale**2)  # Cauchy IRLS weights
         Jc, Jp = _jacobians(w2c, P, tracks, K)
+        # The Cauchy cost log(1 + r^2 / s^2) has the Gauss-Newton model (w / s^2) r^2; the links' is e^2 / s^2.
+        equations = links.normal_equations(w2c) if links is not None else None
         improved = False
         while damping < 1e4:
-            d_cam, d_point = system.solve(Jc, Jp, weights, r, damping)
+            d_cam, d_point = system.solve(Jc, Jp, weights, r, damping, equations)
             trial = w2c.copy()
             trial[frames] = se3_exp(d_cam) @ w2c[frames]
             X_trial = X + d_point
@@ -504,21 +638,23 @@ def bundle_adjust(
                 weights = weights * active
                 cost, P, r = _robust_cost(w2c, X, tracks, K, scale, active)
                 continue
-            if trial_cost < cost:
+            trial_held = link_cost(trial)
+            if trial_cost + trial_held < cost + held:
                 X_trial, trial_cost, P_trial, r_trial = _refine_points(
                     trial, X_trial, tracks, K, scale, active, trial_cost, r_trial, P_trial
                 )
-                gain = (cost - trial_cost) / max(cost, 1e-12)
-                w2c, X, cost, P, r = trial, X_trial, trial_cost, P_trial, r_trial
+                gain = (cost + held - trial_cost - trial_held) / max(cost + held, 1e-12)
+                w2c, X, cost, held, P, r = trial, X_trial, trial_cost, trial_held, P_trial, r_trial
                 damping = max(damping / 3, MIN_DAMPING)  # /10 oscillates: the next step fails and costs a solve
                 improved = True
                 break
             damping *= 10
         if log.isEnabledFor(logging.DEBUG):
             log.debug(
-                "global bundle adjustment iteration %d: cost %.6g, damping %.0e, %d points left out",
+                "global bundle adjustment iteration %d: cost %.6g (links %.3g), damping %.0e, %d points left out",
                 done,
-                cost,
+                cost + held,
+                held,
                 damping,
                 int(tracks.n_points - len(np.unique(tracks.point[active > 0]))),
             )
@@ -619,6 +755,7 @@ def step_uncertainty(
     config: GlobalBAConfig,
     adjusted: np.ndarray,
     posed: np.ndarray,
+    links: np.ndarray | None = None,
 ) -> np.ndarray:
     """Per frame, the standard deviation of the camera's step between the adjusted frames around it, over the
     step's length, at the adjustment's optimum (``c2w``, ``X``).
@@ -635,6 +772,7 @@ def step_uncertainty(
     Args:
         adjusted: ``[N]`` the frames adjusted as free cameras.
         posed: ``[N]`` those and the gauge frames, held in the adjustment.
+        links: ``[m, 2]`` the weak links whose relative poses the adjustment held (:func:`weak_links`).
     """
     n = len(c2w)
     slot = np.full(n, -1)
@@ -645,6 +783,9 @@ def step_uncertainty(
     weights = np.where(P[:, 2] > 1e-6, 1.0 / (1.0 + squared / config.cauchy_px**2), 0.0)
     Jc, Jp = _jacobians(w2c, P, tracks, K)
     S = _ReducedSystem(tracks, slot).matrix(Jc, Jp, weights)
+    prior = _link_prior(w2c, links, slot, config.cauchy_px)
+    if prior is not None:
+        S = S + prior.normal_equations(w2c)[0]
     sigma = max(float(np.median(np.sqrt(squared[weights > 0]))) / MEDIAN_NORM_PER_SIGMA, MIN_SIGMA_PX)
     lu = scipy.sparse.linalg.splu(S.tocsc())
     m = int(slot.max()) + 1
@@ -759,12 +900,24 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
     before = float(np.median(np.linalg.norm(reprojection(invert_pose(c2w), X, tracks, K)[1], axis=1)))
     moved = adjusted.copy()
     moved[gauge] = True
-    c2w_adjusted, X_after, iterations = bundle_adjust(c2w, X, tracks, K, config, adjusted)
+    links = weak_links(tracks, moved, config.min_link_points)
+    order = np.cumsum(moved)
+    cuts = links[order[links[:, 1]] - order[links[:, 0]] == 1]
+    if len(cuts):
+        log.info(
+            "global bundle adjustment: the tracker's relative pose held across %d step%s that fewer than %d points "
+            "span (%s)",
+            len(cuts),
+            "" if len(cuts) == 1 else "s",
+            config.min_link_points,
+            ", ".join(f"{a}->{b}" for a, b in cuts[:5]) + (", ..." if len(cuts) > 5 else ""),
+        )
+    c2w_adjusted, X_after, iterations = bundle_adjust(c2w, X, tracks, K, config, adjusted, links)
     after = float(np.median(np.linalg.norm(reprojection(invert_pose(c2w_adjusted), X_after, tracks, K)[1], axis=1)))
     c2w_after = _follow(c2w, c2w_adjusted, moved)
     c2w_after, resected = _pose_between(c2w_after, moved, corners, tracks, X_after, K, config, gate)
     ratio = _depth_ratio(c2w, c2w_after, X, X_after, tracks, usable.far, K, n)
-    uncertainty = step_uncertainty(c2w_adjusted, X_after, tracks, K, config, adjusted, moved)
+    uncertainty = step_uncertainty(c2w_adjusted, X_after, tracks, K, config, adjusted, moved, links)
     result = GlobalBAResult(
         c2w_after,
         ratio,
@@ -777,6 +930,7 @@ def refine_track(frames: FrameSet, c2w: np.ndarray, config: GlobalBAConfig) -> G
         gate,
         resected,
         uncertainty,
+        len(cuts),
     )
     log.info(
         "global bundle adjustment: %d points (%d far; error gate %.1f px), %d observations in %d frames, "

@@ -294,6 +294,7 @@ def _write_global_ba(track, refined: GlobalBAResult | None, fba_c2w: np.ndarray,
     track.attrs["global_ba_error_after_px"] = refined.error_after_px
     track.attrs["global_ba_error_gate_px"] = refined.error_gate_px
     track.attrs["global_ba_resected"] = refined.resected
+    track.attrs["global_ba_weak_links"] = refined.weak_links
     ds = track.create_dataset("fba_c2w", data=fba_c2w)
     ds.attrs["meaning"] = "the FBA tracker's camera-to-world poses before the global bundle adjustment (scene units)"
     ds = track.create_dataset("step_uncertainty", data=refined.step_uncertainty.astype(np.float32))

@@ -11,6 +11,7 @@ from stages.track.global_ba import (
     GlobalBAConfig,
     PointTracks,
     _jacobians,
+    _LinkPrior,
     _pose_between,
     _ReducedSystem,
     bundle_adjust,
@@ -19,6 +20,7 @@ from stages.track.global_ba import (
     track_corners,
     triangulate,
     usable_tracks,
+    weak_links,
 )
 
 K = Intrinsics(80.0, 80.0, 48.0, 36.0)
@@ -134,6 +136,77 @@ def test_bundle_adjustment_undoes_a_scale_walk():
     assert error_after < 0.02, (error_before, error_after, iterations)
     np.testing.assert_allclose(refined[:2], c2w[:2], atol=1e-12)
     assert np.median(np.linalg.norm(reprojection(invert_pose(refined), X1, tracks, K)[1], axis=1)) < 0.1
+
+
+def test_link_prior_normal_equations_match_finite_differences():
+    rng = np.random.default_rng(0)
+    w2c = se3_exp(rng.normal(0, 0.5, (5, 6)))
+    reference = se3_exp(rng.normal(0, 1e-3, (5, 6))) @ w2c
+    slot = np.array([-1, 0, 1, -1, 2])  # frames 0 and 3 held
+    prior = _LinkPrior(reference, np.array([[0, 1], [1, 2], [2, 4], [3, 4]]), slot, 0.3, 1.0)
+    H, g = prior.normal_equations(w2c)
+    e = prior.residuals(w2c).ravel()
+    J = np.zeros((len(e), 18))
+    eps = 1e-7
+    for frame in (1, 2, 4):
+        for i in range(6):
+            twist = np.zeros(6)
+            twist[i] = eps
+            moved = w2c.copy()
+            moved[frame] = se3_exp(twist) @ w2c[frame]
+            J[:, 6 * slot[frame] + i] = (prior.residuals(moved).ravel() - e) / eps
+    np.testing.assert_allclose(H.toarray(), J.T @ J, rtol=1e-3, atol=1e-3 * np.abs(J.T @ J).max())
+    np.testing.assert_allclose(g, J.T @ e, rtol=1e-3, atol=1e-3 * np.abs(J.T @ e).max())
+
+
+def _cut_scene():
+    """A 14-frame walk whose points are seen either up to frame 6 or from frame 7 on, but for the few that span
+    the step 6 -> 7 (a fast turn the corner tracks did not survive); those are 2 px off after it."""
+    c2w, X, tracks = _scene(14, 300, seed=0, noise_px=0.3)
+    spanning = np.isin(tracks.point, [0, 1, 2])
+    keep = spanning | ((tracks.point % 2 == 0) & (tracks.frame <= 6)) | ((tracks.point % 2 == 1) & (tracks.frame >= 7))
+    keep &= (np.bincount(tracks.point[keep], minlength=tracks.n_points) >= 2)[tracks.point]
+    X = X[np.unique(tracks.point[keep])]
+    tracks = tracks.subset(keep)
+    before = np.isin(tracks.point, np.unique(tracks.point[tracks.frame <= 6]))
+    tracks.uv[before & (tracks.frame >= 7)] += 2.0
+    return c2w, X, tracks
+
+
+def test_weak_links_are_the_steps_few_points_span_and_the_steps_across_them():
+    _, _, tracks = _cut_scene()
+    posed = np.ones(14, bool)
+    np.testing.assert_array_equal(weak_links(tracks, posed, 10), [[5, 7], [6, 7], [6, 8]])
+    posed[7] = False  # the links run between posed frames
+    np.testing.assert_array_equal(weak_links(tracks, posed, 10), [[5, 8], [6, 8], [6, 9]])
+    assert len(weak_links(tracks, np.ones(14, bool), 1)) == 0
+
+
+def test_bundle_adjustment_holds_a_weak_link_at_the_trackers_relative_pose():
+    c2w, _, tracks = _cut_scene()
+    rng = np.random.default_rng(5)
+    start = c2w.copy()  # the tracker's poses: 0.3 degrees and 5 mm off
+    for k in range(2, len(c2w)):
+        start[k, :3, :3] = so3_exp(rng.normal(0, np.radians(0.3), 3)) @ c2w[k, :3, :3]
+        start[k, :3, 3] += rng.normal(0, 0.005, 3)
+    X0, _ = triangulate(start, tracks, K)
+    adjusted = np.ones(len(c2w), bool)
+    adjusted[:2] = False
+    config = GlobalBAConfig(iterations=50, tolerance=1e-9)
+
+    def cut_error_deg(poses):
+        relative = invert_pose(poses[6]) @ poses[7]
+        truth = invert_pose(c2w[6]) @ c2w[7]
+        return np.degrees(np.linalg.norm(so3_log(relative[:3, :3].T @ truth[:3, :3])))
+
+    links = weak_links(tracks, np.ones(len(c2w), bool), config.min_link_points)
+    held = bundle_adjust(start, X0, tracks, K, config, adjusted, links)[0]
+    free = bundle_adjust(start, X0, tracks, K, config, adjusted)[0]
+    assert cut_error_deg(held) < cut_error_deg(start) + 0.1
+    assert np.linalg.norm(held[:, :3, 3] - c2w[:, :3, 3], axis=1).max() < 0.1
+    # Without the links the two points across the cut turn the frames after it as a block.
+    assert cut_error_deg(free) > 2.0
+    assert np.linalg.norm(free[:, :3, 3] - c2w[:, :3, 3], axis=1).max() > 0.3
 
 
 def test_tracks_without_parallax_start_as_far_points_at_the_median_depth():
