@@ -65,6 +65,7 @@ def test_track_runs_end_to_end(tiny_scene, depth_of_tiny, tmp_path, features, wi
             assert f["track"].attrs["global_ba_error_after_px"] <= f["track"].attrs["global_ba_error_before_px"]
             assert 0 <= f["track"].attrs["global_ba_resected"] < 12
             assert 0 <= f["track"].attrs["global_ba_far_points"] <= f["track"].attrs["global_ba_points"]
+            assert 0 <= f["track"].attrs["global_ba_weak_links"] < 12
             uncertainty = f["track/step_uncertainty"][()]
             assert uncertainty.shape == (12,) and np.isfinite(uncertainty).all() and (uncertainty >= 0).all()
             assert f["track"].attrs["n_translation_undetermined"] == int((uncertainty > 1).sum())
