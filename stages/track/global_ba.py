@@ -473,7 +473,12 @@ def weak_links(tracks: PointTracks, posed: np.ndarray, min_points: int) -> np.nd
     np.minimum.at(first, tracks.point, tracks.frame)
     np.maximum.at(last, tracks.point, tracks.frame)
     a, b = frames[:-1], frames[1:]
-    spanning = ((first[None] <= a[:, None]) & (last[None] >= b[:, None])).sum(1)
+    spanning = np.concatenate(  # in chunks: links x points booleans grow with the square of a long walk
+        [
+            ((first[None] <= a[lo : lo + 256, None]) & (last[None] >= b[lo : lo + 256, None])).sum(1)
+            for lo in range(0, len(a), 256)
+        ]
+    )
     weak = np.nonzero(spanning < min_points)[0]
     # The relative pose a -> b alone leaves each side free to scale about its own end of the cut; a -> (the frame
     # after b) and (the frame before a) -> b fix the two scales.
