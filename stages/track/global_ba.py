@@ -614,10 +614,10 @@ def bundle_adjust(
     slot[adjusted] = np.arange(int(adjusted.sum()))
     system = _ReducedSystem(tracks, slot)
     scale = config.cauchy_px
-    links = _link_prior(w2c, links, slot, scale)
+    prior = _link_prior(w2c, links, slot, scale)
 
     def link_cost(w2c: np.ndarray) -> float:
-        return links.cost(w2c, scale) if links is not None else 0.0
+        return prior.cost(w2c, scale) if prior is not None else 0.0
 
     active = np.ones(len(tracks.point))
     cost, P, r = _robust_cost(w2c, X, tracks, K, scale, active)
@@ -628,7 +628,7 @@ def bundle_adjust(
         weights = active / (1.0 + (r**2).sum(1) / scale**2)  # Cauchy IRLS weights
         Jc, Jp = _jacobians(w2c, P, tracks, K)
         # The Cauchy cost log(1 + r^2 / s^2) has the Gauss-Newton model (w / s^2) r^2; the links' is e^2 / s^2.
-        equations = links.normal_equations(w2c) if links is not None else None
+        equations = prior.normal_equations(w2c) if prior is not None else None
         improved = False
         while damping < 1e4:
             d_cam, d_point = system.solve(Jc, Jp, weights, r, damping, equations)
