@@ -385,10 +385,9 @@ class FieldTrainer:
                 batch["prior"][settled].cpu().numpy(),
                 rendered_inv[settled].detach().cpu().numpy(),
             )
-        if spec.tv_weight > 0:
-            loss = loss + spec.tv_weight * self.field.tv_loss()
-        if spec.l1_weight > 0:
-            loss = loss + spec.l1_weight * self.field.l1_loss()
+        if spec.tv_weight > 0 or spec.l1_weight > 0:
+            tv, l1 = self.field.density_regularisers()
+            loss = loss + spec.tv_weight * tv + spec.l1_weight * l1
         if extra_loss is not None:
             loss = loss + extra_loss(batch, out, losses)
         self.optimizer.zero_grad(set_to_none=True)

@@ -1,6 +1,6 @@
 """The fused CPU kernels against their references: the VM lookup (two ``grid_sample`` calls and a product), the
 density and compositing along rays, and the shader's input (``field._EncodedInputs``, and the appearance lookup and
-basis before it)."""
+basis before it), and the density factors' regularisers (``VMField.tv_loss``, ``VMField.l1_loss``)."""
 
 from __future__ import annotations
 
@@ -236,11 +236,35 @@ def test_the_shader_input_in_one_pass_matches_the_separate_steps(bf16):
     assert one_pass.std() > 0.05  # the colours really vary
 
 
+@pytest.mark.parametrize(("rank", "n", "channels_last"), [(8, 17, True), (3, 2, True), (5, 9, False)])
+def test_fused_density_regularisers_match_the_field_s_tv_and_l1(rank, n, channels_last):
+    field = VMField(FieldConfig(density_rank=rank, app_rank=2, hidden=8), n, np.zeros(3), 1.0, torch.Generator())
+    planes, lines = _factors(rank, n, seed=n, channels_last=channels_last)
+    with torch.no_grad():
+        planes[0, 0, 0, 0] = 0.0  # |x| at 0: gradient 0, as torch's
+    field.density_planes, field.density_lines = torch.nn.Parameter(planes), torch.nn.Parameter(lines)
+    params = (field.density_planes, field.density_lines)
+    tv_weight, l1_weight = 0.05, 3e-3  # distinct, so a swapped gradient would show
+    want = (field.tv_loss(), field.l1_loss())
+    grads_want = torch.autograd.grad(tv_weight * want[0] + l1_weight * want[1], params)
+    got = vm_kernel.fused_density_regularisers(*params)
+    grads_got = torch.autograd.grad(tv_weight * got[0] + l1_weight * got[1], params)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-5)
+    for a, b in zip(grads_got, grads_want):
+        assert a.shape == b.shape
+        torch.testing.assert_close(a, b, atol=1e-7, rtol=1e-5)
+    l1_only = vm_kernel.fused_density_regularisers(*params)[1]
+    assert torch.autograd.grad(l1_only, params[0])[0][0, 0, 0, 0] == 0
+    assert all(g.abs().max() > 0 for g in grads_want)
+
+
 def test_torch_kernel_is_the_reference_path(monkeypatch):
     def fail(*args):
         raise AssertionError("the fused kernel ran")
 
-    for name in ("fused_vm_features", "fused_encoding", "fused_shader_input", "fused_ray_density", "fused_composite"):
+    fused = ("fused_vm_features", "fused_encoding", "fused_shader_input", "fused_ray_density", "fused_composite")
+    for name in (*fused, "fused_density_regularisers"):
         monkeypatch.setattr(vm_kernel, name, fail)
     vm_kernel.use("torch")
     field = VMField(FieldConfig(density_rank=2, app_rank=2, hidden=8), 5, np.zeros(3), 1.0)
@@ -251,6 +275,7 @@ def test_torch_kernel_is_the_reference_path(monkeypatch):
             field.density(coords)
             _, sigma = field.ray_samples(torch.zeros(2, 3), torch.ones(2, 3), torch.rand(2, 4))
             composite(sigma, None, torch.rand(2, 4), torch.ones(2))
+    field.density_regularisers()
 
 
 def test_a_kernel_that_does_not_build_falls_back_or_refuses_in_one_line(monkeypatch, tmp_path, caplog):

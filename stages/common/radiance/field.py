@@ -389,6 +389,13 @@ class VMField(nn.Module):
         """Mean absolute value of the density factors (sparsity)."""
         return self.density_planes.abs().mean() + self.density_lines.abs().mean()
 
+    def density_regularisers(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`tv_loss` and :meth:`l1_loss`; on the CPU one pass of the fused kernel each way (this path is
+        its reference)."""
+        if vm_kernel.fused_applies(self.density_planes, self.density_lines):
+            return vm_kernel.fused_density_regularisers(self.density_planes, self.density_lines)
+        return self.tv_loss(), self.l1_loss()
+
     # ---------------------------------------------------------------------------------------------- I/O
     def write(self, group: h5py.Group) -> None:
         """Store the field in ``group``: factors, basis, shader weights, occupancy; shape and frame as attrs."""

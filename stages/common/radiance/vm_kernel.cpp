@@ -20,6 +20,8 @@
 // layout) straight in the shader's precision, float32 or bfloat16. One polynomial sin / cos per value, then the
 // double-angle recurrence for the higher frequencies; the backward recomputes them from the inputs. Without
 // gradients, the appearance features, the basis matrix and the encoding are one pass (shader_input).
+//
+// The density factors' total-variation and L1 regularisers, and their gradients, are one pass each.
 #include <torch/extension.h>
 
 #include <ATen/Parallel.h>
@@ -648,6 +650,111 @@ std::vector<torch::Tensor> encode_backward(const torch::Tensor& grad, const torc
   return {grad_a, grad_b};
 }
 
+// The density factors' regularisers (field.tv_loss and field.l1_loss), values and gradients, each in one pass over
+// the factors: the autograd path builds a dozen full-size temporaries for them every step. Sums are accumulated in
+// double per row of a plane; the gradient of |x| at 0 is 0, as torch's.
+struct RegulariserSums {
+  double rows = 0, columns = 0, line = 0, plane_abs = 0, line_abs = 0;
+  RegulariserSums operator+(const RegulariserSums& o) const {
+    return {rows + o.rows, columns + o.columns, line + o.line, plane_abs + o.plane_abs, line_abs + o.line_abs};
+  }
+};
+
+// The divisors of field.py's means: squared differences between rows, between columns and along the lines;
+// plane and line values.
+struct RegulariserCounts {
+  double rows, columns, line, plane, line_values;
+};
+
+RegulariserCounts regulariser_counts(int64_t H, int64_t W, int64_t R, int64_t L) {
+  TORCH_CHECK(H > 1 && W > 1 && L > 1, "the regularisers need factors of at least two cells a side");
+  return {3.0 * R * (H - 1) * W, 3.0 * R * H * (W - 1), 3.0 * R * (L - 1), 3.0 * R * H * W, 3.0 * R * L};
+}
+
+torch::Tensor regularisers(const torch::Tensor& planes, const torch::Tensor& lines) {
+  check_factors(planes, lines);
+  const int64_t H = planes.size(1), W = planes.size(2), R = planes.size(3), L = lines.size(1);
+  const RegulariserCounts n = regulariser_counts(H, W, R, L);
+  const float* P = planes.data_ptr<float>();
+  const float* Ln = lines.data_ptr<float>();
+  const RegulariserSums sums = at::parallel_reduce(
+      0, 3 * H, 8, RegulariserSums{},
+      [&](int64_t begin, int64_t end, RegulariserSums acc) {
+        for (int64_t row = begin; row < end; ++row) {
+          const int64_t y = row % H;
+          const float* p = P + row * W * R;
+          double rows = 0, columns = 0, plane_abs = 0;
+          for (int64_t i = 0; i < W * R; ++i) {
+            plane_abs += std::abs(p[i]);
+            if (i + R < W * R) columns += double(p[i + R] - p[i]) * double(p[i + R] - p[i]);
+            if (y + 1 < H) rows += double(p[i + W * R] - p[i]) * double(p[i + W * R] - p[i]);
+          }
+          acc.rows += rows;
+          acc.columns += columns;
+          acc.plane_abs += plane_abs;
+        }
+        return acc;
+      },
+      [](const RegulariserSums& a, const RegulariserSums& b) { return a + b; });
+  double line = 0, line_abs = 0;
+  for (int64_t m = 0; m < 3; ++m) {
+    for (int64_t i = 0; i < L * R; ++i) {
+      const float v = Ln[m * L * R + i];
+      line_abs += std::abs(v);
+      if (i + R < L * R) line += double(Ln[m * L * R + i + R] - v) * double(Ln[m * L * R + i + R] - v);
+    }
+  }
+  auto out = torch::empty({2}, planes.options());
+  out[0] = sums.rows / n.rows + sums.columns / n.columns + line / n.line;
+  out[1] = sums.plane_abs / n.plane + line_abs / n.line_values;
+  return out;
+}
+
+inline float sign_of(float v) { return v > 0.f ? 1.f : (v < 0.f ? -1.f : 0.f); }
+
+std::vector<torch::Tensor> regularisers_backward(const torch::Tensor& planes, const torch::Tensor& lines,
+                                                 double grad_tv, double grad_l1) {
+  check_factors(planes, lines);
+  const int64_t H = planes.size(1), W = planes.size(2), R = planes.size(3), L = lines.size(1);
+  const RegulariserCounts n = regulariser_counts(H, W, R, L);
+  auto grad_planes = torch::empty_like(planes);
+  auto grad_lines = torch::empty_like(lines);
+  const float* P = planes.data_ptr<float>();
+  const float* Ln = lines.data_ptr<float>();
+  float* GP = grad_planes.data_ptr<float>();
+  float* GL = grad_lines.data_ptr<float>();
+  const float c_rows = float(2 * grad_tv / n.rows), c_columns = float(2 * grad_tv / n.columns);
+  const float c_line = float(2 * grad_tv / n.line);
+  const float c_plane_abs = float(grad_l1 / n.plane), c_line_abs = float(grad_l1 / n.line_values);
+  at::parallel_for(0, 3 * H, 8, [&](int64_t begin, int64_t end) {
+    for (int64_t row = begin; row < end; ++row) {
+      const int64_t y = row % H;
+      const float* p = P + row * W * R;
+      float* g = GP + row * W * R;
+      for (int64_t i = 0; i < W * R; ++i) {
+        const float v = p[i];
+        float d = 0.f;
+        if (y > 0) d += c_rows * (v - p[i - W * R]);
+        if (y + 1 < H) d -= c_rows * (p[i + W * R] - v);
+        if (i >= R) d += c_columns * (v - p[i - R]);
+        if (i + R < W * R) d -= c_columns * (p[i + R] - v);
+        g[i] = d + c_plane_abs * sign_of(v);
+      }
+    }
+  });
+  for (int64_t m = 0; m < 3; ++m) {
+    const float* l = Ln + m * L * R;
+    float* g = GL + m * L * R;
+    for (int64_t i = 0; i < L * R; ++i) {
+      float d = 0.f;
+      if (i >= R) d += c_line * (l[i] - l[i - R]);
+      if (i + R < L * R) d -= c_line * (l[i + R] - l[i]);
+      g[i] = d + c_line_abs * sign_of(l[i]);
+    }
+  }
+  return {grad_planes, grad_lines};
+}
+
 }  // namespace
 
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, module) {
@@ -658,4 +765,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, module) {
   module.def("encode", &encode, "The shader input [a, sin, cos, b, sin, cos] at 2^k, k < a_pe / b_pe, zero-padded");
   module.def("shader_input", &shader_input, "The shader's input at points: VM features, basis, encoding (no gradients)");
   module.def("encode_backward", &encode_backward, "Gradients of the encoding with respect to a and b");
+  module.def("regularisers", &regularisers, "[tv, l1] of the density factors (field.tv_loss, field.l1_loss)");
+  module.def("regularisers_backward", &regularisers_backward, "Gradients of grad_tv * tv + grad_l1 * l1");
 }

@@ -1,7 +1,8 @@
 """The field's fused CPU kernels: the VM factor lookup at points (reference: ``grid_sample``), the density along rays
 and their compositing without gradients (references: the torch paths of ``VMField.ray_samples`` and
-``volume.composite``) and the shader's input encoding (reference: ``field._EncodedInputs``), which, without
-gradients, also takes in the appearance lookup and the basis matrix.
+``volume.composite``), the shader's input encoding (reference: ``field._EncodedInputs``), which, without
+gradients, also takes in the appearance lookup and the basis matrix, and the density factors' regularisers
+(references: ``VMField.tv_loss`` and ``VMField.l1_loss``).
 
 The fused kernels (``vm_kernel.cpp``) are one torch C++ extension compiled on first use (``make install`` builds
 it ahead) for this CPU (``-march=native``) into torch's extension cache, keyed by its source, where it lies and the
@@ -212,3 +213,26 @@ def fused_encoding(
     if load() is None:
         raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
     return _FusedEncoding.apply(a, b, a_pe, b_pe, bfloat16, a.shape[0] if rows is None else rows)
+
+
+class _FusedDensityRegularisers(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, planes: torch.Tensor, lines: torch.Tensor):
+        planes_hwr, lines_lr = _kernel_layout(planes, lines)
+        ctx.save_for_backward(planes_hwr, lines_lr)
+        tv, l1 = _module.regularisers(planes_hwr, lines_lr).unbind()
+        return tv, l1
+
+    @staticmethod
+    def backward(ctx, grad_tv: torch.Tensor, grad_l1: torch.Tensor):
+        planes_hwr, lines_lr = ctx.saved_tensors
+        grad_planes, grad_lines = _module.regularisers_backward(planes_hwr, lines_lr, float(grad_tv), float(grad_l1))
+        return grad_planes.permute(0, 3, 1, 2), grad_lines.transpose(1, 2)[..., None]
+
+
+def fused_density_regularisers(planes: torch.Tensor, lines: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``VMField.tv_loss`` and ``VMField.l1_loss`` of factors ``[3, R, n, n]`` and ``[3, R, n, 1]``, each with its
+    gradient in one pass, by the fused kernel (which must load)."""
+    if load() is None:
+        raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
+    return _FusedDensityRegularisers.apply(planes, lines)
