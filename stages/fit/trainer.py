@@ -235,6 +235,15 @@ class StepLog:
             getattr(self, name).append(losses.get(name, float("nan")))
 
 
+def adam(groups: list[dict]) -> torch.optim.Adam:
+    """Adam (betas 0.9, 0.999) over parameter ``groups``, fused into one kernel per step where torch has it for
+    their device: on the CPU it is several times faster than the per-tensor loop for the field's factors, equal to
+    it up to float rounding."""
+    tensors = [p for group in groups for p in group["params"]]
+    fused = all(p.device.type in ("cpu", "cuda") and p.dtype.is_floating_point for p in tensors)
+    return torch.optim.Adam(groups, betas=(0.9, 0.999), fused=fused)
+
+
 class FieldTrainer:
     """Trains one field on frames of a :class:`FrameStore`.
 
@@ -283,7 +292,7 @@ class FieldTrainer:
 
     def _make_optimizer(self) -> None:
         scale = self.spec.lr_decay ** (self.step_count / max(self.spec.iters, 1))
-        self.optimizer = torch.optim.Adam(
+        self.optimizer = adam(
             [
                 {
                     "params": self.field.factor_parameters(),
@@ -295,8 +304,7 @@ class FieldTrainer:
                     "lr": self.spec.lr_network * scale,
                     "base": self.spec.lr_network,
                 },
-            ],
-            betas=(0.9, 0.999),
+            ]
         )
 
     def sample_batch(self, frames: list[int], recent: list[int]) -> dict[str, torch.Tensor]:
