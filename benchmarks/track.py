@@ -35,11 +35,9 @@ from stages.evaluate.run import EvaluateConfig
 from stages.evaluate.run import run as evaluate
 from stages.synth.run import SynthConfig
 from stages.synth.run import run as synth
-from stages.track.global_ba import GlobalBAConfig
+from stages.track.config import FBAConfig, GlobalBAConfig, WindowConfig
 from stages.track.run import TrackConfig
 from stages.track.run import run as track
-from stages.track.tracker import FBAConfig
-from stages.track.window import WindowConfig
 
 DEFAULT_TUM = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "tum_fr2_desk"
 

@@ -22,28 +22,8 @@ import torch.nn.functional as F
 
 from ..common.camera import pose_jacobian, project
 from ..common.lie_torch import se3_exp
+from .config import LMConfig
 from .features import Level
-
-
-@dataclass
-class LMConfig:
-    """Solver options.
-
-    Attributes:
-        iterations: LM iterations per level, coarse to fine.
-        cauchy: scale of the Cauchy robust cost, in feature-residual units (features are unit vectors).
-        lambda_init: initial damping.
-        lambda_reject: a rejected step raises the damping to at least this. The damping is relative to
-            ``diag H``, so a step retried at a smaller one is almost the step just rejected.
-        tolerance: stop when the update's norm falls below this (twist units: 1e-4 rad is about 0.01 px at
-            160 px wide).
-    """
-
-    iterations: tuple[int, ...] = (12, 12, 12)
-    cauchy: float = 0.3
-    lambda_init: float = 1e-3
-    lambda_reject: float = 0.1
-    tolerance: float = 1e-4
 
 
 @dataclass

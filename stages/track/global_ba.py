@@ -29,6 +29,7 @@ from ..common import progress
 from ..common.camera import backproject, project, projection_jacobian, twist_jacobian
 from ..common.frames import FrameSet
 from ..common.geometry import Intrinsics, blend_poses, hat, invert_pose, orthonormalize, se3_exp, se3_log, so3_log
+from .config import GlobalBAConfig
 
 log = logging.getLogger("dpsr")
 
@@ -53,52 +54,6 @@ MIN_POINTS = 20  # triangulated points the adjustment needs: they set the scene'
 # observation off by the Cauchy scale): about the tracker's own error on a pair.
 LINK_SIGMA_DEG = 0.1
 LINK_SIGMA_STEP = 0.1  # share of the step's length (at least the median step's)
-
-
-@dataclass
-class GlobalBAConfig:
-    """Options of the global bundle adjustment.
-
-    Attributes:
-        corners: corners tracked at a time; new ones are detected where tracks were lost (0: no global pass).
-        stride: every this many frames one is adjusted (the cost grows with the square of the frames adjusted).
-        stride_turn_deg: a frame is adjusted sooner once the camera turned this much since the last one, degrees.
-        fb_threshold_px: a corner whose forward-backward Lucas-Kanade round trip misses by more ends its track, pixels.
-        min_track: frames a track needs to be triangulated.
-        max_observations: observations kept per track, evenly spaced along it (cost grows with their square).
-        min_parallax_deg: largest angle between a track's rays and their mean a point needs to be triangulated,
-            degrees. A track with less is a far point: it starts at the triangulated points' median depth along its
-            first ray, and holds the rotations (and the translations as far as its parallax allows).
-        far_points: adjust the tracks below ``min_parallax_deg`` as far points; off, they are dropped.
-        max_error_px: reprojection error at the tracker's poses above which a whole track is dropped, pixels, at
-            least; the gate widens to ``error_gate_ratio`` times the median track's largest error where the
-            tracker's poses are that much less exact (hand-held real footage), up to ``max_error_gate_px``.
-        error_gate_ratio, max_error_gate_px: see ``max_error_px``.
-        cauchy_px: scale of the Cauchy loss on reprojection errors, pixels.
-        iterations: Levenberg-Marquardt iterations at most.
-        tolerance: iterations stop once a step lowers the cost by less than this share.
-        min_frame_observations: a frame with fewer observations is not adjusted (it follows its neighbours).
-        min_link_points: points that must span the step between two consecutive adjusted frames (seen at or before
-            the one and at or after the other) for the corners to fix it; across a step with fewer (a turn the
-            corner tracks did not survive) the tracker's relative pose is held.
-    """
-
-    corners: int = 300
-    stride: int = 3
-    stride_turn_deg: float = 3.0
-    fb_threshold_px: float = 0.5
-    min_track: int = 3
-    max_observations: int = 20
-    min_parallax_deg: float = 1.0
-    far_points: bool = True
-    max_error_px: float = 3.0
-    error_gate_ratio: float = 3.0
-    max_error_gate_px: float = 6.0
-    cauchy_px: float = 1.0
-    iterations: int = 150
-    tolerance: float = 1e-6
-    min_frame_observations: int = 8
-    min_link_points: int = 10
 
 
 @dataclass

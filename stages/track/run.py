@@ -12,6 +12,7 @@ import time
 from contextlib import nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import h5py
 import numpy as np
@@ -32,8 +33,10 @@ from ..common.device import seed_everything, trim_memory
 from ..common.errors import DpsrInputError
 from ..common.frames import GUESSED, FrameOptions, FrameSet
 from ..common.geometry import invert_pose, motion
-from .global_ba import GlobalBAConfig, GlobalBAResult, refine_track
-from .tracker import FBAConfig
+from .config import FBAConfig, GlobalBAConfig
+
+if TYPE_CHECKING:
+    from .global_ba import GlobalBAResult
 
 log = logging.getLogger("dpsr")
 
@@ -158,6 +161,7 @@ def _run_colmap(config: TrackConfig, frames: FrameSet, out: Path) -> None:
 
 def _run_fba(config: TrackConfig, frames: FrameSet, depth: Path, out: Path) -> None:
     from .features import DEFAULT_WEIGHTS, ImagePyramid, load_unet
+    from .global_ba import refine_track
     from .tracker import Tracker
 
     # The prior is read a frame at a time as the tracker needs it, so the file stays open while it runs.

@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -44,9 +44,10 @@ from ..common.geometry import (
     transform_points,
 )
 from ..common.matching import OrbMatcher, best_rotation, homography_inliers
-from .fba import AlignResult, LMConfig, Prepared, align, prepare, sample, select_points, shared_costs
+from .config import FBAConfig, LMConfig
+from .fba import AlignResult, Prepared, align, prepare, sample, select_points, shared_costs
 from .features import Level
-from .window import WindowConfig, WindowFrame, bundle_adjust
+from .window import WindowFrame, bundle_adjust
 
 log = logging.getLogger("dpsr")
 
@@ -61,43 +62,6 @@ FAST_TURN_DEG = 3.0
 FEATURE_AGREEMENT_DEG = 1.0
 RELOCALISE_KEYFRAMES = 3  # keyframes a lost frame is tried against, newest first
 FramePrior = np.ndarray | FrameReader  # [N, H, W], indexed by frame
-
-
-@dataclass
-class FBAConfig:
-    """Options of the FBA tracker (see the module docstring).
-
-    Attributes:
-        points: alignment points per frame.
-        lm: the solver's options.
-        min_confidence: prior confidence a point needs.
-        fit_shift: fit an inverse-depth shift as well as a scale (set for affine-invariant network priors).
-        scale_confidence: prior confidence in b that a point needs to enter the scale fit (``min_confidence``
-            where fewer than 20 points have it).
-        shape_gate: a frame whose prior's log-log slope against the predicted inverse depths is below this
-            carries the previous frame's points on instead of its prior's (0: off).
-        min_inliers: inlier share below which a pair is flagged.
-        jump_factor: a motion beyond this many times the recent median is flagged.
-        jump_rotation_deg: margin added to the rotation jump test, degrees.
-        map_keyframes: keyframes whose points join a's in the local-map refinement (0: a's points only).
-        keyframe_overlap, keyframe_baseline, keyframe_rotation_deg: the keyframe rule.
-        window: the windowed bundle adjustment run at each new keyframe (it also calibrates the prior's exponent).
-    """
-
-    points: int = 400
-    lm: LMConfig = field(default_factory=LMConfig)
-    min_confidence: float = 0.3
-    fit_shift: bool = False
-    scale_confidence: float = 0.6
-    shape_gate: float = 0.6
-    min_inliers: float = 0.3
-    jump_factor: float = 3.0
-    jump_rotation_deg: float = 3.0
-    map_keyframes: int = 1
-    keyframe_overlap: float = 0.6
-    keyframe_baseline: float = 0.15
-    keyframe_rotation_deg: float = 10.0
-    window: WindowConfig = field(default_factory=WindowConfig)
 
 
 @dataclass

@@ -27,7 +27,8 @@ from ..common.errors import DpsrInputError
 from ..common.frames import FrameOptions, FrameSet
 from ..common.geometry import invert_pose, pixel_centres
 from ..common.lie_torch import se3_exp
-from .fba import LMConfig, align, prepare, sample, select_points
+from .config import LMConfig
+from .fba import align, prepare, sample, select_points
 from .features import UNetFeatures
 
 log = logging.getLogger("dpsr")

@@ -36,38 +36,8 @@ import torch
 from ..common.camera import pose_jacobian, project, projection_jacobian, twist_jacobian
 from ..common.geometry import invert_pose, motion, orthonormalize
 from ..common.lie_torch import se3_exp
+from .config import WindowConfig
 from .fba import Prepared, feature_gradients, in_view, normal_equations, sample
-
-
-@dataclass
-class WindowConfig:
-    """Options of the windowed bundle adjustment.
-
-    Attributes:
-        keyframes: keyframes in the window (0 turns the adjustment off; see README, dpsr track).
-        fixed: oldest keyframes of the window whose poses are held fixed (they hold the gauge: pose and scale).
-        iterations: LM iterations per feature level.
-        levels: feature levels used, counted from the finest (2: the two finest).
-        cauchy: scale of the Cauchy robust cost, in feature-residual units.
-        scale_prior: weight of the pull of each keyframe's log-scale offset towards its start.
-        exponent_prior: weight of the pull of the window's shape exponent towards 1.
-        tolerance: a level stops when a step lowers the cost by less than this share.
-        max_correction_deg, max_correction_depth: an adjustment that moves a keyframe by more than this rotation
-            (degrees) or this translation (x the keyframe's median depth) is rejected: that is farther than
-            tracking can be off between two keyframes, and a fast turn's window, with short baselines, can slide
-            into a wrong minimum of lower cost.
-    """
-
-    keyframes: int = 5
-    fixed: int = 2
-    iterations: int = 8
-    levels: int = 2
-    cauchy: float = 0.3
-    scale_prior: float = 1e-6
-    exponent_prior: float = 1e-3
-    tolerance: float = 1e-3
-    max_correction_deg: float = 2.0
-    max_correction_depth: float = 0.05
 
 
 @dataclass

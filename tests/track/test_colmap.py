@@ -1,6 +1,8 @@
 """The COLMAP baseline end to end on a synthetic walk, and dpsr evaluate around it."""
 
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -185,3 +187,19 @@ def test_against_colmap_runs_the_track_stage_when_no_artifact_is_found(walk, tmp
     assert read_header(out / "colmap.h5").stage == "track"
     methods = json.loads((out / "metrics.json").read_text())["methods"]
     assert methods[0]["results"]["ate"] < 1e-6 and methods[1]["results"]["registered_share"] >= 0.9
+
+
+def test_the_colmap_baseline_runs_without_importing_torch(walk, tmp_path):
+    # The CLI's parsing, the artifact I/O and the COLMAP path need no torch: its import costs seconds a command.
+    scene, _ = walk
+    out = tmp_path / "colmap.h5"
+    script = (
+        "import sys\n"
+        "from dpsr_cli.main import app\n"
+        f"try:\n    app(['-q', 'track', {str(scene)!r}, '--method', 'colmap', '-o', {str(out)!r}])\n"
+        "except SystemExit as e:\n    assert e.code in (0, None), e.code\n"
+        "assert 'torch' not in sys.modules, 'torch was imported'\n"
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert out.is_file()

@@ -18,9 +18,9 @@ from stages.depth.run import DepthConfig
 from stages.depth.run import run as depth_run
 from stages.synth.run import SynthConfig
 from stages.synth.run import run as synth
-from stages.track.fba import LMConfig
+from stages.track.config import FBAConfig, LMConfig
 from stages.track.features import DEFAULT_WEIGHTS, ImagePyramid, UNetFeatures, load_unet
-from stages.track.tracker import FBAConfig, motion_jumps
+from stages.track.tracker import motion_jumps
 from stages.track.train import PairSource, TrainConfig, make_pair, success_rate
 from tests.conftest import write_images
 

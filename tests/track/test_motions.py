@@ -17,9 +17,9 @@ from stages.synth.run import SynthConfig
 from stages.synth.run import run as synth
 from stages.synth.scenes import build_scene, with_object
 from stages.synth.trajectory import _look_at, angular_rates_deg, orbit
+from stages.track.config import FBAConfig, WindowConfig
 from stages.track.features import load_unet
-from stages.track.tracker import FBAConfig, Tracker
-from stages.track.window import WindowConfig
+from stages.track.tracker import Tracker
 
 runner = CliRunner()
 SIZE = (160, 120)

@@ -12,10 +12,10 @@ import torch
 from stages.common.datasets import load_ground_truth
 from stages.common.frames import load_frames
 from stages.common.geometry import motion
-from stages.track.fba import AlignResult, LMConfig
+from stages.track.config import FBAConfig, LMConfig, WindowConfig
+from stages.track.fba import AlignResult
 from stages.track.features import load_unet
-from stages.track.tracker import FBAConfig, Tracker, _robust_slope, motion_jumps
-from stages.track.window import WindowConfig
+from stages.track.tracker import Tracker, _robust_slope, motion_jumps
 
 
 def test_robust_slope_ignores_a_few_wild_points():

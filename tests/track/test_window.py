@@ -6,9 +6,10 @@ import torch
 
 from stages.common.geometry import invert_pose, pixel_centres, so3_log
 from stages.common.lie_torch import se3_exp
+from stages.track.config import WindowConfig
 from stages.track.fba import prepare, sample, select_points
 from stages.track.features import load_unet
-from stages.track.window import WindowConfig, WindowFrame, _normal_equations, _observe, bundle_adjust
+from stages.track.window import WindowFrame, _normal_equations, _observe, bundle_adjust
 
 from .test_fba import linear_level
 
