@@ -39,7 +39,7 @@ from ..common.radiance.appearance import FrameAppearance
 from ..common.radiance.field import VMField
 from ..common.radiance.volume import render_image
 from .losses import fba_consistency_loss, induced_flow_loss, photometric_loss
-from .trainer import DepthAlignment, FieldTrainer, FieldTrainingConfig, FrameStore, PoseSet, adam
+from .trainer import DepthAlignment, FieldTrainer, FieldTrainingConfig, FrameStore, PoseSet
 
 if TYPE_CHECKING:
     from .run import FitConfig  # run imports this module; the type is only named here
@@ -235,7 +235,7 @@ class IncrementalFit:
         ]
         if self.appearance is not None:
             groups.append({"params": [self.appearance.delta], "lr": self.spec.lr_appearance})
-        return adam(groups)
+        return torch.optim.Adam(groups, betas=(0.9, 0.999))
 
     def _frame_parameters(self) -> list[torch.nn.Parameter]:
         """What is optimised per frame: the pose twists and the appearance."""

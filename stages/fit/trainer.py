@@ -235,15 +235,6 @@ class StepLog:
             getattr(self, name).append(losses.get(name, float("nan")))
 
 
-def adam(groups: list[dict]) -> torch.optim.Adam:
-    """Adam (betas 0.9, 0.999) over parameter ``groups``, fused into one kernel per step where torch has it for
-    their device: on the CPU it is several times faster than the per-tensor loop for the field's factors, equal to
-    it up to float rounding."""
-    tensors = [p for group in groups for p in group["params"]]
-    fused = all(p.device.type in ("cpu", "cuda") and p.dtype.is_floating_point for p in tensors)
-    return torch.optim.Adam(groups, betas=(0.9, 0.999), fused=fused)
-
-
 class FieldTrainer:
     """Trains one field on frames of a :class:`FrameStore`.
 
@@ -292,7 +283,11 @@ class FieldTrainer:
 
     def _make_optimizer(self) -> None:
         scale = self.spec.lr_decay ** (self.step_count / max(self.spec.iters, 1))
-        self.optimizer = adam(
+        params = [*self.field.factor_parameters(), *self.field.network_parameters()]
+        # One kernel a step for every tensor, where torch has it (CPU, CUDA): on the CPU several times faster than
+        # the loop over tensors for a field's factors, and the same up to float rounding.
+        fused = all(p.device.type in ("cpu", "cuda") and p.dtype.is_floating_point for p in params)
+        self.optimizer = torch.optim.Adam(
             [
                 {
                     "params": self.field.factor_parameters(),
@@ -304,7 +299,9 @@ class FieldTrainer:
                     "lr": self.spec.lr_network * scale,
                     "base": self.spec.lr_network,
                 },
-            ]
+            ],
+            betas=(0.9, 0.999),
+            fused=fused,
         )
 
     def sample_batch(self, frames: list[int], recent: list[int]) -> dict[str, torch.Tensor]:
