@@ -390,8 +390,8 @@ class VMField(nn.Module):
         return self.density_planes.abs().mean() + self.density_lines.abs().mean()
 
     def density_regularisers(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`tv_loss` and :meth:`l1_loss`; on the CPU one pass of the fused kernel each way (this path is
-        its reference)."""
+        """:meth:`tv_loss` and :meth:`l1_loss` (the reference); where the fused kernel applies, one pass of it each
+        way."""
         if vm_kernel.fused_applies(self.density_planes, self.density_lines):
             return vm_kernel.fused_density_regularisers(self.density_planes, self.density_lines)
         return self.tv_loss(), self.l1_loss()

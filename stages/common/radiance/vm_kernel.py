@@ -86,6 +86,12 @@ def fused_applies(*tensors: torch.Tensor) -> bool:
     return load() is not None
 
 
+def _require() -> None:
+    """Raise, with the build's error, where the fused kernel is unavailable (the ``fused_*`` entry points need it)."""
+    if load() is None:
+        raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
+
+
 def _kernel_layout(planes: torch.Tensor, lines: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The field's factors ``[3, R, n, n]`` and ``[3, R, n, 1]`` as the kernels read them, ``[3, n, n, R]`` and
     ``[3, n, R]`` (detached). Channels-last planes are already ``[3, n, n, R]`` in memory: their permute is free."""
@@ -115,8 +121,7 @@ class _FusedVMFeatures(torch.autograd.Function):
 
 def fused_vm_features(planes: torch.Tensor, lines: torch.Tensor, coords: torch.Tensor) -> torch.Tensor:
     """VM products ``[N, 3R]`` (column ``m * R + r``) at ``coords [N, 3]`` by the fused kernel (which must load)."""
-    if load() is None:
-        raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
+    _require()
     return _FusedVMFeatures.apply(planes, lines, coords)
 
 
@@ -134,8 +139,7 @@ def fused_ray_density(
     """Density ``[B, S]`` and factor coordinates ``[B*S, 3]`` of the samples at ``depths [B, S]`` along field-frame
     rays ``origins + t dirs`` (no gradients): ``VMField.density`` at ``VMField.grid_coords`` of the points, 0 in
     cells ``occupancy`` (``[M, M, M]`` bool, or None) rules out, by the fused kernel (which must load)."""
-    if load() is None:
-        raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
+    _require()
     planes_hwr, lines_lr = _kernel_layout(field_planes, field_lines)
     mask = torch.empty(0, dtype=torch.bool) if occupancy is None else occupancy.contiguous()
     sigma, coords = _module.ray_density(
@@ -150,8 +154,7 @@ def fused_composite(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """``volume.composite`` of ``[B, S]`` samples without gradients, one pass per ray by the fused kernel (which must
     load): weights ``[B, S]``, rgb ``[B, 3]`` (black without ``rgb``), depth ``[B]`` and opacity ``[B]``."""
-    if load() is None:
-        raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
+    _require()
     colour = torch.empty(0) if rgb is None else rgb.contiguous()
     weights, out_rgb, depth, acc = _module.composite(
         sigma.contiguous(), depths.contiguous(), step_scale.contiguous(), colour
@@ -174,8 +177,7 @@ def fused_shader_input(
     """The shader's input at ``coords [N, 3]`` without gradients, by the fused kernel (which must load): the VM
     features of ``planes``/``lines``, times ``basis_weight [D, 3R]``, encoded with ``viewdirs [N, 3]`` as
     :func:`fused_encoding` does (``rows`` >= N, zero-padded)."""
-    if load() is None:
-        raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
+    _require()
     planes_hwr, lines_lr = _kernel_layout(planes, lines)
     return _module.shader_input(
         planes_hwr,
@@ -210,8 +212,7 @@ def fused_encoding(
 ) -> torch.Tensor:
     """``[a, sin(2^k a), cos(2^k a), b, sin(2^k b), cos(2^k b)]`` per point (``field._EncodedInputs``'s layout)
     by the fused kernel (which must load), in bfloat16 or float32; ``rows`` (at least the points) pads with zeros."""
-    if load() is None:
-        raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
+    _require()
     return _FusedEncoding.apply(a, b, a_pe, b_pe, bfloat16, a.shape[0] if rows is None else rows)
 
 
@@ -233,6 +234,5 @@ class _FusedDensityRegularisers(torch.autograd.Function):
 def fused_density_regularisers(planes: torch.Tensor, lines: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``VMField.tv_loss`` and ``VMField.l1_loss`` of factors ``[3, R, n, n]`` and ``[3, R, n, 1]``, each with its
     gradient in one pass, by the fused kernel (which must load)."""
-    if load() is None:
-        raise RuntimeError(f"the fused VM kernel is unavailable: {_build_error}")
+    _require()
     return _FusedDensityRegularisers.apply(planes, lines)
