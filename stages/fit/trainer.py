@@ -283,19 +283,19 @@ class FieldTrainer:
 
     def _make_optimizer(self) -> None:
         scale = self.spec.lr_decay ** (self.step_count / max(self.spec.iters, 1))
-        params = [*self.field.factor_parameters(), *self.field.network_parameters()]
+        factors, network = list(self.field.factor_parameters()), list(self.field.network_parameters())
         # One kernel a step for every tensor, where torch has it (CPU, CUDA): on the CPU several times faster than
         # the loop over tensors for a field's factors, and the same up to float rounding.
-        fused = all(p.device.type in ("cpu", "cuda") and p.dtype.is_floating_point for p in params)
+        fused = all(p.device.type in ("cpu", "cuda") and p.dtype.is_floating_point for p in factors + network)
         self.optimizer = torch.optim.Adam(
             [
                 {
-                    "params": self.field.factor_parameters(),
+                    "params": factors,
                     "lr": self.spec.lr_factors * scale,
                     "base": self.spec.lr_factors,
                 },
                 {
-                    "params": self.field.network_parameters(),
+                    "params": network,
                     "lr": self.spec.lr_network * scale,
                     "base": self.spec.lr_network,
                 },
