@@ -9,7 +9,8 @@ holds): once exact, once with each frame after the first moved by 2 cm and 1 deg
 ground truth's metres). Each variant of ``dpsr fit`` arguments then starts from both; the table gives the mean
 translation (m) and rotation (degrees) error of the start and of the fit's poses against the exact ones, and the
 centres' error after a Sim(3) alignment (what ATE measures: blind to the gauge's scale, which the fit may move),
-over the train frames (the fit refines those; a held-out frame's trajectory pose is chained from them).
+over the train frames (the fit refines those; a held-out frame's trajectory pose is chained from them). The last
+column is the mean error of the held-out frames' view poses (``/fit/view_c2w``, fitted to their frozen field).
 """
 
 from __future__ import annotations
@@ -84,8 +85,11 @@ def main() -> None:
             direction = rng.normal(size=(2, 3))
             direction /= np.linalg.norm(direction, axis=1, keepdims=True)
             perturbed[k] = perturbed[k] @ se3_exp(np.r_[0.02 * s * direction[0], np.deg2rad(1.0) * direction[1]])
-        print("| fit | start | start error (m / deg / m after Sim(3)) | after the fit (m / deg / m after Sim(3)) |")
-        print("|---|---|---|---|")
+        print(
+            "| fit | start | start error (m / deg / m after Sim(3)) | after the fit (m / deg / m after Sim(3)) "
+            "| held-out view poses (m / deg) |"
+        )
+        print("|---|---|---|---|---|")
         for variant in args.variants.split(";"):
             preset, *extra = shlex.split(variant)
             for label, start in (("exact", exact), ("2 cm / 1 deg", perturbed)):
@@ -102,10 +106,12 @@ def main() -> None:
                 with h5py.File(out) as f:
                     fitted = f["poses/c2w"][()]
                     train = ~f["fit/test"][()].astype(bool)
+                    views = f["fit/view_c2w"][()][~train]
                 before, after = _errors(start[train], exact[train], s), _errors(fitted[train], exact[train], s)
+                held_out = _errors(views, exact[~train], s)[:2]
                 print(
                     f"| {variant} | {label} | {' / '.join(f'{v:.4f}' for v in before)} | "
-                    f"{' / '.join(f'{v:.4f}' for v in after)} |",
+                    f"{' / '.join(f'{v:.4f}' for v in after)} | {' / '.join(f'{v:.4f}' for v in held_out)} |",
                     flush=True,
                 )
 
