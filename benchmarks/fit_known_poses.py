@@ -42,13 +42,18 @@ def _invoke(*args: str) -> None:
         raise SystemExit(f"dpsr {' '.join(args)} failed: {result.output}")
 
 
-def _errors(c2w: np.ndarray, exact: np.ndarray, scale: float) -> tuple[float, float, float]:
-    """Mean centre error (ground-truth metres), mean rotation error (degrees), mean centre error after Sim(3)."""
+def _pose_errors(c2w: np.ndarray, exact: np.ndarray, scale: float) -> tuple[float, float]:
+    """Mean centre error (ground-truth metres) and mean rotation error (degrees)."""
     metres = np.linalg.norm(c2w[:, :3, 3] - exact[:, :3, 3], axis=1).mean() / scale
     cos = (np.einsum("nij,nij->n", c2w[:, :3, :3], exact[:, :3, :3]) - 1) / 2
+    return float(metres), float(np.degrees(np.arccos(np.clip(cos, -1, 1))).mean())
+
+
+def _errors(c2w: np.ndarray, exact: np.ndarray, scale: float) -> tuple[float, float, float]:
+    """:func:`_pose_errors` and the mean centre error after a Sim(3) alignment (ground-truth metres)."""
     R, t, s = umeyama_alignment(c2w[:, :3, 3].T, exact[:, :3, 3].T, True)
     aligned = np.linalg.norm(s * c2w[:, :3, 3] @ R.T + t - exact[:, :3, 3], axis=1).mean() / scale
-    return float(metres), float(np.degrees(np.arccos(np.clip(cos, -1, 1))).mean()), float(aligned)
+    return (*_pose_errors(c2w, exact, scale), float(aligned))
 
 
 def main() -> None:
@@ -108,7 +113,7 @@ def main() -> None:
                     train = ~f["fit/test"][()].astype(bool)
                     views = f["fit/view_c2w"][()][~train]
                 before, after = _errors(start[train], exact[train], s), _errors(fitted[train], exact[train], s)
-                held_out = _errors(views, exact[~train], s)[:2]
+                held_out = _pose_errors(views, exact[~train], s)
                 print(
                     f"| {variant} | {label} | {' / '.join(f'{v:.4f}' for v in before)} | "
                     f"{' / '.join(f'{v:.4f}' for v in after)} | {' / '.join(f'{v:.4f}' for v in held_out)} |",
