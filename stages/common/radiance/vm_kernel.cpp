@@ -136,6 +136,62 @@ torch::Tensor forward(const torch::Tensor& planes, const torch::Tensor& lines, c
   return out;
 }
 
+// One point's scatter for the backward pass into the gradient buffers GP [3, H, W, R] and GL [3, L, R], and,
+// with kCoords, its coordinate gradient into gx_out [3]. Each rank's upstream plane and line gradients go
+// straight into the four corners and two line ends: corners that coincide (clamped at the border) are each a
+// whole-vector read-add-write in turn, so no update is lost.
+template <bool kCoords>
+inline void scatter_point(const float* x, const float* __restrict__ g_point, const float* P, const float* Ln,
+                          int64_t H, int64_t W, int64_t L, int64_t R, float* GP, float* GL, float* gx_out) {
+  float dx[3] = {0.f, 0.f, 0.f};
+  for (int m = 0; m < 3; ++m) {
+    const Axis ax = axis(x[PLANE_X[m]], W), ay = axis(x[PLANE_Y[m]], H), az = axis(x[LINE_Z[m]], L);
+    const float w00 = (1 - ax.t) * (1 - ay.t) * ax.in0 * ay.in0, w01 = ax.t * (1 - ay.t) * ax.in1 * ay.in0;
+    const float w10 = (1 - ax.t) * ay.t * ax.in0 * ay.in1, w11 = ax.t * ay.t * ax.in1 * ay.in1;
+    const float s00 = ax.in0 * ay.in0, s01 = ax.in1 * ay.in0, s10 = ax.in0 * ay.in1, s11 = ax.in1 * ay.in1;
+    const float v0 = (1 - az.t) * az.in0, v1 = az.t * az.in1;
+    const int64_t o00 = (ay.i0 * W + ax.i0) * R, o01 = (ay.i0 * W + ax.i1) * R;
+    const int64_t o10 = (ay.i1 * W + ax.i0) * R, o11 = (ay.i1 * W + ax.i1) * R;
+    const int64_t plane = m * H * W * R, l0 = (m * L + az.i0) * R, l1 = (m * L + az.i1) * R;
+    const float* __restrict__ a00 = P + plane + o00;
+    const float* __restrict__ a01 = P + plane + o01;
+    const float* __restrict__ a10 = P + plane + o10;
+    const float* __restrict__ a11 = P + plane + o11;
+    const float* __restrict__ b0 = Ln + l0;
+    const float* __restrict__ b1 = Ln + l1;
+    const float* __restrict__ g = g_point + m * R;
+    float *g00 = GP + plane + o00, *g01 = GP + plane + o01, *g10 = GP + plane + o10, *g11 = GP + plane + o11;
+    float *gl0 = GL + l0, *gl1 = GL + l1;
+    float gx = 0.f, gy = 0.f, gz = 0.f;
+#pragma omp simd reduction(+ : gx, gy, gz)
+    for (int64_t r = 0; r < R; ++r) {
+      const float on_plane = w00 * a00[r] + w01 * a01[r] + w10 * a10[r] + w11 * a11[r];
+      const float on_line = v0 * b0[r] + v1 * b1[r];
+      const float to_plane = g[r] * on_line, to_line = g[r] * on_plane;
+      g00[r] += w00 * to_plane;
+      g01[r] += w01 * to_plane;
+      g10[r] += w10 * to_plane;
+      g11[r] += w11 * to_plane;
+      gl0[r] += v0 * to_line;
+      gl1[r] += v1 * to_line;
+      if constexpr (kCoords) {
+        const float q00 = a00[r] * s00, q01 = a01[r] * s01, q10 = a10[r] * s10, q11 = a11[r] * s11;
+        gx += to_plane * ((q01 - q00) * (1 - ay.t) + (q11 - q10) * ay.t);
+        gy += to_plane * ((q10 - q00) * (1 - ax.t) + (q11 - q01) * ax.t);
+        gz += to_line * (b1[r] * az.in1 - b0[r] * az.in0);
+      }
+    }
+    if constexpr (kCoords) {
+      dx[PLANE_X[m]] += gx * ax.scale;
+      dx[PLANE_Y[m]] += gy * ay.scale;
+      dx[LINE_Z[m]] += gz * az.scale;
+    }
+  }
+  if constexpr (kCoords) {
+    for (int k = 0; k < 3; ++k) gx_out[k] = dx[k];
+  }
+}
+
 std::vector<torch::Tensor> backward(const torch::Tensor& grad_out, const torch::Tensor& planes,
                                     const torch::Tensor& lines, const torch::Tensor& coords, bool coords_grad) {
   check_inputs(planes, lines, coords);
@@ -159,57 +215,12 @@ std::vector<torch::Tensor> backward(const torch::Tensor& grad_out, const torch::
     for (int64_t t = t_begin; t < t_end; ++t) {
       float* GP = GP_all + t * 3 * H * W * R;
       float* GL = GL_all + t * 3 * L * R;
-      std::vector<float> scratch(2 * R);
-      float* to_plane = scratch.data();
-      float* to_line = scratch.data() + R;
       const int64_t end = std::min(N, (t + 1) * chunk);
       for (int64_t i = t * chunk; i < end; ++i) {
-        const float* x = X + 3 * i;
-        float dx[3] = {0.f, 0.f, 0.f};
-        for (int m = 0; m < 3; ++m) {
-          const Axis ax = axis(x[PLANE_X[m]], W), ay = axis(x[PLANE_Y[m]], H), az = axis(x[LINE_Z[m]], L);
-          const float w00 = (1 - ax.t) * (1 - ay.t) * ax.in0 * ay.in0, w01 = ax.t * (1 - ay.t) * ax.in1 * ay.in0;
-          const float w10 = (1 - ax.t) * ay.t * ax.in0 * ay.in1, w11 = ax.t * ay.t * ax.in1 * ay.in1;
-          const float v0 = (1 - az.t) * az.in0, v1 = az.t * az.in1;
-          const int64_t o00 = (ay.i0 * W + ax.i0) * R, o01 = (ay.i0 * W + ax.i1) * R;
-          const int64_t o10 = (ay.i1 * W + ax.i0) * R, o11 = (ay.i1 * W + ax.i1) * R;
-          const float* plane = P + m * H * W * R;
-          const float* line = Ln + m * L * R;
-          float* gplane = GP + m * H * W * R;
-          float* gline = GL + m * L * R;
-          const float* g = G + i * 3 * R + m * R;
-          const float* l0 = line + az.i0 * R;
-          const float* l1 = line + az.i1 * R;
-          // Upstream gradients of each rank's plane and line values, then one axpy per corner: separate loops
-          // stay vectorisable although corners may coincide (clamped at the border).
-          float gx = 0.f, gy = 0.f, gz = 0.f;
-#pragma omp simd reduction(+ : gx, gy, gz)
-          for (int64_t r = 0; r < R; ++r) {
-            const float a00 = plane[o00 + r], a01 = plane[o01 + r], a10 = plane[o10 + r], a11 = plane[o11 + r];
-            const float p = w00 * a00 + w01 * a01 + w10 * a10 + w11 * a11;
-            const float l = v0 * l0[r] + v1 * l1[r];
-            to_plane[r] = g[r] * l;
-            to_line[r] = g[r] * p;
-            if (GX != nullptr) {
-              const float q00 = a00 * ax.in0 * ay.in0, q01 = a01 * ax.in1 * ay.in0;
-              const float q10 = a10 * ax.in0 * ay.in1, q11 = a11 * ax.in1 * ay.in1;
-              gx += to_plane[r] * ((q01 - q00) * (1 - ay.t) + (q11 - q10) * ay.t);
-              gy += to_plane[r] * ((q10 - q00) * (1 - ax.t) + (q11 - q01) * ax.t);
-              gz += to_line[r] * (l1[r] * az.in1 - l0[r] * az.in0);
-            }
-          }
-          axpy(gplane + o00, w00, to_plane, R);
-          axpy(gplane + o01, w01, to_plane, R);
-          axpy(gplane + o10, w10, to_plane, R);
-          axpy(gplane + o11, w11, to_plane, R);
-          axpy(gline + az.i0 * R, v0, to_line, R);
-          axpy(gline + az.i1 * R, v1, to_line, R);
-          dx[PLANE_X[m]] += gx * ax.scale;
-          dx[PLANE_Y[m]] += gy * ay.scale;
-          dx[LINE_Z[m]] += gz * az.scale;
-        }
         if (GX != nullptr) {
-          for (int k = 0; k < 3; ++k) GX[3 * i + k] = dx[k];
+          scatter_point<true>(X + 3 * i, G + i * 3 * R, P, Ln, H, W, L, R, GP, GL, GX + 3 * i);
+        } else {
+          scatter_point<false>(X + 3 * i, G + i * 3 * R, P, Ln, H, W, L, R, GP, GL, nullptr);
         }
       }
     }
