@@ -11,8 +11,10 @@
 // coords [N, 3] in [-1, 1], output [N, 3R] with column m * R + r.
 //
 // The density along rays (no gradients: the renderer, and the density-only pass that places surface samples) runs
-// the whole chain of field.py per sample in one pass: the point o + t d of each ray (field frame), its contraction
-// and factor coordinates, the occupancy mask's cell, and softplus(sum of the density products + shift) * scale.
+// the chain of field.py per sample in one pass: the point o + t d of each ray (field frame), its contraction and
+// factor coordinates, the occupancy mask's cell, and the sum of the density products + shift (-inf where the mask
+// rules the cell out). The softplus and scale are left to torch's vectorised softplus: libm's scalar exp and
+// log1p took over a third of the pass.
 //
 // The compositing of samples along rays (no gradients) is volume.composite's in one pass per ray.
 //
@@ -28,6 +30,7 @@
 
 #include <cmath>
 #include <cstring>
+#include <limits>
 #include <type_traits>
 #include <vector>
 
@@ -236,8 +239,7 @@ inline void factor_coords(const float* x, float* out) {
 
 std::vector<torch::Tensor> ray_density(const torch::Tensor& planes, const torch::Tensor& lines,
                                        const torch::Tensor& occupancy, const torch::Tensor& origins,
-                                       const torch::Tensor& dirs, const torch::Tensor& depths, double shift,
-                                       double scale) {
+                                       const torch::Tensor& dirs, const torch::Tensor& depths, double shift) {
   check_factors(planes, lines);
   TORCH_CHECK(origins.is_contiguous() && dirs.is_contiguous() && depths.is_contiguous() && depths.dim() == 2,
               "origins, dirs [B, 3] and depths [B, S] must be contiguous");
@@ -261,7 +263,7 @@ std::vector<torch::Tensor> ray_density(const torch::Tensor& planes, const torch:
   const float* T = depths.data_ptr<float>();
   float* out_sigma = sigma.data_ptr<float>();
   float* out_coords = coords.data_ptr<float>();
-  const float shift_f = static_cast<float>(shift), scale_f = static_cast<float>(scale);
+  const float shift_f = static_cast<float>(shift);
   at::parallel_for(0, B, 16, [&](int64_t begin, int64_t end) {
     for (int64_t b = begin; b < end; ++b) {
       for (int64_t s = 0; s < S; ++s) {
@@ -276,18 +278,17 @@ std::vector<torch::Tensor> ray_density(const torch::Tensor& planes, const torch:
             cell[k] = std::min<int64_t>(std::max<int64_t>(static_cast<int64_t>((c[k] + 1.f) / 2.f * M), 0), M - 1);
           }
           if (!occ[(cell[2] * M + cell[1]) * M + cell[0]]) {
-            out_sigma[i] = 0.f;
+            out_sigma[i] = -std::numeric_limits<float>::infinity();  // softplus(-inf) = 0
             continue;
           }
         }
+        // The three pairs' products in one vector loop over the ranks: one reduction per sample, not three.
+        const Corners c0 = corners(c, 0, P, Ln, H, W, L, R), c1 = corners(c, 1, P, Ln, H, W, L, R);
+        const Corners c2 = corners(c, 2, P, Ln, H, W, L, R);
         float feature = 0.f;
-        for (int m = 0; m < 3; ++m) {
-          const Corners pair = corners(c, m, P, Ln, H, W, L, R);
 #pragma omp simd reduction(+ : feature)
-          for (int64_t r = 0; r < R; ++r) feature += product(pair, r);
-        }
-        const float z = feature + shift_f;  // torch's softplus: linear above 20
-        out_sigma[i] = (z > 20.f ? z : std::log1p(std::exp(z))) * scale_f;
+        for (int64_t r = 0; r < R; ++r) feature += product(c0, r) + product(c1, r) + product(c2, r);
+        out_sigma[i] = feature + shift_f;
       }
     }
   });
@@ -771,7 +772,7 @@ std::vector<torch::Tensor> regularisers_backward(const torch::Tensor& planes, co
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, module) {
   module.def("forward", &forward, "VM features [N, 3R] at coords [N, 3]");
   module.def("backward", &backward, "Gradients of the VM features: planes, lines and (optionally) coords");
-  module.def("ray_density", &ray_density, "Density [B, S] and factor coords [B*S, 3] of samples along rays");
+  module.def("ray_density", &ray_density, "Density before softplus [B, S] and factor coords [B*S, 3] along rays");
   module.def("composite", &composite, "Weights [B, S], rgb [B, 3], depth [B] and opacity [B] of rays (no gradients)");
   module.def("encode", &encode, "The shader input [a, sin, cos, b, sin, cos] at 2^k, k < a_pe / b_pe, zero-padded");
   module.def("shader_input", &shader_input, "The shader's input at points: VM features, basis, encoding (no gradients)");

@@ -142,10 +142,10 @@ def fused_ray_density(
     _require()
     planes_hwr, lines_lr = _kernel_layout(field_planes, field_lines)
     mask = torch.empty(0, dtype=torch.bool) if occupancy is None else occupancy.contiguous()
-    sigma, coords = _module.ray_density(
-        planes_hwr, lines_lr, mask, origins.contiguous(), dirs.contiguous(), depths.contiguous(), shift, scale
+    before_softplus, coords = _module.ray_density(
+        planes_hwr, lines_lr, mask, origins.contiguous(), dirs.contiguous(), depths.contiguous(), shift
     )
-    return sigma, coords
+    return torch.nn.functional.softplus(before_softplus) * scale, coords
 
 
 @torch.no_grad()
