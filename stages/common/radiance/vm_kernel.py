@@ -145,7 +145,7 @@ def fused_ray_density(
     before_softplus, coords = _module.ray_density(
         planes_hwr, lines_lr, mask, origins.contiguous(), dirs.contiguous(), depths.contiguous(), shift
     )
-    return torch.nn.functional.softplus(before_softplus) * scale, coords
+    return torch.nn.functional.softplus(before_softplus).mul_(scale), coords
 
 
 @torch.no_grad()
